@@ -1,0 +1,358 @@
+"""Scenario files: YAML -> frozen dataclasses, validated once, spelled once.
+
+Every section is a frozen dataclass. A field that carries a unit is named with it
+(``comm_range_m``) and declared with :func:`quantity`; in YAML it is written
+without the suffix and with a unit (``comm_range: 70m``), parsed by
+:mod:`cosim.units`. Unknown keys, wrong types, out-of-range values and bad units
+raise :class:`~cosim.errors.ConfigError` naming the file and the dotted key path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import types
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+from cosim import units
+from cosim.errors import ConfigError, UnitError
+
+_SUFFIX = {"distance": "_m", "duration": "_s", "angle": "_rad", "frequency": "_hz",
+           "speed": "_mps", "size": "_bits", "rate": "_bps", "power": "_dbm", "gain": "_db"}
+
+
+def quantity(kind: str, default: Any = dataclasses.MISSING, *, lo: float | None = None,
+             hi: float | None = None, lo_open: bool = False) -> Any:
+    """A field holding a quantity of ``kind`` in SI base units; YAML gives it with a unit."""
+    return field(default=default, metadata={"unit": kind, "lo": lo, "hi": hi, "lo_open": lo_open})
+
+
+def bounded(default: Any = dataclasses.MISSING, *, lo: float | None = None,
+            hi: float | None = None, lo_open: bool = False) -> Any:
+    """A plain number with an allowed range."""
+    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open})
+
+
+def yaml_key(f: dataclasses.Field) -> str:
+    kind = f.metadata.get("unit")
+    if kind and f.name.endswith(_SUFFIX[kind]):
+        return f.name[: -len(_SUFFIX[kind])]
+    return f.name
+
+
+# ---------------------------------------------------------------- sections
+
+# Vehicle classes the traffic mix may name; every one is detected as "vehicle".
+VEHICLE_CLASSES = ("car", "van", "truck", "bus")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The road network, generated with SUMO's tools from these numbers."""
+
+    kind: Literal["intersection", "highway", "grid"] = "intersection"
+    lanes: int = bounded(2, lo=1, hi=6)               # per direction
+    arm_length_m: float = quantity("distance", 200.0, lo=50.0, hi=2000.0)
+    speed_limit_mps: float = quantity("speed", 50 / 3.6, lo=1.0, hi=60.0)
+    traffic_light: bool = True                        # signalised junction(s)
+    grid_blocks: int = bounded(3, lo=1, hi=8)         # grid: blocks per side
+    block_length_m: float = quantity("distance", 120.0, lo=30.0, hi=1000.0)
+    buildings: bool = True
+    building_setback_m: float = quantity("distance", 4.0, lo=0.0, hi=50.0)  # from road edge
+    building_height_m: float = quantity("distance", 15.0, lo=2.0, hi=200.0)
+    building_depth_m: float = quantity("distance", 40.0, lo=5.0, hi=500.0)
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """SUMO flows: a vehicle mix and a rate per entry point."""
+
+    vehicles_per_hour: float = bounded(600.0, lo=1.0, hi=10000.0)  # per entry arm
+    mix: dict[str, float] = field(
+        default_factory=lambda: {"car": 0.7, "van": 0.15, "truck": 0.1, "bus": 0.05})
+    cav_share: float = bounded(0.5, lo=0.0, hi=1.0)   # CAV penetration rate
+    warmup_s: float = quantity("duration", 30.0, lo=0.0, hi=3600.0)
+    max_duration_s: float = quantity("duration", 120.0, lo=0.1, hi=36000.0)
+
+    def problem(self) -> tuple[str, str] | None:
+        for name, share in self.mix.items():
+            if name not in VEHICLE_CLASSES:
+                return f"mix.{name}", f"unknown vehicle class (accepted: {', '.join(VEHICLE_CLASSES)})"
+            if share < 0:
+                return f"mix.{name}", f"{share:g} is below the allowed minimum >= 0"
+        if sum(self.mix.values()) <= 0:
+            return "mix", "the shares must add up to more than 0"
+        return None
+
+
+@dataclass(frozen=True)
+class AgentsConfig:
+    """Who cooperates: the ego and the CAVs within communication range."""
+
+    ego: str = "auto"        # a SUMO vehicle id, or "auto": the first CAV to enter
+    comm_range_m: float = quantity("distance", 70.0, lo=0.0, hi=1000.0, lo_open=True)
+    max_agents: int = bounded(5, lo=1, hi=16)          # L: ego + at most L-1 CAVs
+    area_radius_m: float = quantity("distance", 60.0, lo=1.0, hi=2000.0)  # "enters the area"
+    # Classes that may carry the V2V unit; the detector is trained on a roof LiDAR at
+    # car/van height, so buses and trucks are traffic only by default.
+    cav_classes: tuple[str, ...] = ("car", "van")
+
+    def problem(self) -> tuple[str, str] | None:
+        for i, name in enumerate(self.cav_classes):
+            if name not in VEHICLE_CLASSES:
+                return f"cav_classes[{i}]", f"unknown vehicle class (accepted: {', '.join(VEHICLE_CLASSES)})"
+        return None
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """A spinning roof LiDAR; defaults give 32 x 1800 = 57,600 rays."""
+
+    beams: int = bounded(32, lo=1, hi=256)
+    fov_up_rad: float = quantity("angle", math.radians(15.0), lo=-math.pi / 2, hi=math.pi / 2)
+    fov_down_rad: float = quantity("angle", math.radians(-25.0), lo=-math.pi / 2, hi=math.pi / 2)
+    azimuth_step_rad: float = quantity("angle", math.radians(0.2), lo=1e-4, hi=math.pi)
+    range_m: float = quantity("distance", 120.0, lo=1.0, hi=500.0)
+    mount_height_m: float = quantity("distance", 0.3, lo=0.0, hi=5.0)  # above the roof
+    range_noise_m: float = quantity("distance", 0.02, lo=0.0, hi=1.0)  # std dev
+    dropout: float = bounded(0.05, lo=0.0, hi=0.99)    # per-point loss probability
+
+    def problem(self) -> tuple[str, str] | None:
+        if self.fov_down_rad >= self.fov_up_rad:
+            return "fov_down", "must lie below fov_up"
+        return None
+
+    @property
+    def azimuth_steps(self) -> int:
+        return int(round(2 * math.pi / self.azimuth_step_rad))
+
+    @property
+    def rays(self) -> int:
+        return self.beams * self.azimuth_steps
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Ground truth and AP: a square around the ego, as the detector sees it."""
+
+    range_m: float = quantity("distance", 51.2, lo=1.0, hi=500.0)   # half-width, x and y
+    visible_only: bool = False     # keep only objects with >= min_points on some agent
+    min_points: int = bounded(1, lo=1, hi=1000)
+    iou_thresholds: tuple[float, ...] = (0.3, 0.5, 0.7)
+
+    def problem(self) -> tuple[str, str] | None:
+        if not self.iou_thresholds or any(not 0 < t < 1 for t in self.iou_thresholds):
+            return "iou_thresholds", "each threshold must lie strictly between 0 and 1"
+        return None
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """The V2V channel (filled by the channel model)."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Which CoCMT weights the ego and CAVs run (filled by the model work)."""
+
+    checkpoint: str | None = None
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """Zenoh endpoints (filled by the transport work); loopback when empty."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    seed: int = bounded(0, lo=0, hi=2**31 - 1)
+    frame_rate_hz: float = quantity("frequency", 10.0, lo=1.0, hi=100.0)
+    network: NetworkConfig = NetworkConfig()
+    traffic: TrafficConfig = TrafficConfig()
+    agents: AgentsConfig = AgentsConfig()
+    lidar: LidarConfig = LidarConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    channel: ChannelConfig = ChannelConfig()
+    model: ModelConfig = ModelConfig()
+    transport: TransportConfig = TransportConfig()
+    source: str = field(default="<memory>", compare=False)  # the file it came from
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.frame_rate_hz
+
+    @property
+    def content_hash(self) -> str:
+        """Hash of everything that shapes the scene (not where it was read from)."""
+        return hashlib.sha256(repr(to_dict(self)).encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------- loading
+
+
+def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Read and validate a scenario file; ``overrides`` maps dotted paths to YAML values."""
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read: {exc.strerror}", source=source) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}" if mark else ""
+        raise ConfigError(f"not valid YAML{line}", source=source) from None
+    if not isinstance(data, dict):
+        raise ConfigError("expected a mapping at the top level", source=source)
+    for dotted, value in (overrides or {}).items():
+        _set_dotted(data, dotted, value, source)
+    scenario = build(Scenario, data, source=source, path="")
+    return dataclasses.replace(scenario, source=source)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key.path=value`` from the command line; the value is read as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not key.path=value")
+    key, _, raw = text.partition("=")
+    return key.strip(), yaml.safe_load(raw)
+
+
+def _set_dotted(data: dict, dotted: str, value: Any, source: str) -> None:
+    node = data
+    parts = dotted.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError("cannot override inside a non-mapping", source=source, path=dotted)
+    node[parts[-1]] = value
+
+
+def build(cls: type, data: Any, *, source: str, path: str) -> Any:
+    """Validate ``data`` against dataclass ``cls``, recursively."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a mapping, got {type(data).__name__}", source=source,
+                          path=path or None)
+    hints = get_type_hints(cls)
+    fields = {yaml_key(f): f for f in dataclasses.fields(cls) if f.name != "source"}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = _join(path, str(unknown[0]))
+        raise ConfigError(f"unknown key (accepted: {', '.join(fields)})", source=source,
+                          path=where)
+    kwargs = {}
+    for key, f in fields.items():
+        where = _join(path, key)
+        if key not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError("required key is missing", source=source, path=where)
+            continue
+        kwargs[f.name] = _value(f, hints[f.name], data[key], source, where)
+    obj = cls(**kwargs)
+    problem = obj.problem() if hasattr(obj, "problem") else None
+    if problem:
+        key, message = problem
+        raise ConfigError(message, source=source, path=_join(path, key))
+    return obj
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _value(f: dataclasses.Field, hint: Any, raw: Any, source: str, where: str) -> Any:
+    kind = f.metadata.get("unit")
+    if kind:
+        if raw is None and _optional(hint):
+            return None
+        try:
+            value = units.parse(raw, kind)
+        except UnitError as exc:
+            raise ConfigError(str(exc), source=source, path=where) from None
+    else:
+        value = _typed(hint, raw, source, where)
+    _check_range(f, value, source, where)
+    return value
+
+
+def _optional(hint: Any) -> bool:
+    return get_origin(hint) in (Union, types.UnionType) and type(None) in get_args(hint)
+
+
+def _typed(hint: Any, raw: Any, source: str, where: str) -> Any:
+    origin, args = get_origin(hint), get_args(hint)
+    if dataclasses.is_dataclass(hint):
+        return build(hint, raw, source=source, path=where)
+    if origin in (Union, types.UnionType):
+        if raw is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _typed(inner[0], raw, source, where)
+    if origin is Literal:
+        if raw not in args:
+            raise ConfigError(f"{raw!r} is not one of {', '.join(map(repr, args))}",
+                              source=source, path=where)
+        return raw
+    if origin is tuple:
+        if not isinstance(raw, list):
+            raise ConfigError(f"expected a list, got {type(raw).__name__}", source=source,
+                              path=where)
+        item = args[0]
+        return tuple(_typed(item, v, source, f"{where}[{i}]") for i, v in enumerate(raw))
+    if origin is dict:
+        if not isinstance(raw, dict):
+            raise ConfigError(f"expected a mapping, got {type(raw).__name__}", source=source,
+                              path=where)
+        return {str(k): _typed(args[1], v, source, _join(where, str(k))) for k, v in raw.items()}
+    if hint is bool:
+        if not isinstance(raw, bool):
+            raise ConfigError(f"expected true or false, got {raw!r}", source=source, path=where)
+        return raw
+    if hint is int:
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise ConfigError(f"expected an integer, got {raw!r}", source=source, path=where)
+        return raw
+    if hint is float:
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not math.isfinite(raw):
+            raise ConfigError(f"expected a number, got {raw!r}", source=source, path=where)
+        return float(raw)
+    if hint is str:
+        if not isinstance(raw, str):
+            raise ConfigError(f"expected a string, got {raw!r}", source=source, path=where)
+        return raw
+    raise TypeError(f"unsupported config type {hint!r} at {where}")
+
+
+def _check_range(f: dataclasses.Field, value: Any, source: str, where: str) -> None:
+    if value is None or not isinstance(value, (int, float)) or isinstance(value, bool):
+        return
+    lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+    lo_open = f.metadata.get("lo_open", False)
+    if lo is not None and (value < lo or (lo_open and value == lo)):
+        raise ConfigError(f"{value:g} is below the allowed minimum {'>' if lo_open else '>='} "
+                          f"{lo:g}", source=source, path=where)
+    if hi is not None and value > hi:
+        raise ConfigError(f"{value:g} is above the allowed maximum {hi:g}", source=source,
+                          path=where)
+
+
+def to_dict(obj: Any) -> Any:
+    """A dataclass tree as plain data (SI values, field names with unit suffixes)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if f.compare}
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    return obj
+
