@@ -61,6 +61,8 @@ def parse(text: object, kind: str) -> float:
         if text == 0:
             return 0.0
         raise UnitError(f"{text!r} has no unit; write a {kind} with one of: {_accepted(kind)}")
+    if re.fullmatch(rf"\s*{_NUMBER}\s*", text):
+        raise UnitError(f"{text!r} has no unit; write a {kind} with one of: {_accepted(kind)}")
     match = _PATTERN.match(text)
     if not match or match.group(2) not in units:
         raise UnitError(f"{text!r} is not a {kind}; accepted units: {_accepted(kind)}")
