@@ -166,7 +166,68 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TransportConfig:
-    """Zenoh endpoints (filled by the transport work); loopback when empty."""
+    """Where the V2V bytes travel: Zenoh sessions on loopback unless endpoints are named.
+
+    With ``connect`` empty the run hosts the hub itself (a Zenoh router in ``client``
+    mode, a listening peer in ``peer`` mode) on ``listen``, or on a fresh unix socket
+    under /tmp when ``listen`` is empty too; agents connect to it. With ``connect`` set,
+    the ego and every agent join an existing router there instead.
+    """
+
+    mode: Literal["client", "peer"] = "client"   # how agents (and the ego, via connect) join
+    listen: tuple[str, ...] = ()      # the hub's endpoints, e.g. tcp/127.0.0.1:7447
+    connect: tuple[str, ...] = ()     # an existing router's endpoints; excludes listen
+    key_prefix: str = "cosim"         # keys: <key_prefix>/<run_id>/v2v/<agent>
+    run_id: str = ""                  # empty: unique per run, so runs sharing a router never mix
+    # How long the ego waits for a frame's end-of-frame markers before it reports the
+    # missing senders and moves on; in a healthy run frames close long before.
+    sender_timeout_s: float = quantity("duration", 5.0, lo=0.0, hi=3600.0, lo_open=True)
+    # Bounded retries of a client whose router is not listening yet (Zenoh fails at once).
+    connect_timeout_s: float = quantity("duration", 3.0, lo=0.0, hi=600.0, lo_open=True)
+
+    # Zenoh locator protocols; the ones with a host:port address are checked for a port.
+    _NET_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+    _PATH_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
+    _CHUNK_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+
+    def problem(self) -> tuple[str, str] | None:
+        if self.listen and self.connect:
+            return "connect", ("give listen (the run hosts the hub) or connect (an existing "
+                               "router), not both")
+        for name in ("listen", "connect"):
+            for i, endpoint in enumerate(getattr(self, name)):
+                message = self.endpoint_problem(endpoint)
+                if message:
+                    return f"{name}[{i}]", message
+        if not all(self._is_chunk(c) for c in self.key_prefix.split("/")):
+            return "key_prefix", (f"{self.key_prefix!r} is not a key prefix: chunks of letters, "
+                                  "digits, '_', '-', '.' separated by '/'")
+        if self.run_id and not self._is_chunk(self.run_id):
+            return "run_id", f"{self.run_id!r} must be letters, digits, '_', '-', '.' only"
+        return None
+
+    @classmethod
+    def _is_chunk(cls, text: str) -> bool:
+        return bool(text) and set(text) <= cls._CHUNK_CHARS
+
+    @classmethod
+    def endpoint_problem(cls, endpoint: str) -> str | None:
+        """What is wrong with a Zenoh endpoint string, or None when it is well formed."""
+        proto, sep, address = endpoint.partition("/")
+        address = address.split("?", 1)[0].split("#", 1)[0]   # drop metadata / config parts
+        if not sep or proto not in cls._NET_PROTOCOLS + cls._PATH_PROTOCOLS:
+            return (f"{endpoint!r} is not a Zenoh endpoint (accepted forms: tcp/HOST:PORT, "
+                    f"unixsock-stream//ABS/PATH.sock; protocols: "
+                    f"{', '.join(cls._NET_PROTOCOLS + cls._PATH_PROTOCOLS)})")
+        if proto in cls._NET_PROTOCOLS:
+            host, colon, port = address.rpartition(":")
+            if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                return f"{endpoint!r} needs HOST:PORT with a port from 1 to 65535"
+        elif proto == "unixsock-stream" and not address.startswith("/"):
+            return f"{endpoint!r} needs an absolute socket path (unixsock-stream//tmp/x.sock)"
+        elif not address:
+            return f"{endpoint!r} has no address"
+        return None
 
 
 @dataclass(frozen=True)
