@@ -1,0 +1,47 @@
+"""From decoded query boxes to final detections: top-k, score threshold, NMS, range.
+
+The order follows the reference evaluation: the range filter comes after NMS, so a
+confident box just outside the range can still suppress a weaker duplicate inside
+it, exactly as in OpenCOOD's post-processing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cocmt.boxes import BOX_DIM, nms_bev
+
+
+def postprocess(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    *,
+    score_threshold: float = 0.2,
+    nms_iou: float = 0.15,
+    top: int = 300,
+    range_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 7) boxes and (N,) scores -> the kept (K, 7) boxes and (K,) scores, best first.
+
+    Steps: the ``top`` highest scores; scores strictly above ``score_threshold``;
+    rotated BEV NMS suppressing IoU > ``nms_iou``; centres with |x| <= range_m and
+    |y| <= range_m (the square evaluation range around the ego).
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    s = np.asarray(scores, dtype=np.float64)
+    if b.ndim != 2 or b.shape[1] != BOX_DIM:
+        raise ValueError(f"boxes must be (N, {BOX_DIM}), got shape {b.shape}")
+    if s.shape != (len(b),):
+        raise ValueError(f"scores must be ({len(b)},), got shape {s.shape}")
+    if top < 0:
+        raise ValueError(f"top must be >= 0, got {top}")
+
+    order = np.argsort(-s, kind="stable")[:top]
+    order = order[s[order] > score_threshold]
+    b, s = b[order], s[order]
+
+    kept = nms_bev(b, s, nms_iou)
+    b, s = b[kept], s[kept]
+
+    inside = (np.abs(b[:, 0]) <= range_m) & (np.abs(b[:, 1]) <= range_m)
+    return b[inside], s[inside]
