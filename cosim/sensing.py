@@ -32,11 +32,12 @@ def sense(world: WorldState, cfg: LidarConfig, seed: int) -> list[AgentView]:
     """Scan from the ego and each CAV (ego first); noise streams keyed by (frame, vehicle id)."""
     vehicles = len(world.vehicle_ids)
     boxes = np.concatenate([world.vehicle_boxes, world.building_boxes], axis=0)
+    reflectivity = lidar.materials(vehicles, len(world.building_boxes))
     views = []
     for agent in world.agents:
         pose = lidar.sensor_pose(world.vehicle_boxes[agent], cfg.mount_height_m)
         rng = stream(seed, "lidar", world.frame, world.vehicle_ids[agent])
-        scan = lidar.scan(boxes, pose, cfg, rng, exclude=agent)
+        scan = lidar.scan(boxes, pose, cfg, rng, exclude=agent, reflectivity=reflectivity)
         labels = scan.labels.astype(np.int32, copy=True)
         labels[labels >= vehicles] = BUILDING
         views.append(AgentView(vehicle=agent, vehicle_id=world.vehicle_ids[agent], pose=pose,
