@@ -1,0 +1,67 @@
+"""Checkpoints: weights + model config + format version + free-form metadata, one file.
+
+Loaded with ``torch.load(weights_only=True)``, so a file can hold only tensors and
+plain data and loading never runs pickled code. Anything missing, truncated, foreign,
+of another format version or inconsistent with its own config raises
+:class:`CheckpointError` (cocmt's own type; the simulator maps it to its error).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cocmt.config import ModelConfig
+from cocmt.model import CoCMT, build_model
+
+FORMAT = "cocmt-checkpoint"
+VERSION = 1
+
+
+class CheckpointError(Exception):
+    """A model checkpoint that is missing, truncated, foreign or of the wrong version."""
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    model: CoCMT
+    config: ModelConfig
+    metadata: dict[str, Any]
+
+
+def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, Any] | None = None) -> None:
+    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint."""
+    path = Path(path)
+    payload = {"format": FORMAT, "version": VERSION, "config": model.config.to_dict(),
+               "state_dict": model.state_dict(), "metadata": dict(metadata or {})}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
+    """Rebuild the model from the stored config and load its weights (eval mode)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, foreign pickle, anything torch cannot read safely
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a {FORMAT} file")
+    if payload.get("version") != VERSION:
+        raise CheckpointError(f"{path}: format version {payload.get('version')!r}, expected {VERSION}")
+    try:
+        config = ModelConfig.from_dict(payload["config"])
+        model = build_model(config)
+        model.load_state_dict(payload["state_dict"], strict=True)
+        metadata = dict(payload["metadata"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: inconsistent checkpoint ({exc})") from exc
+    model.eval()
+    return Checkpoint(model=model, config=config, metadata=metadata)

@@ -1,0 +1,140 @@
+"""Model sizes, spelled once: a frozen dataclass with two presets.
+
+``ModelConfig.paper()`` is the reference model (OPV2V sizes); ``ModelConfig.cpu()``
+(the default) is the model the simulator runs and trains on a laptop-class CPU. The
+reasons for each cpu size sit beside the field, as in nanoGPT's ``GPTConfig``.
+Derived values are properties. Each module's ``build_*`` reads only the fields it needs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size of CoCMT (stage 1 CMT-L detector and stage 2 fusion)."""
+
+    # ---- range (the ego/agent LiDAR sensor frame) ----
+    # Fixed at 51.2 m: the simulator evaluates within 51.2 m of the ego.
+    range_xy_m: float = 51.2
+    # Sensor ~1.8 m above ground: ground near z = -1.8, roofs below +1 m.
+    z_min_m: float = -3.0
+    z_max_m: float = 1.0
+
+    # ---- stage 1: pillars + BEV backbone ----
+    # 0.8 m pillars (paper 0.4): 128 x 128 grid instead of 256 x 256 on this range;
+    # the backbone's cost scales with the cell count, so this is a 4x saving, and a
+    # car (4.5 x 1.8 m) still covers ~6 x 2 pillars.
+    pillar_m: float = 0.8
+    pillar_channels: int = 64
+    # Extra 3x3 convs after each block's stride-2 conv (paper 3/5/8); thin and shallow
+    # because the backbone dominates stage-1 time on CPU.
+    backbone_layers: tuple[int, int, int] = (1, 2, 2)
+    backbone_channels: tuple[int, int, int] = (32, 64, 128)
+    upsample_channels: int = 64
+    # Width D stays 256 so a query costs on the wire what the paper's does (0.416 Mb at k=50).
+    width: int = 256
+
+    # ---- stage 1: transformer decoder ----
+    # 200 queries (paper 900): the scenes hold far fewer than 100 vehicles within 51.2 m,
+    # and the decoder's cost is linear in the query count.
+    num_queries: int = 200
+    decoder_layers: int = 3          # paper 6; deep supervision still gives 3 single-agent losses
+    heads: int = 8
+    ffn_dim: int = 1024
+    dropout: float = 0.1
+    head_hidden: int = 64
+
+    # ---- classes and classification loss ----
+    num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
+    # "softmax": 2-way CE as in the CoCMT code (default); "focal": sigmoid focal as in CMT.
+    classification: Literal["softmax", "focal"] = "softmax"
+
+    # ---- stage 2: fusion ----
+    max_agents: int = 5              # L: ego + 4 CAVs, as on OPV2V
+    # N: per-agent slots of the fused sequence (paper trains with 120). 64 is above the
+    # paper's inference k=50 and above the vehicle count of the simulated scenes.
+    fusion_queries: int = 64
+    eqformer_layers: int = 3
+    proximity_m: float = 10.0        # tau of the proximity mask (paper ablation best)
+    score_threshold: float = 0.2     # theta of the score mask (= post-processing threshold)
+    use_validity_mask: bool = True
+    use_proximity_mask: bool = True
+    use_score_mask: bool = True
+    mln_frequencies: int = 6         # 2^0 .. 2^5
+
+    def __post_init__(self) -> None:
+        problems = []
+        cells = 2 * self.range_xy_m / self.pillar_m
+        if abs(cells - round(cells)) > 1e-6 or round(cells) % 8:
+            problems.append(f"2*range_xy_m/pillar_m = {cells:g} must be an integer divisible by 8")
+        if not self.z_max_m > self.z_min_m:
+            problems.append("z_max_m must exceed z_min_m")
+        if self.width % self.heads:
+            problems.append("width must be divisible by heads")
+        if self.classification not in ("softmax", "focal"):
+            problems.append("classification must be 'softmax' or 'focal'")
+        for name in ("num_queries", "decoder_layers", "eqformer_layers", "max_agents",
+                     "fusion_queries", "num_classes"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1")
+        if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:
+            problems.append("backbone_layers and backbone_channels hold three blocks")
+        if not 0.0 <= self.dropout < 1.0:
+            problems.append("dropout must be in [0, 1)")
+        if problems:
+            raise ValueError("invalid ModelConfig: " + "; ".join(problems))
+
+    # ---- derived ----
+    @property
+    def grid_size(self) -> int:
+        """H = W: BEV cells per side."""
+        return round(2 * self.range_xy_m / self.pillar_m)
+
+    @property
+    def token_grid_size(self) -> int:
+        """Side of the BEV token grid (stride 4)."""
+        return self.grid_size // 4
+
+    @property
+    def num_logits(self) -> int:
+        """Softmax adds a background logit; focal has one logit per class."""
+        return self.num_classes + 1 if self.classification == "softmax" else self.num_classes
+
+    @property
+    def bits_per_query(self) -> int:
+        """Feature (D) + centre (3) + score (1), float32, as the paper counts a message."""
+        return (self.width + 3 + 1) * 32
+
+    # ---- presets ----
+    @classmethod
+    def cpu(cls, **overrides: Any) -> "ModelConfig":
+        return cls(**overrides)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> "ModelConfig":
+        sizes = dict(range_xy_m=102.4, pillar_m=0.4, backbone_layers=(3, 5, 8),
+                     backbone_channels=(64, 128, 256), upsample_channels=128,
+                     num_queries=900, decoder_layers=6, fusion_queries=120)
+        sizes.update(overrides)
+        return cls(**sizes)
+
+    # ---- plain data (checkpoints) ----
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown ModelConfig keys: {', '.join(unknown)}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**values)
+
+
+PRESETS = {"cpu": ModelConfig.cpu, "paper": ModelConfig.paper}

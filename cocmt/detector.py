@@ -1,0 +1,104 @@
+"""Stage 1, the single-agent detector (CMT-L): point clouds -> queries, centres, scores.
+
+One batched forward for all agents of a frame (or all frames of a training batch):
+pillars -> BEV backbone -> tokens (B, T, D) with position codes -> decoder over Q
+learnable reference points -> one head per decoder layer. The last layer's query
+features, predicted centres and foreground scores are what an agent shares.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from cocmt.backbone import BEVBackbone
+from cocmt.config import ModelConfig
+from cocmt.decoder import TransformerDecoder
+from cocmt.heads import build_heads, foreground_scores
+from cocmt.init import seeded_build
+from cocmt.pillars import PillarEncoder, collate_points
+from cocmt.position import PositionEmbedding, bev_cell_centres
+
+
+@dataclass(frozen=True)
+class DetectorOutput:
+    """Per-layer predictions of B clouds, and what the last layer shares.
+
+    ``layer_codes`` (layers, B, Q, 8) and ``layer_logits`` (layers, B, Q, C) feed the
+    losses; ``queries`` (B, Q, D), ``centres`` (B, Q, 3, metres, sensor frame) and
+    ``scores`` (B, Q, foreground probability) come from the last layer.
+    """
+
+    layer_codes: Tensor
+    layer_logits: Tensor
+    queries: Tensor
+    centres: Tensor
+    scores: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.queries.shape[0]
+
+
+class CMTDetector(nn.Module):
+    def __init__(self, *, range_xy_m: float, z_min_m: float, z_max_m: float, pillar_m: float,
+                 pillar_channels: int, backbone_layers: tuple[int, int, int],
+                 backbone_channels: tuple[int, int, int], upsample_channels: int, width: int,
+                 num_queries: int, decoder_layers: int, heads: int, ffn_dim: int, dropout: float,
+                 head_hidden: int, num_logits: int, classification: str):
+        super().__init__()
+        self.classification = classification
+        self.pillars = PillarEncoder(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m,
+                                     pillar_m=pillar_m, channels=pillar_channels)
+        self.backbone = BEVBackbone(in_channels=pillar_channels, layers=backbone_layers,
+                                    channels=backbone_channels, upsample_channels=upsample_channels,
+                                    out_channels=width)
+        self.position = PositionEmbedding(width)
+        tokens = self.pillars.grid // 4
+        self.register_buffer("token_xy", bev_cell_centres(tokens, tokens), persistent=False)  # (T, 2)
+        self.reference = nn.Parameter(torch.empty(num_queries, 3))  # (Q, 3) in [0, 1]
+        self.decoder = TransformerDecoder(width=width, heads=heads, ffn_dim=ffn_dim, dropout=dropout,
+                                          layers=decoder_layers)
+        self.heads = build_heads(decoder_layers, width=width, hidden=head_hidden, num_logits=num_logits,
+                                 range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m,
+                                 softmax=classification == "softmax")
+
+    def reset_extra_parameters(self, generator: torch.Generator) -> None:
+        with torch.no_grad():
+            self.reference.uniform_(0.0, 1.0, generator=generator)
+
+    def forward(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
+        """B point clouds, each (P_i, 4) x, y, z, intensity in its own sensor frame."""
+        points, batch_index, batch_size = collate_points(clouds)
+        return self.forward_packed(points, batch_index, batch_size)
+
+    def forward_packed(self, points: Tensor, batch_index: Tensor, batch_size: int) -> DetectorOutput:
+        bev = self.pillars(points, batch_index, batch_size)  # (B, C, H, W)
+        tokens = self.backbone(bev)  # (B, D, H/4, W/4)
+        b, d, _, _ = tokens.shape
+        memory = tokens.flatten(2).transpose(1, 2)  # (B, T, D), row-major (y, x)
+        memory_pos = self.position(self.token_xy).expand(b, -1, -1)  # (B, T, D)
+        q = self.reference.shape[0]
+        query_pos = self.position(self.reference[:, :2]).expand(b, -1, -1)  # (B, Q, D)
+        content = memory.new_zeros(b, q, d)  # query content starts at zero
+        layers = self.decoder(content, query_pos, memory, memory_pos)
+        reference = self.reference.expand(b, -1, -1)  # references stay fixed across layers
+        codes, logits = zip(*(head(x, reference) for head, x in zip(self.heads, layers)))
+        layer_codes, layer_logits = torch.stack(codes), torch.stack(logits)  # (layers, B, Q, 8 / C)
+        return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
+                              centres=layer_codes[-1, ..., :3],
+                              scores=foreground_scores(layer_logits[-1], self.classification))
+
+
+def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTDetector:
+    return seeded_build(lambda: CMTDetector(
+        range_xy_m=cfg.range_xy_m, z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, pillar_m=cfg.pillar_m,
+        pillar_channels=cfg.pillar_channels, backbone_layers=cfg.backbone_layers,
+        backbone_channels=cfg.backbone_channels, upsample_channels=cfg.upsample_channels,
+        width=cfg.width, num_queries=cfg.num_queries, decoder_layers=cfg.decoder_layers,
+        heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, head_hidden=cfg.head_hidden,
+        num_logits=cfg.num_logits, classification=cfg.classification), generator)

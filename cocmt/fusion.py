@@ -1,0 +1,140 @@
+"""Stage 2, cooperative fusion: messages of 1..L agents -> fused boxes in the ego frame.
+
+For every frame: T(agent -> ego) from the poses, centres moved into the ego frame
+(the ego's own stay as predicted), CAV queries aligned by MLN (ego untouched), each
+agent's queries zero-padded to N slots with a validity flag and the agents padded to L,
+then the EQFormer and its co-heads over the L * N sequence. Messages may hold any number
+of queries from 0 to N; padding is ordinary data, so no case is special.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from cocmt.config import ModelConfig
+from cocmt.eqformer import EQFormer, EQFormerOutput
+from cocmt.heads import foreground_scores, normalise_centres
+from cocmt.init import seeded_build
+from cocmt.message import QueryMessage
+from cocmt.mln import MotionLayerNorm
+
+
+@dataclass(frozen=True)
+class FusedBatch:
+    """B frames packed: ``queries`` (B, L, N, D) as received, ``centres`` (B, L, N, 3, ego frame),
+    ``scores`` (B, L, N), ``valid`` (B, L, N), ``transforms`` (B, L, 4, 4) agent -> ego."""
+
+    queries: Tensor
+    centres: Tensor
+    scores: Tensor
+    valid: Tensor
+    transforms: Tensor
+
+
+@dataclass(frozen=True)
+class FusionOutput:
+    """EQFormer predictions over S = L * N slots per frame.
+
+    ``layer_codes`` (layers, B, S, 8) and ``layer_logits`` (layers, B, S, C) feed the
+    losses; ``valid`` (B, S) marks real slots; ``scores`` (B, S) are the last layer's
+    foreground probabilities (0 on padding); ``blocked`` (B, S, S) is the mask used.
+    """
+
+    layer_codes: Tensor
+    layer_logits: Tensor
+    valid: Tensor
+    scores: Tensor
+    blocked: Tensor
+
+
+def relative_transform(sender_to_world: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:
+    """T(sender -> ego) = inv(ego -> world) @ (sender -> world), in float64."""
+    return np.linalg.inv(ego_to_world) @ sender_to_world
+
+
+class CooperativeFusion(nn.Module):
+    def __init__(self, *, width: int, max_agents: int, slots: int, range_xy_m: float, z_min_m: float,
+                 z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str):
+        super().__init__()
+        self.width, self.max_agents, self.slots = width, max_agents, slots
+        self.range = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
+        self.mln = MotionLayerNorm(width, mln_frequencies)
+        self.eqformer = eqformer
+        self.classification = classification
+
+    def pack(self, frames: Sequence[Sequence[QueryMessage]]) -> FusedBatch:
+        """Frames of messages (ego's own first) -> padded tensors in the ego frame."""
+        l, n = self.max_agents, self.slots
+        queries, centres, scores, valid, transforms = [], [], [], [], []
+        for frame in frames:
+            if not 1 <= len(frame) <= l:
+                raise ValueError(f"a frame needs 1..{l} messages (ego first), got {len(frame)}")
+            ego_pose = frame[0].pose_matrix()
+            for slot in range(l):
+                if slot < len(frame):
+                    m = frame[slot]
+                    if m.k > n:
+                        raise ValueError(f"message of agent {m.agent_id!r} holds {m.k} queries > {n} slots")
+                    t = torch.as_tensor(np.eye(4) if slot == 0 else relative_transform(m.pose_matrix(), ego_pose),
+                                        dtype=torch.float32, device=m.queries.device)
+                    c = m.centres @ t[:3, :3].T + t[:3, 3]  # (k, 3) ego frame; the ego's own unchanged
+                    pad = n - m.k
+                    queries.append(F.pad(m.queries, (0, 0, 0, pad)))
+                    centres.append(F.pad(c, (0, 0, 0, pad)))
+                    scores.append(F.pad(m.scores, (0, pad)))
+                    valid.append(torch.arange(n, device=m.queries.device) < m.k)
+                else:
+                    device = frame[0].queries.device
+                    t = torch.eye(4, device=device)
+                    queries.append(torch.zeros(n, self.width, device=device))
+                    centres.append(torch.zeros(n, 3, device=device))
+                    scores.append(torch.zeros(n, device=device))
+                    valid.append(torch.zeros(n, dtype=torch.bool, device=device))
+                transforms.append(t)
+        b = len(frames)
+        return FusedBatch(queries=torch.stack(queries).view(b, l, n, self.width),  # (B, L, N, D)
+                          centres=torch.stack(centres).view(b, l, n, 3),
+                          scores=torch.stack(scores).view(b, l, n),
+                          valid=torch.stack(valid).view(b, l, n),
+                          transforms=torch.stack(transforms).view(b, l, 4, 4))
+
+    def forward(self, frames: Sequence[Sequence[QueryMessage]]) -> FusionOutput:
+        """B frames, each a list of 1..L messages with the ego's own first."""
+        return self.forward_packed(self.pack(frames))
+
+    def forward_packed(self, batch: FusedBatch) -> FusionOutput:
+        b, l, n, d = batch.queries.shape
+        aligned = self.mln(batch.queries[:, 1:], batch.transforms[:, 1:])  # (B, L-1, N, D)
+        x = torch.cat([batch.queries[:, :1], aligned], dim=1)  # (B, L, N, D), ego untouched
+        x = x * batch.valid[..., None]  # padding stays zero after MLN's shift
+        reference = normalise_centres(batch.centres, **self.range)  # (B, L, N, 3) in [0, 1]
+        out: EQFormerOutput = self.eqformer(
+            x.reshape(b, l * n, d), reference.reshape(b, l * n, 3), batch.valid.reshape(b, l * n),
+            batch.centres.reshape(b, l * n, 3), batch.scores.reshape(b, l * n))  # S = L * N
+        valid = batch.valid.reshape(b, l * n)
+        scores = foreground_scores(out.layer_logits[-1], self.classification) * valid
+        return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
+                            scores=scores, blocked=out.blocked)
+
+
+def build_eqformer(cfg: ModelConfig) -> EQFormer:
+    return EQFormer(width=cfg.width, heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout,
+                    layers=cfg.eqformer_layers, head_hidden=cfg.head_hidden, num_logits=cfg.num_logits,
+                    range_xy_m=cfg.range_xy_m, z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m,
+                    softmax=cfg.classification == "softmax",
+                    tau_m=cfg.proximity_m if cfg.use_proximity_mask else None,
+                    theta=cfg.score_threshold if cfg.use_score_mask else None,
+                    use_validity=cfg.use_validity_mask)
+
+
+def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CooperativeFusion:
+    return seeded_build(lambda: CooperativeFusion(
+        width=cfg.width, max_agents=cfg.max_agents, slots=cfg.fusion_queries, range_xy_m=cfg.range_xy_m,
+        z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
+        eqformer=build_eqformer(cfg), classification=cfg.classification), generator)

@@ -1,0 +1,118 @@
+"""Set losses with deep supervision over every decoder and EQFormer layer.
+
+Each layer is matched on its own (Hungarian) and pays a classification loss over all
+its (valid) queries plus a code-weighted L1 on its matched boxes. Classification is
+either the CoCMT code's softmax cross-entropy (class weights 1.0 vehicle / 0.1
+background, normalised by the summed weights, the default) or CMT's sigmoid focal loss
+(gamma 2, alpha 0.25, normalised by the number of matched targets).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from cocmt.heads import boxes_to_codes
+from cocmt.matcher import CODE_WEIGHTS, HungarianMatcher
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """``total`` (scalar, differentiable) and per-layer parts as floats for logging."""
+
+    total: Tensor
+    cls: list[float]
+    reg: list[float]
+
+
+def sigmoid_focal_loss(logits: Tensor, targets: Tensor, gamma: float = 2.0, alpha: float = 0.25) -> Tensor:
+    """Element-wise focal loss; ``targets`` one-hot like ``logits``."""
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = p * targets + (1 - p) * (1 - targets)
+    alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return alpha_t * (1 - p_t) ** gamma * ce
+
+
+class SetLoss(nn.Module):
+    """Loss of one stage over all its layers: (layers, B, Q, 8) codes + (layers, B, Q, C) logits."""
+
+    def __init__(self, *, num_classes: int = 1, classification: str = "softmax", cls_weight: float = 2.0,
+                 reg_weight: float = 0.25, background_weight: float = 0.1,
+                 code_weights: Sequence[float] = CODE_WEIGHTS, match_cls_weight: float = 2.0,
+                 match_reg_weight: float = 0.25):
+        super().__init__()
+        if classification not in ("softmax", "focal"):
+            raise ValueError(f"classification must be 'softmax' or 'focal', got {classification!r}")
+        self.num_classes, self.classification = num_classes, classification
+        self.cls_weight, self.reg_weight = cls_weight, reg_weight
+        self.matcher = HungarianMatcher(cls_weight=match_cls_weight, reg_weight=match_reg_weight,
+                                        code_weights=code_weights, classification=classification)
+        self.register_buffer("code_weights", torch.tensor(code_weights, dtype=torch.float32), persistent=False)
+        class_weights = [1.0] * num_classes + [background_weight]
+        self.register_buffer("class_weights", torch.tensor(class_weights), persistent=False)
+
+    def forward(self, layer_codes: Tensor, layer_logits: Tensor, target_boxes: Sequence[Tensor],
+                target_labels: Sequence[Tensor] | None = None, valid: Tensor | None = None) -> LossTerms:
+        """target_boxes: per frame (M_b, 7) x, y, z, l, w, h, yaw in the predicting frame;
+        target_labels: per frame (M_b,) class indices (default all 0, "vehicle")."""
+        n_layers, b, q, _ = layer_codes.shape
+        assert layer_logits.shape[:3] == (n_layers, b, q) and len(target_boxes) == b
+        if target_labels is None:
+            target_labels = [torch.zeros(len(t), dtype=torch.long, device=t.device) for t in target_boxes]
+        target_codes = [boxes_to_codes(t.to(layer_codes.dtype)) for t in target_boxes]
+        device = layer_codes.device
+        valid = torch.ones(b, q, dtype=torch.bool, device=device) if valid is None else valid
+        num_pos = max(sum(len(t) for t in target_boxes), 1)
+        total = layer_codes.new_zeros(())
+        cls_parts, reg_parts = [], []
+        for codes, logits in zip(layer_codes, layer_logits):
+            matches = self.matcher(codes, logits, target_codes, target_labels, valid)
+            labels = torch.full((b, q), self.num_classes, dtype=torch.long, device=device)  # background
+            pred_rows, pred_cols, tgt = [], [], []
+            for i, (rows, cols) in enumerate(matches):
+                labels[i, rows] = target_labels[i][cols]
+                pred_rows.append(torch.full_like(rows, i))
+                pred_cols.append(rows)
+                tgt.append(target_codes[i][cols])
+            cls = self._classification(logits[valid], labels[valid], num_pos)
+            bi, qi = torch.cat(pred_rows), torch.cat(pred_cols)
+            reg = ((codes[bi, qi] - torch.cat(tgt)).abs() * self.code_weights).sum() / num_pos
+            total = total + self.cls_weight * cls + self.reg_weight * reg
+            cls_parts.append(float(cls.detach()))
+            reg_parts.append(float(reg.detach()))
+        return LossTerms(total=total, cls=cls_parts, reg=reg_parts)
+
+    def _classification(self, logits: Tensor, labels: Tensor, num_pos: int) -> Tensor:
+        if len(labels) == 0:
+            return logits.sum() * 0.0
+        if self.classification == "softmax":
+            return F.cross_entropy(logits, labels, weight=self.class_weights)  # mean over summed weights
+        onehot = F.one_hot(labels, self.num_classes + 1)[:, : self.num_classes].to(logits.dtype)
+        return sigmoid_focal_loss(logits, onehot).sum() / num_pos
+
+
+@dataclass(frozen=True)
+class CoCMTLossTerms:
+    total: Tensor
+    single: LossTerms
+    cooperative: LossTerms
+
+
+def deep_supervision_loss(loss: SetLoss, ego_codes: Tensor, ego_logits: Tensor, fused_codes: Tensor,
+                          fused_logits: Tensor, fused_valid: Tensor, targets: Sequence[Tensor], *,
+                          single_weight: float = 1.0, cooperative_weight: float = 1.0) -> CoCMTLossTerms:
+    """Synergistic deep supervision: the ego's decoder layers and every EQFormer layer,
+    all against the same targets (the union of all agents' objects in the ego frame).
+
+    ego_codes/ego_logits: (decoder layers, B, Q, .) for the B frames' ego clouds;
+    fused_*: (EQFormer layers, B, S, .) with fused_valid (B, S).
+    """
+    single = loss(ego_codes, ego_logits, targets)
+    cooperative = loss(fused_codes, fused_logits, targets, valid=fused_valid)
+    return CoCMTLossTerms(total=single_weight * single.total + cooperative_weight * cooperative.total,
+                          single=single, cooperative=cooperative)

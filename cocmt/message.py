@@ -1,0 +1,62 @@
+"""What one agent shares in a frame: its top-k queries, their centres and scores, its pose."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cocmt.detector import DetectorOutput
+
+
+@dataclass(frozen=True)
+class QueryMessage:
+    """k selected queries of one agent, sorted by score (highest first).
+
+    ``queries`` (k, D), ``centres`` (k, 3, metres, the sender's sensor frame),
+    ``scores`` (k,) foreground probabilities; ``pose`` (4, 4) sender sensor frame ->
+    world, float64 (numpy or tensor). k may be 0 (nothing worth sending or nothing
+    arrived).
+    """
+
+    queries: Tensor
+    centres: Tensor
+    scores: Tensor
+    pose: np.ndarray | Tensor
+    agent_id: str | int
+    frame: int
+
+    def __post_init__(self) -> None:
+        k = self.queries.shape[0]
+        if self.queries.ndim != 2 or self.centres.shape != (k, 3) or self.scores.shape != (k,):
+            raise ValueError(f"inconsistent message shapes: queries {tuple(self.queries.shape)}, "
+                             f"centres {tuple(self.centres.shape)}, scores {tuple(self.scores.shape)}")
+        if tuple(self.pose.shape) != (4, 4):
+            raise ValueError(f"pose must be 4x4, got {tuple(self.pose.shape)}")
+
+    @property
+    def k(self) -> int:
+        return self.queries.shape[0]
+
+    def pose_matrix(self) -> np.ndarray:
+        """The pose as a float64 numpy array (a tensor is detached and copied)."""
+        if isinstance(self.pose, Tensor):
+            return self.pose.detach().cpu().to(torch.float64).numpy()
+        return np.asarray(self.pose, dtype=np.float64)
+
+
+def select_top_k(output: DetectorOutput, index: int, k: int, *, pose: np.ndarray | Tensor,
+                 agent_id: str | int, frame: int) -> QueryMessage:
+    """The ``k`` highest-scoring queries of cloud ``index`` of a detector batch.
+
+    Gradients flow through the selected tensors, so the same message serves training.
+    """
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}")
+    scores = output.scores[index]  # (Q,)
+    k = min(k, scores.shape[0])
+    top = torch.topk(scores, k, sorted=True).indices  # (k,)
+    return QueryMessage(queries=output.queries[index, top], centres=output.centres[index, top],
+                        scores=scores[top], pose=pose, agent_id=agent_id, frame=frame)

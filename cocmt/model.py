@@ -1,0 +1,78 @@
+"""The public model: stage 1 detector + stage 2 fusion behind a few calls.
+
+The simulator's loop, per frame::
+
+    det = model.detect(clouds)                           # all agents, one batched forward
+    msg = model.message(det, i, k=k, pose=pose, agent_id=a, frame=f)
+    fused = model.fuse(ego_message, received_messages)   # ego frame
+    boxes, scores = model.boxes(fused)                   # (K, 7), (K,) after post-processing
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from cocmt.config import ModelConfig
+from cocmt.detector import CMTDetector, DetectorOutput, build_detector
+from cocmt.fusion import CooperativeFusion, FusionOutput, build_fusion
+from cocmt.heads import codes_to_boxes
+from cocmt.message import QueryMessage, select_top_k
+from cocmt.postprocess import postprocess
+
+
+class CoCMT(nn.Module):
+    def __init__(self, config: ModelConfig, detector: CMTDetector, fusion: CooperativeFusion):
+        super().__init__()
+        self.config = config
+        self.detector = detector
+        self.fusion = fusion
+
+    def detect(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
+        """Stage 1 on B clouds ((P_i, 4) each, own sensor frame) in one batched forward."""
+        return self.detector(clouds)
+
+    def message(self, output: DetectorOutput, index: int, *, k: int, pose: np.ndarray | Tensor,
+                agent_id: str | int, frame: int) -> QueryMessage:
+        """The top-``k`` queries of cloud ``index``; ``pose`` is its sensor -> world (4, 4)."""
+        return select_top_k(output, index, k, pose=pose, agent_id=agent_id, frame=frame)
+
+    def fuse(self, ego: QueryMessage, received: Sequence[QueryMessage] = ()) -> FusionOutput:
+        """Stage 2 for one frame: the ego's own message and up to L-1 received ones (B = 1)."""
+        return self.fusion([[ego, *received]])
+
+    def fuse_batch(self, frames: Sequence[Sequence[QueryMessage]]) -> FusionOutput:
+        """Stage 2 for B frames, each a list of messages with the ego's own first."""
+        return self.fusion(frames)
+
+    @torch.no_grad()
+    def boxes(self, fused: FusionOutput, index: int = 0, *, score_threshold: float | None = None,
+              nms_iou: float = 0.15, top: int = 300) -> tuple[np.ndarray, np.ndarray]:
+        """Final detections of frame ``index``: (K, 7) ego-frame boxes and (K,) scores."""
+        valid = fused.valid[index]
+        boxes = codes_to_boxes(fused.layer_codes[-1, index][valid]).double().cpu().numpy()
+        scores = fused.scores[index][valid].double().cpu().numpy()
+        threshold = self.config.score_threshold if score_threshold is None else score_threshold
+        return postprocess(boxes, scores, score_threshold=threshold, nms_iou=nms_iou, top=top,
+                           range_m=self.config.range_xy_m)
+
+    @torch.no_grad()
+    def single_boxes(self, output: DetectorOutput, index: int, *, score_threshold: float | None = None,
+                     nms_iou: float = 0.15, top: int = 300) -> tuple[np.ndarray, np.ndarray]:
+        """Stage-1 detections of cloud ``index`` in its own sensor frame (no fusion)."""
+        boxes = codes_to_boxes(output.layer_codes[-1, index]).double().cpu().numpy()
+        scores = output.scores[index].double().cpu().numpy()
+        threshold = self.config.score_threshold if score_threshold is None else score_threshold
+        return postprocess(boxes, scores, score_threshold=threshold, nms_iou=nms_iou, top=top,
+                           range_m=self.config.range_xy_m)
+
+
+def build_model(config: ModelConfig | None = None, generator: torch.Generator | int | None = None) -> CoCMT:
+    """A freshly initialised CoCMT; a pure function of (config, seed)."""
+    config = ModelConfig() if config is None else config
+    if not isinstance(generator, torch.Generator):
+        generator = torch.Generator().manual_seed(0 if generator is None else int(generator))
+    return CoCMT(config, build_detector(config, generator), build_fusion(config, generator))
