@@ -108,7 +108,7 @@ def decode(code: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _clip_convex(subject: np.ndarray, n: int, a: np.ndarray, b: np.ndarray,
+def _clip_convex(subject: np.ndarray, n: int, ax: float, ay: float, bx: float, by: float,
                  out: np.ndarray) -> int:
     """Keep the part of the convex polygon subject[:n] left of the directed line a->b.
 
@@ -116,15 +116,13 @@ def _clip_convex(subject: np.ndarray, n: int, a: np.ndarray, b: np.ndarray,
     opposite signs there, so it never divides by zero (unlike a line-line
     intersection of nearly parallel edges, the case of two identical boxes).
     """
-    ex, ey = b[0] - a[0], b[1] - a[1]
+    ex, ey = bx - ax, by - ay
     m = 0
-    if n == 0:
-        return 0
     px, py = subject[n - 1, 0], subject[n - 1, 1]
-    dp = ex * (py - a[1]) - ey * (px - a[0])
+    dp = ex * (py - ay) - ey * (px - ax)
     for k in range(n):
         cx, cy = subject[k, 0], subject[k, 1]
-        dc = ex * (cy - a[1]) - ey * (cx - a[0])
+        dc = ex * (cy - ay) - ey * (cx - ax)
         if dc >= 0.0:
             if dp < 0.0:
                 t = dp / (dp - dc)
@@ -147,20 +145,20 @@ def _clip_convex(subject: np.ndarray, n: int, a: np.ndarray, b: np.ndarray,
 def _intersection_area(pa: np.ndarray, pb: np.ndarray, buf0: np.ndarray,
                        buf1: np.ndarray) -> float:
     """Area of the overlap of two CCW quadrilaterals (4, 2)."""
-    for k in range(4):
-        buf0[k, 0] = pa[k, 0]
-        buf0[k, 1] = pa[k, 1]
+    buf0[:4] = pa
     n = 4
     src, dst = buf0, buf1
     for e in range(4):
-        n = _clip_convex(src, n, pb[e], pb[(e + 1) % 4], dst)
+        f = e + 1 if e < 3 else 0
+        n = _clip_convex(src, n, pb[e, 0], pb[e, 1], pb[f, 0], pb[f, 1], dst)
         if n < 3:
             return 0.0
         src, dst = dst, src
     area = 0.0
+    px, py = src[n - 1, 0], src[n - 1, 1]
     for k in range(n):
-        j = (k + 1) % n
-        area += src[k, 0] * src[j, 1] - src[j, 0] * src[k, 1]
+        area += px * src[k, 1] - src[k, 0] * py
+        px, py = src[k, 0], src[k, 1]
     return max(0.5 * area, 0.0)
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from cocmt.boxes import BOX_DIM, bev_iou
@@ -57,20 +58,34 @@ def match_frame(
 
     order = np.argsort(-scores, kind="stable")
     iou = bev_iou(pred[order], gt)  # (D, G), rows in score order
-    tp = {}
-    for t in thresholds:
-        flags = np.zeros(len(order), dtype=bool)
-        consumed = np.zeros(len(gt), dtype=bool)
-        for d in range(len(order)):
-            if consumed.all():
-                break  # every later detection is a false positive
-            candidate = np.where(consumed, -1.0, iou[d])
-            g = int(np.argmax(candidate))
-            if candidate[g] >= t:
-                flags[d] = True
-                consumed[g] = True
-        tp[float(t)] = flags
+    flags = _greedy_match(iou, np.asarray(thresholds, dtype=np.float64))  # (T, D)
+    tp = {float(t): flags[k] for k, t in enumerate(thresholds)}
     return FrameMatch(scores=scores[order], tp=tp, n_gt=len(gt))
+
+
+@numba.njit(cache=True)
+def _greedy_match(iou: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """(D, G) IoU with rows in descending score order -> (T, D) true-positive flags.
+
+    Ties in IoU go to the lowest ground-truth index, as an argmax would.
+    """
+    n_det, n_gt = iou.shape
+    flags = np.zeros((thresholds.shape[0], n_det), dtype=np.bool_)
+    for k in range(thresholds.shape[0]):
+        consumed = np.zeros(n_gt, dtype=np.bool_)
+        left = n_gt
+        for d in range(n_det):
+            if left == 0:
+                break  # every later detection is a false positive
+            best, g_best = -1.0, -1
+            for g in range(n_gt):
+                if not consumed[g] and iou[d, g] > best:
+                    best, g_best = iou[d, g], g
+            if best >= thresholds[k]:
+                flags[k, d] = True
+                consumed[g_best] = True
+                left -= 1
+    return flags
 
 
 def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:

@@ -155,3 +155,12 @@ def test_iou_equal_to_the_threshold_is_a_true_positive():
     # unit squares half a side apart: IoU exactly 1/3 (exact in floating point here)
     m = match_frame(square(x=0.5), np.array([0.9]), square(), thresholds=(1.0 / 3.0,))
     assert m.tp[1.0 / 3.0].tolist() == [True]
+
+
+def test_equal_iou_goes_to_the_first_ground_truth_box():
+    # The first detection sits halfway between GT 0 (x=0) and GT 1 (x=1), IoU 1/3 with
+    # each; taking GT 0, as argmax does, leaves GT 1 for the exact second detection.
+    gt = stack(square(), square(x=1.0))
+    m = match_frame(stack(square(x=0.5), square(x=1.0)), np.array([0.9, 0.8]), gt,
+                    thresholds=(0.3,))
+    assert m.tp[0.3].tolist() == [True, True]
