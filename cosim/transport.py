@@ -100,8 +100,9 @@ def _open(mode: Literal["router", "peer", "client"], *, listen: Sequence[str] = 
             return zenoh.open(make_config(mode, listen=listen, connect=connect))
         except zenoh.ZError as exc:
             error = str(exc).split(" at ", 1)[0].strip()   # drop Zenoh's source location
-            if connect and mode == "client" and time.monotonic() + pause < deadline:
-                time.sleep(pause)
+            now = time.monotonic()
+            if connect and mode == "client" and now < deadline:
+                time.sleep(min(pause, deadline - now))
                 pause = min(2 * pause, 0.25)
                 continue
             where = f"connect to {', '.join(connect)}" if connect else \
@@ -166,7 +167,8 @@ class Sender:
         """Block until the ego subscribes: a put before that is lost, not delayed."""
         timeout_s = self._receiver_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
-        while not self._publisher.matching_status:
+        # MatchingStatus is always truthy: read its flag.
+        while not self._publisher.matching_status.matching:
             if time.monotonic() >= deadline:
                 via = f" via {', '.join(self._endpoints)}" if self._endpoints else ""
                 raise TransportError(f"no receiver subscribed to {self.key}{via} "
@@ -357,17 +359,16 @@ class Receiver:
             raise ValueError(f"frame {frame} was already collected (next is {self._next_frame})")
         expected = frozenset(expected)
         timeout_s = self._sender_timeout_s if timeout_s is None else timeout_s
-        deadline = time.monotonic() + timeout_s
+        start = time.monotonic()
+        deadline = start + timeout_s
         self._drain(block_s=0.0)
         while True:
-            waiting = {a for a in expected if not self._closed(a, frame) and not self._gone(a)}
             now = time.monotonic()
+            waiting = {a for a in expected
+                       if not self._closed(a, frame) and now < self._gone_from(a, start)}
             if not waiting or now >= deadline:
                 break
-            wake = deadline
-            for agent in waiting:
-                if agent in self._deleted_at:
-                    wake = min(wake, self._deleted_at[agent] + self._gone_grace_s)
+            wake = min([deadline] + [self._gone_from(a, start) for a in waiting])
             self._drain(block_s=max(0.0, wake - now))
         closed = sorted(a for a in expected if self._closed(a, frame))
         fragments, arrival = {}, {}
@@ -378,7 +379,7 @@ class Receiver:
         open_ = expected.difference(closed)
         gone = frozenset(a for a in open_ if self._declared_gone(a))
         timed_out = frozenset(open_ - gone)
-        for agent in timed_out:
+        for agent in timed_out - self._timed_out:
             log.warning("frame %d: no end-of-frame from agent %d within %g s", frame, agent,
                         timeout_s)
         self._timed_out |= timed_out
@@ -390,9 +391,19 @@ class Receiver:
         part = self._pending.get((agent, frame))
         return part is not None and part.closed
 
-    def _gone(self, agent: int) -> bool:
-        """Not worth waiting for: declared gone, or timed out and silent since."""
-        return agent in self._timed_out or self._declared_gone(agent)
+    def _gone_from(self, agent: int, start: float) -> float:
+        """When to stop waiting for ``agent`` (monotonic s), short of the frame's deadline.
+
+        A goodbye ends the wait at once; a liveliness DELETE, or an earlier timeout of a
+        sender silent since, after the grace (data may still be in flight).
+        """
+        if agent in self._said_bye:
+            return -math.inf
+        if agent in self._deleted_at:
+            return self._deleted_at[agent] + self._gone_grace_s
+        if agent in self._timed_out:
+            return start + self._gone_grace_s
+        return math.inf
 
     def _declared_gone(self, agent: int) -> bool:
         if agent in self._said_bye:
