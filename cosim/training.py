@@ -1,0 +1,289 @@
+"""``cosim train``: CoCMT fitted to simulated frames, resumable at any step.
+
+Stage 1 trains the single-agent detector on every agent's own point cloud (targets:
+the vehicles that agent's LiDAR hit, in its frame) with flip / rotate / scale
+augmentation. Stage 2 starts from stage-1 weights and trains the fusion (MLN,
+EQFormer, co-heads) on whole frames with synergistic deep supervision against the
+union of every agent's objects in the ego frame; the detector is frozen by default
+(the reference allows it, and on a CPU it makes stage 2 cheap), ``freeze_detector =
+False`` trains both. AdamW with linear warm-up and cosine decay, gradient clipping,
+one seeded generator for data order and augmentation.
+
+A run directory holds ``last.pt`` (model, optimiser, scheduler, step, generator
+state), rewritten atomically every ``checkpoint_every_s`` seconds and at the end,
+``log.csv`` (loss, samples/s, validation AP) and ``model.pt``, the plain cocmt
+checkpoint (weights + model config + data summary). ``resume=True`` continues
+exactly where ``last.pt`` stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+import torch
+
+from cocmt.checkpoint import CheckpointError as ModelCheckpointError
+from cocmt.checkpoint import load_checkpoint, save_checkpoint
+from cocmt.config import ModelConfig
+from cocmt.evaluate import APAccumulator
+from cocmt.losses import SetLoss, deep_supervision_loss
+from cocmt.model import CoCMT, build_model
+from cosim.errors import CheckpointError, ConfigError
+from cosim.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
+
+log = logging.getLogger(__name__)
+
+STATE_FORMAT = "cosim-train-state"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: Literal[1, 2] = 1
+    steps: int = 2000
+    batch: int = 4                  # clouds (stage 1) or frames (stage 2) per step
+    lr: float = 2e-4                # reference: AdamW 2e-4, weight decay 1e-2
+    weight_decay: float = 1e-2
+    warmup_steps: int = 100
+    clip_norm: float = 35.0         # reference gradient clip
+    seed: int = 0
+    augment: bool = True
+    freeze_detector: bool = True    # stage 2 only
+    checkpoint_every_s: float = 120.0
+    val_every: int = 250            # steps; 0 disables
+    val_frames: int = 40
+    threads: int = 0                # torch intra-op threads; 0 keeps torch's default
+    model: dict = field(default_factory=dict)  # ModelConfig overrides (stage 1 only)
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to 1, then cosine decay to 0 at ``cfg.steps``."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | None = None,
+          init: Path | None = None, resume: bool = False, progress: bool = False,
+          stop_after_s: float | None = None) -> Path:
+    """Train (or continue) one stage; returns the path of ``model.pt``."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = FrameStore(data)
+    val_store = FrameStore(val) if val else None
+    state_path = out / "last.pt"
+    if resume and state_path.exists():
+        model, opt, sched, step, gen, summary = _restore(state_path, cfg)
+        log.info("resumed at step %d", step)
+    else:
+        model = _initial_model(cfg, init)
+        opt, sched = _optimiser(model, cfg)
+        step, gen = 0, torch.Generator().manual_seed(cfg.seed)
+        summary = {"frames": len(store), "datasets": [str(p) for p in data], "samples_seen": 0,
+                   "wall_s": 0.0}
+    _set_trainable(model, cfg)
+    loss_fn = SetLoss(classification=model.config.classification)
+    log_rows: list[dict] = []
+    last_save = time.monotonic()
+    started = time.monotonic()
+    bar = _progress(cfg.steps, step, progress)
+    while step < cfg.steps:
+        t0 = time.perf_counter()
+        order = _order(len(store), cfg, step, gen)
+        model.train()
+        if cfg.stage == 2 and cfg.freeze_detector:
+            model.detector.eval()  # frozen: no dropout noise in the shared queries
+        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+        opt.step()
+        sched.step()
+        step += 1
+        dt = time.perf_counter() - t0
+        summary["samples_seen"] += samples
+        summary["wall_s"] += dt
+        row = {"step": step, "loss": float(loss.detach()), **parts, "samples_per_s": samples / dt,
+               "lr": sched.get_last_lr()[0]}
+        if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
+            row.update({f"val_ap{int(t * 100)}": v
+                        for t, v in validate(model, val_store, cfg.stage, cfg.val_frames).items()})
+        log_rows.append(row)
+        bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
+        bar.update(1)
+        out_of_time = stop_after_s is not None and time.monotonic() - started > stop_after_s
+        if time.monotonic() - last_save > cfg.checkpoint_every_s or step == cfg.steps or out_of_time:
+            _save_state(state_path, model, opt, sched, step, gen, cfg, summary)
+            _append_log(out / "log.csv", log_rows)
+            log_rows = []
+            last_save = time.monotonic()
+        if out_of_time:
+            break
+    bar.close()
+    _append_log(out / "log.csv", log_rows)
+    final = out / "model.pt"
+    if step >= cfg.steps:
+        save_checkpoint(final, model, metadata={"stage": cfg.stage, "steps": step,
+                                                "train": asdict(cfg), "data": summary})
+    return final
+
+
+# ---------------------------------------------------------------- one step
+
+
+def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, cfg: TrainConfig,
+          gen: torch.Generator) -> tuple[torch.Tensor, dict, int]:
+    rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+    # Dropout draws from torch's global generator: seed it from ours every step, so a
+    # resumed run repeats the uninterrupted one exactly.
+    torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+    range_m = model.config.range_xy_m
+    if cfg.stage == 1:
+        clouds, targets = [], []
+        for index in order:
+            frame = store.frame(int(index))
+            agent = int(rng.integers(len(frame["agent_ids"])))
+            points, boxes = stage1_sample(frame, agent, range_m, rng if cfg.augment else None)
+            clouds.append(torch.from_numpy(points))
+            targets.append(torch.from_numpy(boxes).float())
+        out = model.detect(clouds)
+        terms = loss_fn(out.layer_codes, out.layer_logits, targets)
+        return terms.total, {"cls": terms.cls[-1], "reg": terms.reg[-1]}, len(clouds)
+    frames, targets, clouds = [], [], []
+    for index in order:
+        frame = store.frame(int(index))
+        if cfg.augment and rng.random() < 0.5:
+            frame = flip_frame(frame)
+        sample = stage2_sample(frame, range_m, model.config.max_agents)
+        frames.append(sample)
+        targets.append(torch.from_numpy(sample.targets).float())
+        clouds += [torch.from_numpy(p) for p in sample.clouds]
+    with torch.set_grad_enabled(not cfg.freeze_detector):
+        det = model.detect(clouds)
+    messages, first = [], 0
+    for sample in frames:
+        messages.append([model.message(det, first + a, k=model.config.fusion_queries,
+                                       pose=sample.poses[a], agent_id=a, frame=0)
+                         for a in range(len(sample.clouds))])
+        first += len(sample.clouds)
+    fused = model.fuse_batch(messages)
+    ego_rows = torch.tensor(np.cumsum([0] + [len(s.clouds) for s in frames[:-1]]))
+    terms = deep_supervision_loss(loss_fn, det.layer_codes[:, ego_rows], det.layer_logits[:, ego_rows],
+                                  fused.layer_codes, fused.layer_logits, fused.valid, targets)
+    parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
+             "single": float(terms.single.total.detach())}
+    return terms.total, parts, len(frames)
+
+
+@torch.no_grad()
+def validate(model: CoCMT, store: FrameStore, stage: int, frames: int) -> dict[float, float]:
+    """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV)."""
+    model.eval()
+    acc = APAccumulator()
+    count = min(frames, len(store))
+    for index in np.linspace(0, len(store) - 1, count).astype(int):
+        sample = stage2_sample(store.frame(int(index)), model.config.range_xy_m,
+                               model.config.max_agents, targets="all")
+        clouds = sample.clouds if stage == 2 else sample.clouds[:1]
+        det = model.detect([torch.from_numpy(p) for p in clouds])
+        if stage == 1:
+            boxes, scores = model.single_boxes(det, 0)
+        else:
+            messages = [model.message(det, a, k=model.config.fusion_queries, pose=sample.poses[a],
+                                      agent_id=a, frame=0) for a in range(len(clouds))]
+            boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
+        acc.add(boxes, scores, sample.targets)
+    return acc.ap()
+
+
+# ---------------------------------------------------------------- state
+
+
+def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
+    if cfg.stage == 1:
+        try:
+            model_cfg = ModelConfig(**cfg.model)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"model settings: {exc}") from None
+        return build_model(model_cfg, generator=cfg.seed)
+    if init is None:
+        raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
+    try:
+        return load_checkpoint(init).model
+    except ModelCheckpointError as exc:
+        raise CheckpointError(str(exc)) from None
+
+
+def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
+    frozen = cfg.stage == 2 and cfg.freeze_detector
+    for p in model.detector.parameters():
+        p.requires_grad_(not frozen)
+    for p in model.fusion.parameters():
+        p.requires_grad_(cfg.stage == 2)
+
+
+def _optimiser(model: CoCMT, cfg: TrainConfig):
+    params = model.fusion.parameters() if cfg.stage == 2 and cfg.freeze_detector else \
+        (model.detector.parameters() if cfg.stage == 1 else model.parameters())
+    opt = torch.optim.AdamW(list(params), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
+    return opt, sched
+
+
+def _order(n: int, cfg: TrainConfig, step: int, gen: torch.Generator) -> np.ndarray:
+    """The frames of one step: a seeded permutation per epoch, so resuming repeats nothing."""
+    per_epoch = max(1, n // cfg.batch)
+    epoch, position = divmod(step, per_epoch)
+    perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+    return perm[position * cfg.batch:(position + 1) * cfg.batch]
+
+
+def _save_state(path: Path, model: CoCMT, opt, sched, step: int, gen: torch.Generator,
+                cfg: TrainConfig, summary: dict) -> None:
+    payload = {"format": STATE_FORMAT, "model_config": model.config.to_dict(),
+               "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+               "step": step, "gen": gen.get_state(), "train": asdict(cfg), "summary": summary}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def _restore(path: Path, cfg: TrainConfig):
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if payload.get("format") != STATE_FORMAT:
+            raise ValueError("not a training state")
+        model = build_model(ModelConfig.from_dict(payload["model_config"]))
+        model.load_state_dict(payload["model"])
+    except Exception as exc:  # noqa: BLE001 - any unreadable state is the same error
+        raise CheckpointError(f"{path}: cannot resume ({exc})") from None
+    if payload["train"]["stage"] != cfg.stage:
+        raise CheckpointError(f"{path}: holds stage {payload['train']['stage']}, not {cfg.stage}")
+    _set_trainable(model, cfg)
+    opt, sched = _optimiser(model, cfg)
+    opt.load_state_dict(payload["opt"])
+    sched.load_state_dict(payload["sched"])
+    gen = torch.Generator()
+    gen.set_state(payload["gen"])
+    return model, opt, sched, int(payload["step"]), gen, payload["summary"]
+
+
+def _append_log(path: Path, rows: list[dict]) -> None:
+    if rows:
+        pd.DataFrame(rows).to_csv(path, mode="a", header=not path.exists(), index=False)
+
+
+def _progress(total: int, start: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, unit="step", disable=not enabled, desc="train")
