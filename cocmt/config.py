@@ -122,6 +122,16 @@ class ModelConfig:
         sizes.update(overrides)
         return cls(**sizes)
 
+    @classmethod
+    def tiny(cls, **overrides: Any) -> "ModelConfig":
+        """A few-millisecond model for tests and examples (not for detection)."""
+        sizes = dict(range_xy_m=12.8, pillar_m=0.8, pillar_channels=16, backbone_layers=(0, 1, 1),
+                     backbone_channels=(16, 32, 32), upsample_channels=16, width=64, num_queries=24,
+                     decoder_layers=2, heads=4, ffn_dim=128, head_hidden=32, max_agents=3,
+                     fusion_queries=8, eqformer_layers=2)
+        sizes.update(overrides)
+        return cls(**sizes)
+
     # ---- plain data (checkpoints) ----
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -137,4 +147,4 @@ class ModelConfig:
         return cls(**values)
 
 
-PRESETS = {"cpu": ModelConfig.cpu, "paper": ModelConfig.paper}
+PRESETS = {"cpu": ModelConfig.cpu, "paper": ModelConfig.paper, "tiny": ModelConfig.tiny}

@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+import torch
+
+from cocmt import CheckpointError, ModelConfig, build_model, load_checkpoint, save_checkpoint
+from cocmt.checkpoint import FORMAT
+
+
+def cloud():
+    rng = np.random.default_rng(0)
+    return [(rng.random((200, 4)) * [20, 20, 3, 1] - [10, 10, 2.5, 0]).astype(np.float32)]
+
+
+def test_round_trip_restores_config_weights_and_metadata(tmp_path):
+    cfg = ModelConfig.tiny(num_queries=16, classification="focal")
+    model = build_model(cfg, 3).eval()
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model, {"epoch": 4, "note": "x", "ap": [0.1, 0.2]})
+    ck = load_checkpoint(path)
+    assert ck.config == cfg and ck.metadata == {"epoch": 4, "note": "x", "ap": [0.1, 0.2]}
+    assert not ck.model.training
+    with torch.no_grad():
+        torch.testing.assert_close(ck.model.detect(cloud()).layer_codes, model.detect(cloud()).layer_codes)
+    other = build_model(cfg, 4)
+    assert not torch.equal(other.detector.reference, ck.model.detector.reference)
+
+
+def test_missing_truncated_and_foreign_files(tmp_path):
+    with pytest.raises(CheckpointError, match="no such"):
+        load_checkpoint(tmp_path / "none.pt")
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, build_model(ModelConfig.tiny(), 0))
+    data = path.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "cut.pt")
+    (tmp_path / "text.pt").write_bytes(b"hello, not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "text.pt")
+    torch.save({"model": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match=FORMAT):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_wrong_version_and_inconsistent_weights(tmp_path):
+    model = build_model(ModelConfig.tiny(), 0)
+    payload = {"format": FORMAT, "version": 99, "config": model.config.to_dict(),
+               "state_dict": model.state_dict(), "metadata": {}}
+    torch.save(payload, tmp_path / "v99.pt")
+    with pytest.raises(CheckpointError, match="version"):
+        load_checkpoint(tmp_path / "v99.pt")
+    payload["version"] = 1
+    payload["config"] = ModelConfig.tiny(num_queries=5).to_dict()  # weights of another size
+    torch.save(payload, tmp_path / "mismatch.pt")
+    with pytest.raises(CheckpointError, match="inconsistent"):
+        load_checkpoint(tmp_path / "mismatch.pt")
+    payload["config"] = {**model.config.to_dict(), "bogus": 1}
+    torch.save(payload, tmp_path / "badcfg.pt")
+    with pytest.raises(CheckpointError, match="bogus"):
+        load_checkpoint(tmp_path / "badcfg.pt")
+
+
+def test_checkpoint_error_is_cocmt_own_type():
+    assert CheckpointError.__module__ == "cocmt.checkpoint"

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cocmt.config import ModelConfig
+from cocmt.fusion import build_fusion, relative_transform
+from cocmt.message import QueryMessage
+
+CFG = ModelConfig.tiny()  # L = 3 agents, N = 8 slots
+D = CFG.width
+
+
+def pose(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 1.8], [0, 0, 0, 1]])
+
+
+def message(k: int, p: np.ndarray, seed: int, agent: int = 0) -> QueryMessage:
+    g = torch.Generator().manual_seed(seed)
+    return QueryMessage(queries=torch.randn(k, D, generator=g), centres=torch.randn(k, 3, generator=g) * 4,
+                        scores=torch.rand(k, generator=g).sort(descending=True).values, pose=p,
+                        agent_id=agent, frame=0)
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.lists(st.integers(0, CFG.fusion_queries), min_size=1, max_size=CFG.max_agents))
+def test_any_agent_count_and_partial_messages(ks):
+    fusion = build_fusion(CFG, 0).eval()
+    frame = [message(k, pose(5.0 * i, -3.0 * i, 0.4 * i), seed=i, agent=i) for i, k in enumerate(ks)]
+    with torch.no_grad():
+        out = fusion([frame])
+    s = CFG.max_agents * CFG.fusion_queries
+    assert out.layer_codes.shape == (CFG.eqformer_layers, 1, s, 8) and out.valid.shape == (1, s)
+    expected = torch.zeros(CFG.max_agents, CFG.fusion_queries, dtype=torch.bool)
+    for i, k in enumerate(ks):
+        expected[i, :k] = True
+    assert torch.equal(out.valid[0], expected.flatten())
+    assert torch.isfinite(out.layer_codes).all()
+    assert (out.scores[0][~out.valid[0]] == 0).all()
+
+
+def test_empty_message_is_the_same_as_no_message():
+    fusion = build_fusion(CFG, 0).eval()
+    ego, cav = message(5, pose(0, 0, 0), 0), message(3, pose(10, 2, 0.5), 1, agent=1)
+    empty = message(0, pose(-4, 4, 1.0), 2, agent=2)
+    with torch.no_grad():
+        a, b = fusion([[ego, cav]]), fusion([[ego, cav, empty]])
+    torch.testing.assert_close(a.layer_codes, b.layer_codes)
+
+
+def test_centres_are_moved_into_the_ego_frame():
+    fusion = build_fusion(CFG, 0)
+    ego_pose, cav_pose = pose(100.0, 50.0, 0.3), pose(110.0, 40.0, 1.2)
+    ego, cav = message(2, ego_pose, 0), message(4, cav_pose, 1, agent=1)
+    batch = fusion.pack([[ego, cav]])
+    t = relative_transform(cav_pose, ego_pose)
+    expected = cav.centres.double().numpy() @ t[:3, :3].T + t[:3, 3]
+    np.testing.assert_allclose(batch.centres[0, 1, :4].numpy(), expected, atol=1e-4)
+    torch.testing.assert_close(batch.centres[0, 0, :2], ego.centres)  # the ego's own unchanged
+    # a world point seen by both agents lands on the same ego-frame position
+    world = np.array([105.0, 45.0, 1.0, 1.0])
+    seen_by_cav = np.linalg.inv(cav_pose) @ world
+    seen_by_ego = np.linalg.inv(ego_pose) @ world
+    np.testing.assert_allclose((t @ seen_by_cav)[:3], seen_by_ego[:3], atol=1e-9)
+
+
+def test_too_many_agents_or_queries_rejected():
+    fusion = build_fusion(CFG, 0)
+    with pytest.raises(ValueError):
+        fusion([[message(1, pose(0, 0, 0), i) for i in range(CFG.max_agents + 1)]])
+    with pytest.raises(ValueError):
+        fusion([[message(CFG.fusion_queries + 1, pose(0, 0, 0), 0)]])
+    with pytest.raises(ValueError):
+        fusion([[]])
+
+
+def test_batched_frames_and_gradient_reaches_messages():
+    fusion = build_fusion(CFG, 0).train()
+    cav = message(4, pose(10, 0, 0.2), 1, agent=1)
+    cav.queries.requires_grad_(True)
+    out = fusion([[message(6, pose(0, 0, 0), 0), cav], [message(2, pose(0, 0, 0), 3)]])
+    assert out.layer_codes.shape[1] == 2
+    (out.layer_codes.sum() + out.layer_logits.sum()).backward()
+    assert cav.queries.grad is not None and cav.queries.grad.abs().sum() > 0
+    assert fusion.mln.gamma.weight.grad.abs().sum() > 0

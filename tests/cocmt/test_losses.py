@@ -1,0 +1,89 @@
+import math
+
+import pytest
+import torch
+
+from cocmt.heads import boxes_to_codes
+from cocmt.losses import SetLoss, deep_supervision_loss, sigmoid_focal_loss
+
+BOXES = [torch.tensor([[1.0, 2.0, -1.0, 4.5, 1.8, 1.5, 0.3], [-5.0, 3.0, -1.0, 4.0, 2.0, 1.6, -2.0]]),
+         torch.zeros(0, 7)]
+
+
+def predictions(layers: int = 2, q: int = 6, logits: int = 2, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    codes = torch.randn(layers, 2, q, 8, generator=g).requires_grad_(True)
+    return codes, torch.randn(layers, 2, q, logits, generator=g).requires_grad_(True)
+
+
+@pytest.mark.parametrize("classification,logits", [("softmax", 2), ("focal", 1)])
+def test_every_layer_supervised_and_backward(classification, logits):
+    loss = SetLoss(classification=classification)
+    codes, lg = predictions(logits=logits)
+    terms = loss(codes, lg, BOXES)
+    assert len(terms.cls) == 2 and len(terms.reg) == 2
+    terms.total.backward()
+    assert codes.grad[0].abs().sum() > 0 and codes.grad[1].abs().sum() > 0
+    assert lg.grad[0].abs().sum() > 0 and lg.grad[1].abs().sum() > 0
+    expected = sum(2.0 * c + 0.25 * r for c, r in zip(terms.cls, terms.reg))
+    assert math.isclose(float(terms.total.detach()), expected, rel_tol=1e-5)
+
+
+def test_perfect_boxes_cost_no_regression_and_confident_right_classes_little():
+    loss = SetLoss()
+    codes = torch.zeros(1, 1, 4, 8)
+    codes[0, 0, :2] = boxes_to_codes(BOXES[0])
+    logits = torch.tensor([[[[10.0, -10.0], [10.0, -10.0], [-10.0, 10.0], [-10.0, 10.0]]]])
+    terms = loss(codes, logits, BOXES[:1])
+    assert terms.reg[0] == pytest.approx(0.0, abs=1e-5)
+    assert terms.cls[0] < 1e-4
+    wrong = loss(codes, logits.flip(-1), BOXES[:1])
+    assert wrong.cls[0] > 10
+
+
+def test_background_weight_is_one_tenth():
+    loss = SetLoss()
+    logits = torch.zeros(1, 1, 2, 2)  # p = 0.5 everywhere -> CE = log 2 per query
+    codes = torch.zeros(1, 1, 2, 8)
+    terms = loss(codes, logits, [torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]])])
+    # weighted mean: (1.0 * log2 + 0.1 * log2) / 1.1 = log 2
+    assert terms.cls[0] == pytest.approx(math.log(2), rel=1e-5)
+
+
+def test_no_targets_only_background_loss():
+    loss = SetLoss()
+    codes, lg = predictions()
+    terms = loss(codes, lg, [torch.zeros(0, 7), torch.zeros(0, 7)])
+    assert all(r == 0 for r in terms.reg) and all(c > 0 for c in terms.cls)
+    terms.total.backward()
+
+
+def test_padded_queries_carry_no_loss():
+    loss = SetLoss()
+    codes, lg = predictions(layers=1, q=4)
+    valid = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    base = loss(codes, lg, BOXES, valid=valid)
+    codes2, lg2 = codes.detach().clone(), lg.detach().clone()
+    codes2[:, ~valid] = 100.0
+    lg2[:, ~valid] = -100.0
+    moved = loss(codes2, lg2, BOXES, valid=valid)
+    assert float(base.total.detach()) == pytest.approx(float(moved.total.detach()), rel=1e-6)
+
+
+def test_focal_loss_reduces_easy_examples():
+    logits = torch.tensor([3.0, 0.0])
+    t = torch.tensor([1.0, 1.0])
+    easy, hard = sigmoid_focal_loss(logits, t)
+    assert easy < hard * 0.05
+
+
+def test_deep_supervision_sums_both_stages():
+    loss = SetLoss()
+    ego_codes, ego_logits = predictions(layers=3)
+    fused_codes, fused_logits = predictions(layers=2, q=8, seed=1)
+    valid = torch.ones(2, 8, dtype=torch.bool)
+    terms = deep_supervision_loss(loss, ego_codes, ego_logits, fused_codes, fused_logits, valid, BOXES)
+    assert len(terms.single.cls) == 3 and len(terms.cooperative.cls) == 2
+    assert float(terms.total.detach()) == pytest.approx(float((terms.single.total + terms.cooperative.total).detach()))
+    terms.total.backward()
+    assert ego_codes.grad.abs().sum() > 0 and fused_codes.grad.abs().sum() > 0

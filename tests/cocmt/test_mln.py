@@ -1,0 +1,45 @@
+import numpy as np
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cocmt.init import initialise
+from cocmt.mln import MotionLayerNorm, pose_encoding
+
+
+def transform(yaw: float, x: float, y: float) -> torch.Tensor:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return torch.tensor([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float32)
+
+
+def mln() -> MotionLayerNorm:
+    m = MotionLayerNorm(width=32, frequencies=6)
+    initialise(m, torch.Generator().manual_seed(0))
+    return m
+
+
+def test_encoding_is_144_wide_for_six_frequencies():
+    assert pose_encoding(torch.eye(4)[None], 6).shape == (1, 144)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-3.1, 3.1), st.floats(-70, 70), st.floats(-70, 70))
+def test_starts_as_plain_layer_norm_for_any_pose(yaw, x, y):
+    m = mln()
+    q = torch.randn(2, 5, 32)
+    t = transform(yaw, x, y).expand(2, 4, 4)
+    torch.testing.assert_close(m(q, t), F.layer_norm(q, (32,)), atol=1e-5, rtol=1e-5)
+
+
+def test_learns_to_use_the_pose():
+    m = mln()
+    q = torch.randn(2, 5, 32)
+    t = torch.stack([transform(0.3, 10, 0), transform(-1.0, 0, 20)])
+    out = m(q, t)
+    out.square().sum().backward()
+    assert m.gamma.weight.grad.abs().sum() > 0 and m.beta.weight.grad.abs().sum() > 0
+    torch.nn.init.normal_(m.gamma.weight, std=0.1, generator=torch.Generator().manual_seed(1))
+    a = m(q[:1], t[:1])
+    b = m(q[:1], t[1:])
+    assert not torch.allclose(a, b)
