@@ -205,6 +205,10 @@ class Sender:
             _VERSION, _END, frame, len(fragments), math.nan))
         return sent
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def close(self) -> None:
         """Say goodbye on the data key (after all data, so the ego knows it has it all)."""
         if self._closed:
@@ -237,6 +241,9 @@ class AgentLink:
         self._senders: list[Sender] = []
 
     def publisher(self, agent_id: int) -> Sender:
+        """A sender for ``agent_id``; one open sender per agent, or the ego sees doubles."""
+        if any(s.agent_id == agent_id and not s.closed for s in self._senders):
+            raise ValueError(f"agent {agent_id} already has an open sender")
         sender = Sender(self._session, self.spec.keys, agent_id,
                         receiver_timeout_s=self.spec.receiver_timeout_s,
                         endpoints=self.spec.endpoints)

@@ -198,6 +198,7 @@ def test_hub_and_separate_agent_session_over_tcp_loopback(mode):
     with Bus(mode=mode, listen=[f"tcp/127.0.0.1:{_free_port()}"], sender_timeout_s=10.0) as bus:
         with AgentLink(bus.spec) as link:
             sender = link.publisher(4)
+            assert bus.receiver.wait_alive({4, 5}, 0.5) == {4}
             sender.send(0, [b"over", b"tcp"])
             assert bus.receiver.collect(0, {4}).fragments == {4: (b"over", b"tcp")}
         got = bus.receiver.collect(1, {4})          # the link closed: gone, not waited for
@@ -250,6 +251,15 @@ def test_unreachable_endpoint_fails_quickly_with_one_clear_line():
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(30)
+def test_hub_endpoint_already_taken_is_a_transport_error():
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    with Bus(listen=[endpoint]):
+        with pytest.raises(TransportError, match=f"cannot listen on {endpoint}"):
+            Bus(listen=[endpoint])
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
 def test_peer_with_nobody_listening_fails_on_send_not_hangs():
     endpoint = unique_socket_endpoint("nobody")
     spec = LinkSpec((endpoint,), "peer", Keys("cosim", "t"), connect_timeout_s=0.5,
@@ -276,6 +286,8 @@ def test_bad_arguments_are_refused():
             sender.send(0, [b"a"], arrival_s=[0.1, 0.2])
         with pytest.raises(ValueError):
             bus.publisher(-3)
+        with pytest.raises(ValueError, match="already has an open sender"):
+            bus.publisher(1)
         assert sender.send(0, [memoryview(b"abc")]) == 3
         assert bus.receiver.collect(0, {1}).fragments == {1: (b"abc",)}
 
