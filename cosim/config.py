@@ -152,9 +152,105 @@ class EvaluationConfig:
         return None
 
 
+# 802.11p data rates of a 10 MHz channel, bit/s.
+DOT11P_RATES_BPS = (3e6, 4.5e6, 6e6, 9e6, 12e6, 18e6, 24e6, 27e6)
+
+
+@dataclass(frozen=True)
+class MediumConfig:
+    """The one 802.11p channel every CAV shares to reach the ego."""
+
+    rate_bps: float = quantity("rate", 6e6, lo=3e6, hi=27e6)   # Veins' default MCS
+    frame_overhead_s: float = quantity("duration", 40e-6, lo=0.0, hi=1e-2)  # preamble, access
+    mac_header_bits: float = quantity("size", 240.0, lo=0.0, hi=8000.0)  # ~30 B MAC/LLC/GN
+    scheduling: Literal["interleave", "sequential"] = "interleave"  # fragment or message turns
+    order: Literal["round_robin", "sender_id"] = "round_robin"      # who sends first
+
+    def problem(self) -> tuple[str, str] | None:
+        if not any(math.isclose(self.rate_bps, r) for r in DOT11P_RATES_BPS):
+            accepted = ", ".join(f"{r / 1e6:g}Mbps" for r in DOT11P_RATES_BPS)
+            return "rate", f"{self.rate_bps / 1e6:g}Mbps is not an 802.11p rate ({accepted})"
+        return None
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Per-fragment loss: none, Bernoulli, Gilbert-Elliott bursts, or the physical link."""
+
+    model: Literal["none", "bernoulli", "gilbert_elliott", "physical"] = "physical"
+    probability: float = bounded(0.0, lo=0.0, hi=1.0)   # Bernoulli p; Gilbert-Elliott mean loss
+    burst_length: float = bounded(4.0, lo=1.0, hi=1e6)  # Gilbert-Elliott mean, in fragments
+    p_good_bad: float | None = bounded(None, lo=0.0, hi=1.0)  # explicit Gilbert-Elliott p, r
+    p_bad_good: float | None = bounded(None, lo=0.0, hi=1.0)  # (override probability/burst)
+
+    def problem(self) -> tuple[str, str] | None:
+        if (self.p_good_bad is None) != (self.p_bad_good is None):
+            return "p_good_bad", "give both p_good_bad and p_bad_good, or neither"
+        if self.p_bad_good is not None and self.p_bad_good == 0:
+            return "p_bad_good", "must be above 0, or a burst never ends"
+        if self.model == "gilbert_elliott" and self.p_good_bad is None:
+            if self.probability >= 1:
+                return "probability", "must be below 1 for Gilbert-Elliott"
+            if self.probability * (1 / self.burst_length) / (1 - self.probability) > 1:
+                return "burst_length", (f"a mean loss of {self.probability:g} needs bursts of "
+                                        f"at least {self.probability / (1 - self.probability):g}")
+        return None
+
+
+@dataclass(frozen=True)
+class PhysicalConfig:
+    """The link budget of the physical loss model (3GPP TR 37.885 + 802.11p PER)."""
+
+    environment: Literal["urban", "highway"] = "urban"
+    carrier_frequency_hz: float = quantity("frequency", 5.9e9, lo=1e9, hi=1e11)  # ITS band
+    tx_power_dbm: float = quantity("power", 23.0, lo=-30.0, hi=50.0)
+    noise_floor_dbm: float = quantity("power", -95.0, lo=-130.0, hi=-50.0)  # 10 MHz, NF 9 dB
+    shadowing: bool = True
+    geometry: bool = True   # LOS/NLOSv/NLOS from buildings and vehicles, else LOS probability
+
+
+@dataclass(frozen=True)
+class LatencyConfig:
+    """Delay on top of airtime and queueing: fixed + Gamma(2)-shaped jitter (Eclipse MOSAIC)."""
+
+    fixed_s: float = quantity("duration", 0.010, lo=0.0, hi=10.0)
+    jitter_mean_s: float = quantity("duration", 0.005, lo=0.0, hi=10.0)
+
+
+@dataclass(frozen=True)
+class CodecConfig:
+    """How a message is sized and cut into packets."""
+
+    # Allowed precisions, preferred first: the sender takes the first that carries all
+    # its queries within the budget, else the one that carries the most.
+    precisions: tuple[Literal["fp32", "fp16", "int8"], ...] = ("fp32",)
+    layout: Literal["per_fragment", "whole_message"] = "per_fragment"
+    mtu_bytes: int = bounded(1398, lo=256, hi=65535)   # GeoNetworking payload limit
+
+    def problem(self) -> tuple[str, str] | None:
+        from cosim.codec import items_per_fragment   # the codec owns the byte sizes
+
+        if not self.precisions:
+            return "precisions", "name at least one of fp32, fp16, int8"
+        if len(set(self.precisions)) != len(self.precisions):
+            return "precisions", "each precision at most once"
+        if self.layout == "per_fragment":
+            for p in self.precisions:
+                if items_per_fragment("query", p, 256, self.mtu_bytes) == 0:
+                    return "mtu_bytes", f"{self.mtu_bytes} B cannot carry one 256-wide {p} query"
+        return None
+
+
 @dataclass(frozen=True)
 class ChannelConfig:
-    """The V2V channel (filled by the channel model)."""
+    """The V2V channel between the CAVs and the ego, and the wire format on it."""
+
+    medium: MediumConfig = MediumConfig()
+    loss: LossConfig = LossConfig()
+    physical: PhysicalConfig = PhysicalConfig()
+    latency: LatencyConfig = LatencyConfig()
+    codec: CodecConfig = CodecConfig()
+    deadline_s: float = quantity("duration", 0.1, lo=0.0, hi=10.0, lo_open=True)  # after capture
 
 
 @dataclass(frozen=True)

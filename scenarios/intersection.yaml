@@ -35,3 +35,29 @@ lidar:
 evaluation:
   range: 51.2m
   visible_only: false
+channel:
+  deadline: 100ms             # fusion deadline after capture
+  medium:
+    rate: 6Mbps               # 802.11p, 10 MHz: 3, 4.5, 6, 9, 12, 18, 24 or 27 Mbps
+    frame_overhead: 40us
+    mac_header: 30B
+    scheduling: interleave    # senders take turns fragment by fragment
+    order: round_robin
+  loss:
+    model: physical           # none | bernoulli | gilbert_elliott | physical
+    probability: 0.0          # bernoulli p, or gilbert_elliott mean loss
+    burst_length: 4           # gilbert_elliott mean burst, fragments
+  physical:
+    environment: urban
+    carrier_frequency: 5.9GHz
+    tx_power: 23dBm
+    noise_floor: -95dBm
+    shadowing: true
+    geometry: true            # LOS / NLOSv / NLOS from buildings and vehicles
+  latency:
+    fixed: 10ms
+    jitter_mean: 5ms
+  codec:
+    precisions: [fp32]
+    layout: per_fragment      # or whole_message
+    mtu_bytes: 1398
