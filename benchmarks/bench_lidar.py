@@ -120,7 +120,8 @@ def main() -> None:
         med = statistics.median(times)
         print(f"{name:34s} {med * 1e3:17.2f} {min(times) * 1e3:8.2f} {rays / med:14,.0f} "
               f"{len(times):4d}")
-    print(f"speed-up of the kernel over naive: {statistics.median(naive_s) / statistics.median(cast_s):.0f}x")
+    speedup = statistics.median(naive_s) / statistics.median(cast_s)
+    print(f"speed-up of the kernel over naive: {speedup:.0f}x")
     print(f"agreement (noise 0, dropout 0): same label on {same_label * 100:.4f} % of rays, "
           f"max range difference {range_err:.2e} m")
     print(f"one scan: {len(sweep.points):,} points, {int(np.sum(sweep.labels == lidar.GROUND)):,} "

@@ -12,7 +12,11 @@ occlusion is exact. Speed comes from culling, not approximation: each box is
 turned into the window of azimuth and beam indices its silhouette can cover as
 seen from the sensor (boxes out of range are dropped, boxes that straddle the
 +-pi seam wrap around, boxes over or around the sensor cover the whole turn) and
-only the rays inside the window are tested, in a compiled kernel.
+only the rays inside the window are tested, in a compiled kernel. That is sector
+culling at the finest grain (one azimuth column per sector, narrowed to the beams
+the box can reach), done box by box into a per-ray depth buffer, so a ray meets
+only the boxes whose window holds it. A sensor inside a box sees the inside of its
+walls. The kernels compile once (a few seconds) and are cached on disk by numba.
 
 Intensity model (documented so the detector's input is not a mystery)::
 
@@ -143,7 +147,7 @@ def scan(boxes: np.ndarray, sensor_pose: np.ndarray, cfg: LidarConfig,
     boxes = _check_boxes(boxes)
     if reflectivity is None:
         reflectivity = np.full(len(boxes), VEHICLE_REFLECTIVITY)
-    reflectivity = np.asarray(reflectivity, dtype=np.float64)
+    reflectivity = np.ascontiguousarray(reflectivity, dtype=np.float64)
     if reflectivity.shape != (len(boxes),):
         raise ValueError(f"reflectivity must be ({len(boxes)},), got {reflectivity.shape}")
     hits = cast(boxes, sensor_pose, cfg, exclude=exclude, ground_z=ground_z)
@@ -360,7 +364,8 @@ def _cast_kernel(boxes, pose, elevations, n_az, range_m, exclude, ground_z):  # 
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH)
-def _window(cx, cy, cz, h0, h1, h2, o0, o1, o2, axes, corners, elevations, n_az):  # pragma: no cover
+def _window(cx, cy, cz, h0, h1, h2, o0, o1, o2, axes, corners, elevations,
+            n_az):  # pragma: no cover
     """Azimuth and beam index ranges (inclusive, azimuth may wrap) a box can cover.
 
     Conservative by construction: the azimuth span of a convex silhouette that does
@@ -456,23 +461,24 @@ def _assemble(ranges, labels, cos_inc, noise, chance, dropout, elevations, n_az,
     out_labels = np.empty(n_hits, dtype=np.int32)
     out_rays = np.empty(n_hits, dtype=np.int32)
     k, p = 0, 0
-    for ray in range(ranges.shape[0]):
-        label = labels[ray]
-        if label == -2:
-            continue
-        r = ranges[ray] + noise[k]
-        keep = chance[k] >= dropout and 0.0 < r < range_m
-        k += 1
-        if not keep:
-            continue
-        j, i = ray // n_el, ray % n_el
-        rho = ground_reflectivity if label == -1 else reflectivity[label]
-        points[p, 0] = r * ce[i] * ca[j]
-        points[p, 1] = r * ce[i] * sa[j]
-        points[p, 2] = r * se[i]
-        points[p, 3] = min(1.0, max(0.0, rho * cos_inc[ray]
-                                    * math.exp(-2.0 * extinction * ranges[ray])))
-        out_labels[p] = label
-        out_rays[p] = ray
-        p += 1
+    for j in range(n_az):
+        for i in range(n_el):
+            ray = j * n_el + i
+            label = labels[ray]
+            if label == -2:
+                continue
+            r = ranges[ray] + noise[k]
+            keep = chance[k] >= dropout and 0.0 < r < range_m
+            k += 1
+            if not keep:
+                continue
+            rho = ground_reflectivity if label == -1 else reflectivity[label]
+            points[p, 0] = r * ce[i] * ca[j]
+            points[p, 1] = r * ce[i] * sa[j]
+            points[p, 2] = r * se[i]
+            points[p, 3] = min(1.0, max(0.0, rho * cos_inc[ray]
+                                        * math.exp(-2.0 * extinction * ranges[ray])))
+            out_labels[p] = label
+            out_rays[p] = ray
+            p += 1
     return points[:p].copy(), out_labels[:p].copy(), out_rays[:p].copy()

@@ -116,7 +116,7 @@ def test_own_body_is_not_seen():
 def test_noise_and_dropout_repeat_for_a_seed_and_change_with_it():
     cfg = dataclasses.replace(CLEAN, range_noise_m=0.05, dropout=0.2)
     scene = [box(15.0, 3.0, CAR), box(-10.0, -4.0, BUS)]
-    a, b, c = sweep(scene, cfg=cfg, seed=1), sweep(scene, cfg=cfg, seed=1), sweep(scene, cfg=cfg, seed=2)
+    a, b, c = (sweep(scene, cfg=cfg, seed=seed) for seed in (1, 1, 2))
     for field in ("points", "labels", "ray_ids"):
         assert np.array_equal(getattr(a, field), getattr(b, field))
     assert not np.array_equal(a.ray_ids, c.ray_ids)
