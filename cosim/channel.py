@@ -223,7 +223,7 @@ def segment_hits_boxes(start: np.ndarray, end: np.ndarray, boxes: np.ndarray) ->
     p0 = local(start)
     step = local(end) - p0
     parallel = step == 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t_a = (-half - p0) / step
         t_b = (half - p0) / step
     inside = np.abs(p0) <= half
