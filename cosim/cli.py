@@ -49,6 +49,45 @@ def _dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_overrides(args: argparse.Namespace) -> dict:
+    overrides = dict(parse_override(text) for text in args.set or [])
+    if args.loss is not None:
+        overrides["channel.loss.model"] = "bernoulli"
+        overrides["channel.loss.probability"] = args.loss
+    if args.latency is not None:
+        overrides["channel.latency.fixed"] = args.latency
+    if args.bw is not None:
+        overrides["run.budget"] = args.bw
+    if args.frames is not None:
+        overrides["run.frames"] = args.frames
+    return overrides
+
+
+def _run(args: argparse.Namespace) -> int:
+    import time
+
+    from cosim.runner import run
+
+    scenario = load_scenario(args.scenario, _run_overrides(args))
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    result = run(scenario, out=out, seed=args.seed, progress=not args.quiet)
+    print(format_summary(result.summary))
+    print(f"results in {result.directory}")
+    return 0
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"{summary['scenario']}: {summary['frames']} frames, seed {summary['seed']}, "
+             f"budget {summary['budget_bits'] / 1e6:g} Mb per CAV message",
+             f"{'method':<13}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb sent':>9}{'Mb dlvd':>9}"
+             f"{'items':>7}{'loss':>7}{'late':>7}"]
+    for name, m in summary["methods"].items():
+        lines.append(f"{name:<13}{m['ap30']:>8.3f}{m['ap50']:>8.3f}{m['ap70']:>8.3f}"
+                     f"{m['mb_sent_per_message']:>9.3f}{m['mb_delivered_per_message']:>9.3f}"
+                     f"{m['items_per_message']:>7.1f}{m['loss_share']:>7.1%}{m['late_share']:>7.1%}")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cosim", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
@@ -70,6 +109,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_dataset)
+
+    p = scenario_command("run", "run the co-simulation and score every method")
+    p.add_argument("--bw", help="budget per CAV message per frame, e.g. 0.5Mb or 5Mbps")
+    p.add_argument("--loss", type=float, help="Bernoulli fragment loss probability")
+    p.add_argument("--latency", help="fixed latency on top of airtime, e.g. 20ms")
+    p.add_argument("--frames", type=int)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run)
     return parser
 
 

@@ -255,9 +255,40 @@ class ChannelConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Which CoCMT weights the ego and CAVs run (filled by the model work)."""
+    """Which CoCMT weights every agent runs, and the inference-time switches.
 
-    checkpoint: str | None = None
+    ``checkpoint`` is relative to the scenario file. The mask switches, ``proximity``
+    (tau) and ``score_threshold`` (theta) rebuild the fusion with the same weights, so
+    ablations need no retraining.
+    """
+
+    checkpoint: str = "../checkpoints/cocmt-cpu.pt"
+    k_max: int = bounded(64, lo=0, hi=1024)          # at most this many queries per message
+    use_validity_mask: bool = True
+    use_proximity_mask: bool = True
+    use_score_mask: bool = True
+    proximity_m: float | None = quantity("distance", None, lo=0.0, hi=1e4)  # None: the checkpoint's
+    score_threshold: float | None = bounded(None, lo=0.0, hi=1.0)           # None: the checkpoint's
+
+
+METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Defaults of ``cosim run`` (each has a command-line flag)."""
+
+    budget_bits: float = quantity("size", 0.5e6, lo=0.0, hi=1e10)   # per CAV message, per frame
+    frames: int = bounded(100, lo=1, hi=10**6)
+    methods: tuple[str, ...] = METHODS
+
+    def problem(self) -> tuple[str, str] | None:
+        for i, name in enumerate(self.methods):
+            if name not in METHODS:
+                return f"methods[{i}]", f"{name!r} is not a method (accepted: {', '.join(METHODS)})"
+        if not self.methods:
+            return "methods", "name at least one method"
+        return None
 
 
 @dataclass(frozen=True)
@@ -338,6 +369,7 @@ class Scenario:
     evaluation: EvaluationConfig = EvaluationConfig()
     channel: ChannelConfig = ChannelConfig()
     model: ModelConfig = ModelConfig()
+    run: RunConfig = RunConfig()
     transport: TransportConfig = TransportConfig()
     source: str = field(default="<memory>", compare=False)  # the file it came from
 

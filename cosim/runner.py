@@ -1,0 +1,271 @@
+"""The frame loop: perception -> per-method packets -> channel -> Zenoh -> fusion -> AP.
+
+Per frame, every method is run on the same perception and the same channel
+realisation (the channel's streams are keyed by seed, frame and link only). The
+CAV slots 1..L-1 of the frame (nearest CAV first) are the transport's agents: each
+publishes its surviving fragments and an end-of-frame marker on its own Zenoh key,
+and the ego fuses exactly what it collected from the session. Results tables hold
+only sim-time quantities, so one seed gives identical tables; wall-clock stage
+times go to a table of their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from cocmt.checkpoint import CheckpointError as ModelCheckpointError
+from cocmt.checkpoint import load_checkpoint
+from cocmt.evaluate import APAccumulator, match_frame
+from cocmt.model import CoCMT, build_model
+from cosim import codec
+from cosim.channel import Fate, Offer, Scene, build_channel
+from cosim.config import Scenario, to_dict
+from cosim.errors import CheckpointError, PacketError
+from cosim.methods import Fused, Method, build_methods
+from cosim.perception import FramePerception, Perception, file_hash
+from cosim.transport import build_bus
+
+log = logging.getLogger(__name__)
+
+STAGES = ("sumo_s", "lidar_s", "stage1_s", "cache_s", "codec_s", "channel_s", "zenoh_s",
+          "fusion_s", "scoring_s")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    directory: Path
+    summary: dict
+    frames: pd.DataFrame      # one row per (frame, method): deterministic
+    links: pd.DataFrame       # one row per (frame, method, CAV slot): deterministic
+    timings: pd.DataFrame     # one row per frame: wall-clock seconds per stage
+    bev: dict                 # the frame kept for the bird's-eye plot
+
+
+def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
+    """The scenario's checkpoint with its inference-time switches; (model, weights hash)."""
+    path = Path(scenario.model.checkpoint)
+    if not path.is_absolute():
+        path = Path(scenario.source).resolve().parent / path
+    try:
+        checkpoint = load_checkpoint(path)
+    except ModelCheckpointError as exc:
+        raise CheckpointError(f"model.checkpoint: {exc}") from None
+    m = scenario.model
+    changes = {"use_validity_mask": m.use_validity_mask, "use_proximity_mask": m.use_proximity_mask,
+               "use_score_mask": m.use_score_mask}
+    if m.proximity_m is not None:
+        changes["proximity_m"] = m.proximity_m
+    if m.score_threshold is not None:
+        changes["score_threshold"] = m.score_threshold
+    config = dataclasses.replace(checkpoint.config, **changes)
+    model = build_model(config)
+    model.load_state_dict(checkpoint.model.state_dict())  # masks hold no weights
+    model.eval()
+    digest = file_hash(path)
+    return model, digest
+
+
+def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
+        frames: int | None = None, seed: int | None = None, model: CoCMT | None = None,
+        checkpoint_hash: str | None = None, progress: bool = False,
+        use_cache: bool = True) -> RunResult:
+    """Simulate, communicate, fuse and score; writes the run directory ``out``."""
+    seed = scenario.seed if seed is None else seed
+    budget = scenario.run.budget_bits if budget_bits is None else budget_bits
+    count = scenario.run.frames if frames is None else frames
+    if model is None:
+        model, checkpoint_hash = load_model(scenario)
+    range_m = scenario.evaluation.range_m
+    methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
+                            k_max=scenario.model.k_max, range_m=range_m)
+    perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
+                            use_cache=use_cache)
+    channel = build_channel(scenario.channel, seed)
+    thresholds = scenario.evaluation.iou_thresholds
+    accumulators = {m.name: APAccumulator(thresholds) for m in methods}
+    frame_rows, link_rows, timing_rows = [], [], []
+    bev: dict = {}
+    slots = list(range(1, scenario.agents.max_agents))
+    bar = _progress(count, progress)
+    with build_bus(scenario.transport) as bus:
+        senders = {s: bus.publisher(s) for s in slots}
+        for sender in senders.values():
+            sender.wait_for_receiver()
+        for fp in perception.frames(count):
+            timings = {k: 0.0 for k in STAGES}
+            timings.update(fp.timings_s)
+            fused_boxes = {}
+            for mi, method in enumerate(methods):
+                transport_frame = fp.frame * len(methods) + mi
+                fused, rows = _one_method(fp, method, mi, budget, channel, bus, senders, slots,
+                                          transport_frame, timings)
+                t0 = time.perf_counter()
+                match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
+                accumulators[method.name].add_match(match)
+                timings["scoring_s"] += time.perf_counter() - t0
+                frame_rows.append({"frame": fp.frame, "time_s": fp.time_s, "method": method.name,
+                                   "agents": len(fp.agents), "budget_bits": budget,
+                                   **_frame_totals(rows), "queries_fused": fused.items_fused,
+                                   "detections": len(fused.scores), "gt": len(fp.gt_boxes),
+                                   "gt_only_cav": int(fp.gt_only_cav.sum()),
+                                   **{f"tp{int(t * 100)}": int(match.tp[t].sum()) for t in thresholds}})
+                link_rows += rows
+                fused_boxes[method.name] = (fused.boxes, fused.scores)
+            if not bev or int(fp.gt_only_cav.sum()) > bev["gt_only_cav"]:
+                bev = {"frame": fp.frame, "gt_only_cav": int(fp.gt_only_cav.sum()),
+                       "gt_boxes": fp.gt_boxes, "detections": fused_boxes,
+                       "agents": [a.pose for a in fp.agents]}
+            timing_rows.append({"frame": fp.frame, **timings})
+            bar.update(1)
+    bar.close()
+    frames_df, links_df = pd.DataFrame(frame_rows), pd.DataFrame(link_rows)
+    summary = _summary(scenario, seed, budget, methods, accumulators, frames_df, links_df,
+                       perception)
+    result = RunResult(Path(out), summary, frames_df, links_df, pd.DataFrame(timing_rows), bev)
+    write_run(result, scenario)
+    return result
+
+
+def _one_method(fp: FramePerception, method: Method, mi: int, budget: float, channel, bus,
+                senders: dict, slots: list[int], transport_frame: int, timings: dict
+                ) -> tuple[Fused, list[dict]]:
+    t0 = time.perf_counter()
+    offers = {}
+    for slot, agent in enumerate(fp.agents[1:], start=1):
+        offers[slot] = method.offer(agent, slot, fp.frame, fp.time_s, budget,
+                                    message_id=transport_frame & 0xFFFFFFFF)
+    timings["codec_s"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ego = fp.agents[0]
+    channel_offers = [Offer(sender=slot, position_m=fp.agents[slot].position_m,
+                            fragment_bits=np.array([8 * len(f) for f in o.fragments], float),
+                            vehicle=int(fp.agent_vehicles[slot]))
+                      for slot, o in offers.items()]
+    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s, receiver=0,
+                                receiver_position_m=ego.position_m, offers=channel_offers,
+                                scene=Scene(fp.building_boxes, fp.vehicle_boxes),
+                                receiver_vehicle=int(fp.agent_vehicles[0]))
+    fates = {o.sender: o for o in outcomes}
+    timings["channel_s"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    for slot in slots:
+        if slot in offers:
+            o, fate = offers[slot], fates[slot]
+            keep = np.flatnonzero(fate.fate == Fate.DELIVERED)
+            senders[slot].send(transport_frame, [o.fragments[i] for i in keep],
+                               [float(fate.arrival_s[i]) for i in keep])
+        else:
+            senders[slot].send(transport_frame, [])
+    delivery = bus.receiver.collect(transport_frame, slots)
+    timings["zenoh_s"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    reassembler, malformed = codec.Reassembler(), defaultdict(int)
+    for slot, fragments in delivery.fragments.items():
+        for data in fragments:
+            try:
+                reassembler.add(data, slot)
+            except PacketError:
+                malformed[slot] += 1
+    received: dict[int, list[codec.Received]] = defaultdict(list)
+    for r in reassembler.finish():
+        received[r.sender].append(r)
+    timings["codec_s"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    fused = method.fuse(fp, received)
+    timings["fusion_s"] += time.perf_counter() - t0
+
+    rows = []
+    for slot, o in offers.items():
+        fate = fates[slot]
+        arrived = delivery.fragments.get(slot, ())
+        ok = fate.fate == Fate.DELIVERED
+        latency = (fate.arrival_s[ok] - fp.time_s) * 1e3 if ok.any() else np.array([np.nan])
+        held = sum(len(r.indices) for r in received.get(slot, []) if r.packet is not None)
+        rows.append({"frame": fp.frame, "method": method.name, "slot": slot,
+                     "vehicle": fp.agents[slot].vehicle_id,
+                     "distance_m": round(fate.link.distance_m, 6), "condition": fate.link.condition,
+                     "items": o.items, "precision": o.precision, "bits_sent": o.bits,
+                     "fragments": len(o.fragments), "lost": int((fate.fate == Fate.LOST).sum()),
+                     "late": int((fate.fate == Fate.LATE).sum()),
+                     "bits_delivered": 8 * sum(map(len, arrived)),
+                     "malformed": malformed.get(slot, 0), "items_held": held,
+                     "latency_ms": float(np.mean(latency)),
+                     "missing": slot in delivery.missing})
+    return fused, rows
+
+
+def _frame_totals(rows: list[dict]) -> dict:
+    if not rows:
+        return {"cavs": 0, "bits_sent": 0, "bits_delivered": 0, "fragments": 0, "lost": 0,
+                "late": 0, "latency_ms": np.nan}
+    df = pd.DataFrame(rows)
+    return {"cavs": len(rows), "bits_sent": int(df.bits_sent.sum()),
+            "bits_delivered": int(df.bits_delivered.sum()), "fragments": int(df.fragments.sum()),
+            "lost": int(df.lost.sum()), "late": int(df.late.sum()),
+            "latency_ms": float(df.latency_ms.mean()) if df.latency_ms.notna().any() else np.nan}
+
+
+def _summary(scenario: Scenario, seed: int, budget: float, methods: list[Method],
+             accumulators: dict, frames: pd.DataFrame, links: pd.DataFrame,
+             perception: Perception) -> dict:
+    per_method = {}
+    for m in methods:
+        ap = accumulators[m.name].ap()
+        mine = links[links.method == m.name] if len(links) else links
+        messages = mine[mine.fragments > 0] if len(mine) else mine
+        sent = int(mine.fragments.sum()) if len(mine) else 0
+        per_method[m.name] = {
+            **{f"ap{int(t * 100)}": ap[t] for t in ap},
+            "mb_sent_per_message": float(messages.bits_sent.mean() / 1e6) if len(messages) else 0.0,
+            "mb_delivered_per_message":
+                float(messages.bits_delivered.mean() / 1e6) if len(messages) else 0.0,
+            "items_per_message": float(messages["items"].mean()) if len(messages) else 0.0,
+            "loss_share": float(mine.lost.sum() / sent) if sent else 0.0,
+            "late_share": float(mine.late.sum() / sent) if sent else 0.0,
+            "queries_fused_per_frame":
+                float(frames[frames.method == m.name].queries_fused.mean()) if len(frames) else 0.0,
+        }
+    return {"scenario": scenario.name, "seed": seed, "budget_bits": budget,
+            "frames": int(frames.frame.nunique()) if len(frames) else 0,
+            "perception_cache_hits": perception.cache_hits, "methods": per_method}
+
+
+def write_run(result: RunResult, scenario: Scenario) -> None:
+    """The run directory, every file written atomically."""
+    from cosim.plots import plot_run
+
+    out = result.directory
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic(out / "config.yaml", yaml.safe_dump(to_dict(scenario), sort_keys=False))
+    _atomic(out / "frames.csv", result.frames.to_csv(index=False))
+    _atomic(out / "links.csv", result.links.to_csv(index=False))
+    _atomic(out / "timings.csv", result.timings.to_csv(index=False))
+    _atomic(out / "summary.json", json.dumps(result.summary, indent=2, allow_nan=True))
+    plot_run(result, scenario)
+
+
+def _atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", disable=not enabled, desc="run")
