@@ -62,12 +62,13 @@ that a per-fragment header stays small; the decoder returns it as float64.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import zlib
 
 from dataclasses import dataclass
-from typing import Literal, Union
+from typing import Literal, NamedTuple, Union
 
 import numpy as np
 
@@ -308,9 +309,12 @@ def _check_scores(scores: np.ndarray) -> None:
 
 
 def _finite(array: np.ndarray) -> bool:
-    """All finite, in one pass with no temporary: the sum is NaN or inf if any element is
-    (or if the values are so large that they overflow, which no feature is)."""
-    return math.isfinite(float(array.sum()))
+    """All elements finite. The sum is the fast test (NaN or inf if any element is); when
+    it is not finite, large finite values may have overflowed it, so look exactly."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        if math.isfinite(float(array.sum())):
+            return True
+    return bool(np.isfinite(array).all())
 
 
 def _record(rtype: int, precision: Precision, message_id: int, context: tuple, k: int,
@@ -378,27 +382,44 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
 # ---------------------------------------------------------------- decoding
 
 
-@dataclass(frozen=True, eq=False)
-class Record:
-    """A checked record: its header fields and the items it carries."""
+def _as_view(data: object) -> memoryview:
+    if type(data) is memoryview and data.format == "B" and data.ndim == 1:
+        return data
+    try:
+        return memoryview(data).cast("B")            # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise PacketError("a packet must be a contiguous bytes-like object") from None
+
+
+class Header(NamedTuple):
+    """The checked header of a record. ``context`` is the bytes every record of one
+    message repeats (all but first and n), compared to match fragments."""
 
     rtype: int
     precision: Precision
     message_id: int
+    agent_id: int
+    frame: int
     k: int
     first: int
+    n: int
     width: int
-    context: bytes           # header bytes 2..80 minus first/n: equal across one message
-    packet: Packet
+    timestamp_s: float
+    context: bytes
+
+    @property
+    def is_box(self) -> bool:
+        return self.rtype in (_T_BOX, _T_BOX_FRAG)
+
+    @property
+    def is_message(self) -> bool:
+        return self.rtype in (_T_QUERY, _T_BOX)
 
 
-def decode_record(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
-                  max_width: int = 1024) -> Record:
-    """Check and read one record (message or per-fragment); raises only PacketError."""
-    try:
-        view = memoryview(data).cast("B")
-    except (TypeError, ValueError):
-        raise PacketError("a packet must be a contiguous bytes-like object") from None
+def read_header(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
+                max_width: int = 1024) -> Header:
+    """Every check of a record but its body's values: limits, lengths, CRC, time, pose."""
+    view = _as_view(data)
     size = len(view)
     if size < RECORD_OVERHEAD_BYTES:
         raise PacketError(f"truncated: {size} B is shorter than the {RECORD_OVERHEAD_BYTES} B "
@@ -430,47 +451,57 @@ def decode_record(data: bytes | bytearray | memoryview, *, max_items: int = 1024
         raise PacketError("checksum mismatch")
     if not (math.isfinite(ts) and ts >= 0.0):
         raise PacketError(f"timestamp {ts!r} is not a sim time")
-    pose = np.eye(4)
-    pose[:3] = np.frombuffer(view, _F4, 12, 32).reshape(3, 4)      # (3, 4) rows of the pose
+    context = bytes(view[1:18]) + bytes(view[22:HEADER_BYTES])
+    _pose(context[-48:])
+    return Header(rtype, precision, mid, agent, frame, k, first, n, width, ts, context)
+
+
+@functools.lru_cache(maxsize=256)
+def _pose(raw: bytes) -> np.ndarray:
+    """The checked float64 pose of 48 header bytes; cached, as every fragment repeats it."""
+    pose = np.zeros((4, 4))
+    pose[:3] = np.frombuffer(raw, _F4, 12).reshape(3, 4)           # (3, 4) rows of the pose
+    pose[3, 3] = 1.0
     if not _check_pose(pose):
         raise PacketError("pose is not a finite rigid transform")
-    arrays = _read_body(view, n, width, precision, is_box)
-    context = bytes(view[2:18]) + bytes(view[22:HEADER_BYTES])
-    if is_box:
-        packet: Packet = BoxPacket(agent, frame, ts, pose, arrays[0], arrays[1])
-    else:
-        packet = QueryPacket(agent, frame, ts, pose, arrays[2], arrays[0], arrays[1], precision)
-    return Record(rtype, precision, mid, k, first, width, context, packet)
+    return pose
 
 
-def _read_body(view: memoryview, n: int, width: int, precision: Precision,
-               is_box: bool) -> list[np.ndarray]:
-    offset = HEADER_BYTES
+def _body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
+    """Checked item arrays of records that each hold ``header.n`` items, joined in order.
 
-    def take(dtype: np.dtype, count: int) -> np.ndarray:
-        nonlocal offset
-        out = np.frombuffer(view, dtype, count, offset).copy()
-        offset += count * dtype.itemsize
-        return out
+    The bodies stack into one (M, bytes) array, so a message of many fragments costs
+    a handful of numpy calls, not a handful per fragment.
+    """
+    n, width, precision = header.n, header.width, header.precision
+    rows = len(bodies)
+    raw = np.frombuffer(b"".join(bodies), np.uint8).reshape(rows, -1)  # (M, body bytes)
 
-    if is_box:
-        boxes, scores = take(_F4, n * BOX_DIM).reshape(n, BOX_DIM), take(_F4, n)
-        if not (np.isfinite(boxes).all() and (boxes[:, 3:6] >= 0).all()):
-            raise PacketError("boxes are not finite with non-negative sizes")
+    def column(start: int, stop: int, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+        return np.ascontiguousarray(raw[:, start:stop]).view(dtype).reshape(rows * n, *shape)
+
+    if header.is_box:
+        cut = 4 * BOX_DIM * n
+        boxes, scores = column(0, cut, _F4, (BOX_DIM,)), column(cut, cut + 4 * n, _F4, ())
+        if not (_finite(boxes) and (not boxes.size or boxes[:, 3:6].min() >= 0)):
+            raise PacketError("boxes must be finite with non-negative sizes")
         _decoded_scores(scores)
         return [boxes, scores]
-    scales = take(_F4, n) if precision == "int8" else None
-    centres = take(_F4, 3 * n).reshape(n, 3)
-    scores = take(_F4, n)
-    raw = np.frombuffer(view, _FEATURE_DTYPE[precision], n * width, offset).reshape(n, width)
+    at = 0
+    scales = None
     if precision == "int8":
-        if not (np.isfinite(scales).all() and (scales >= 0).all()):
-            raise PacketError("int8 scales must be finite and non-negative")
-        queries = raw.astype(_F4) * scales[:, None]
-    else:
-        queries = raw.astype(_F4)        # a copy: the caller owns a writable array
-    if not (_finite(centres) and _finite(queries)):
-        raise PacketError("queries or centres are not finite")
+        scales, at = column(0, 4 * n, _F4, ()), 4 * n
+        if scales.size and not scales.min() >= 0:
+            raise PacketError("int8 scales must be non-negative")
+    centres = column(at, at + 12 * n, _F4, (3,))
+    scores = column(at + 12 * n, at + 16 * n, _F4, ())
+    features = column(at + 16 * n, raw.shape[1], _FEATURE_DTYPE[precision], (width,))
+    queries = features.astype(_F4)
+    if scales is not None:
+        with np.errstate(over="ignore"):      # a scale near the maximum: caught as non-finite
+            queries *= scales[:, None]
+    if not (_finite(centres) and _finite(queries)):   # NaN/inf codes, an int8 scale near max
+        raise PacketError("queries and centres must be finite")
     _decoded_scores(scores)
     return [centres, scores, queries]
 
@@ -482,21 +513,38 @@ def _decoded_scores(scores: np.ndarray) -> None:
         raise PacketError("scores are not probabilities in [0, 1]") from None
 
 
+def _packet(header: Header, arrays: list[np.ndarray]) -> Packet:
+    pose = _pose(header.context[-48:]).copy()
+    if header.is_box:
+        return BoxPacket(header.agent_id, header.frame, header.timestamp_s, pose, *arrays)
+    return QueryPacket(header.agent_id, header.frame, header.timestamp_s, pose, arrays[2],
+                       arrays[0], arrays[1], header.precision)
+
+
+def _body(view: memoryview) -> memoryview:
+    return view[HEADER_BYTES:len(view) - CRC_BYTES]
+
+
+def decode_record(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
+                  max_width: int = 1024) -> tuple[Header, Packet]:
+    """Check and read one record (message or per-fragment); raises only PacketError."""
+    view = _as_view(data)
+    header = read_header(view, max_items=max_items, max_width=max_width)
+    return header, _packet(header, _body_arrays(header, [_body(view)]))
+
+
 def decode(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
            max_width: int = 1024) -> Packet:
     """Read an unfragmented message from :func:`encode`; raises only PacketError."""
-    record = decode_record(data, max_items=max_items, max_width=max_width)
-    if record.rtype not in (_T_QUERY, _T_BOX):
+    header, packet = decode_record(data, max_items=max_items, max_width=max_width)
+    if not header.is_message:
         raise PacketError("a per-fragment record, not a whole message: use a Reassembler")
-    return record.packet
+    return packet
 
 
 def read_chunk(data: bytes | bytearray | memoryview) -> tuple[int, int, int, bytes]:
     """(message id, index, count, chunk bytes) of a whole-message chunk."""
-    try:
-        view = memoryview(data).cast("B")
-    except (TypeError, ValueError):
-        raise PacketError("a packet must be a contiguous bytes-like object") from None
+    view = _as_view(data)
     if len(view) <= CHUNK_HEADER_BYTES:
         raise PacketError(f"truncated chunk of {len(view)} B")
     magic, vt, mid, index, count = _CHUNK.unpack_from(view, 0)
@@ -509,9 +557,10 @@ def read_chunk(data: bytes | bytearray | memoryview) -> tuple[int, int, int, byt
 
 def packet_type(data: bytes | bytearray | memoryview) -> str:
     """``"chunk"`` or ``"record"`` from the first two bytes; PacketError for anything else."""
-    if len(data) < 2:
+    view = _as_view(data)
+    if len(view) < 2:
         raise PacketError("truncated: no header")
-    magic, vt = data[0], data[1]
+    magic, vt = view[0], view[1]
     if magic != MAGIC:
         raise PacketError(f"bad magic 0x{magic:02X}")
     if vt >> 4 != VERSION:
@@ -527,10 +576,12 @@ class Received:
     """What the ego holds of one message after a frame's fragments arrived.
 
     ``packet`` is None when nothing of it can be fused (a whole message with a chunk
-    missing, or one whose reassembled bytes failed their checks: ``error`` says
-    which). ``indices`` (n,) gives each held item's position in the sender's message,
-    so the ego knows which of the sender's top-k it holds. ``k`` and ``expected``
-    (fragments the sender sent) are None where the arrived bytes do not tell.
+    missing, or bytes that failed their checks: ``error`` says which). ``indices``
+    (n,) gives each held item's position in the sender's message, so the ego knows
+    which of the sender's top-k it holds. ``k`` and ``expected`` (fragments the
+    sender sent) are None where the arrived bytes do not tell. ``rejected`` counts
+    fragments whose header and CRC passed but whose values did not (NaN, a score
+    outside [0, 1]): dropped here, not in ``add``.
     """
 
     sender: int
@@ -542,6 +593,7 @@ class Received:
     fragments: int
     expected: int | None
     duplicates: int
+    rejected: int = 0
     error: str | None = None
 
     @property
@@ -558,13 +610,14 @@ class _Chunks:
 
 
 class _Pieces:
-    def __init__(self, record: Record):
-        self.context = record.context
-        self.rtype = record.rtype
-        self.k = record.k
-        self.held = np.zeros(record.k, dtype=bool)       # item positions already received
-        self.records: dict[int, Record] = {}
+    def __init__(self, header: Header):
+        self.header = header
+        self.held = bytearray(header.k)                  # 1 at item positions received
+        self.records: dict[int, tuple[Header, memoryview]] = {}
         self.duplicates = 0
+
+
+_NO_ITEMS = np.zeros(0, dtype=np.int64)
 
 
 class Reassembler:
@@ -573,8 +626,8 @@ class Reassembler:
     Messages are told apart by (sender, message id); ``sender`` comes from the
     transport (the key a packet arrived on). ``add`` raises PacketError for a packet
     that is malformed or contradicts what already arrived of its message, and keeps
-    what it had; ``finish`` hands over every open message and starts afresh. Memory
-    is bounded by the limits, never by a length field in the input.
+    what it had; ``finish`` decodes and hands over every open message and starts
+    afresh. Memory is bounded by the limits, never by a length field in the input.
     """
 
     def __init__(self, *, max_items: int = 1024, max_width: int = 1024,
@@ -585,18 +638,16 @@ class Reassembler:
         self.max_messages = max_messages
         self.max_fragments = max_fragments
         self.max_message_bytes = max_message_bytes
-        self._open: dict[tuple[int, int], _Chunks | _Pieces | Record] = {}
+        self._open: dict[tuple[int, int], _Chunks | _Pieces | tuple[Header, memoryview]] = {}
 
     def add(self, data: bytes | bytearray | memoryview, sender: int = 0) -> None:
-        try:
-            view = memoryview(data).cast("B")
-        except (TypeError, ValueError):
-            raise PacketError("a packet must be a contiguous bytes-like object") from None
+        view = _as_view(data)
         if packet_type(view) == "chunk":
             self._add_chunk(view, sender)
         else:
-            self._add_record(decode_record(view, max_items=self.max_items,
-                                           max_width=self.max_width), sender)
+            view = _as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
+            self._add_record(read_header(view, max_items=self.max_items,
+                                         max_width=self.max_width), view, sender)
 
     def _slot(self, key: tuple[int, int]) -> None:
         if key not in self._open and len(self._open) >= self.max_messages:
@@ -622,77 +673,112 @@ class Reassembler:
         state.parts[index] = part
         state.bytes += len(part)
 
-    def _add_record(self, record: Record, sender: int) -> None:
-        key = (sender, record.message_id)
+    def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
+        key = (sender, header.message_id)
         self._slot(key)
-        if record.rtype in (_T_QUERY, _T_BOX):
-            known = self._open.get(key)
+        known = self._open.get(key)
+        if header.is_message:
             if known is None:
-                self._open[key] = record
-                return
-            if isinstance(known, Record) and known.context == record.context:
-                return                                       # a duplicate of a whole message
-            raise PacketError(f"message {record.message_id} of sender {sender} arrived twice, "
-                              f"different")
-        state = self._open.setdefault(key, _Pieces(record))
-        if (not isinstance(state, _Pieces) or state.context != record.context
-                or state.rtype != record.rtype):
-            raise PacketError(f"fragment of message {record.message_id} contradicts its "
+                self._open[key] = (header, view)
+            elif not (isinstance(known, tuple) and known[1] == view):
+                raise PacketError(f"message {header.message_id} of sender {sender} arrived "
+                                  f"twice, different")
+            return
+        state = self._open.setdefault(key, _Pieces(header))
+        if not isinstance(state, _Pieces) or state.header.context != header.context:
+            raise PacketError(f"fragment of message {header.message_id} contradicts its "
                               f"earlier fragments")
-        n = record.packet.k
-        if record.first in state.records and state.records[record.first].packet.k == n:
+        if header.first in state.records and state.records[header.first][0].n == header.n:
             state.duplicates += 1
             return
-        span = state.held[record.first:record.first + n]
-        if span.any():
-            raise PacketError(f"fragment items [{record.first}, {record.first + n}) overlap "
-                              f"items already held")
-        span[:] = True
-        state.records[record.first] = record
+        first, stop = header.first, header.first + header.n
+        if any(state.held[first:stop]):
+            raise PacketError(f"fragment items [{first}, {stop}) overlap items already held")
+        state.held[first:stop] = b"\x01" * header.n
+        state.records[header.first] = (header, view)
 
     def finish(self) -> list[Received]:
         """Every open message, ordered by (sender, message id); the reassembler empties."""
-        out = [self._result(key, state) for key, state in sorted(self._open.items())]
+        out = [self._result(key, state) for key, state in sorted(self._open.items(),
+                                                                  key=lambda kv: kv[0])]
         self._open.clear()
         return out
 
     def _result(self, key: tuple[int, int], state) -> Received:
         sender, mid = key
-        if isinstance(state, Record):
-            return Received(sender, mid, "message", state.packet, np.arange(state.k), state.k,
-                            1, 1, 0)
-        if isinstance(state, _Chunks):
-            got = len(state.parts)
-            if got < state.count:
-                return Received(sender, mid, "whole_message", None, np.zeros(0, np.int64), None,
-                                got, state.count, state.duplicates)
-            blob = b"".join(state.parts[i] for i in range(state.count))
+        if isinstance(state, tuple):
             try:
-                record = decode_record(blob, max_items=self.max_items, max_width=self.max_width)
-                if record.rtype not in (_T_QUERY, _T_BOX) or record.message_id != mid:
-                    raise PacketError("the chunks do not carry their message")
+                header, packet = decode_record(state[1], max_items=self.max_items,
+                                               max_width=self.max_width)
             except PacketError as exc:
-                return Received(sender, mid, "whole_message", None, np.zeros(0, np.int64), None,
-                                got, state.count, state.duplicates, str(exc))
-            return Received(sender, mid, "whole_message", record.packet, np.arange(record.k),
-                            record.k, got, state.count, state.duplicates)
+                return Received(sender, mid, "message", None, _NO_ITEMS, state[0].k, 1, 1, 0,
+                                1, str(exc))
+            return Received(sender, mid, "message", packet, np.arange(header.k), header.k, 1, 1, 0)
+        if isinstance(state, _Chunks):
+            return self._whole(sender, mid, state)
+        return self._pieces(sender, mid, state)
+
+    def _whole(self, sender: int, mid: int, state: _Chunks) -> Received:
+        got = len(state.parts)
+        if got < state.count:
+            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
+                            state.count, state.duplicates)
+        blob = b"".join(state.parts[i] for i in range(state.count))
+        try:
+            header, packet = decode_record(blob, max_items=self.max_items,
+                                           max_width=self.max_width)
+            if not header.is_message or header.message_id != mid:
+                raise PacketError("the chunks do not carry their message")
+        except PacketError as exc:
+            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
+                            state.count, state.duplicates, 0, str(exc))
+        return Received(sender, mid, "whole_message", packet, np.arange(header.k), header.k,
+                        got, state.count, state.duplicates)
+
+    def _pieces(self, sender: int, mid: int, state: _Pieces) -> Received:
         records = [state.records[first] for first in sorted(state.records)]
-        indices = np.concatenate([np.arange(r.first, r.first + r.packet.k) for r in records])
-        return Received(sender, mid, "per_fragment", _join(records), indices, state.k,
-                        len(records), None, state.duplicates)
+        try:
+            arrays = _joined(records)
+            kept = records
+            rejected = 0
+        except PacketError:          # some record's values are bad: find and drop it
+            kept = []
+            for header, view in records:
+                try:
+                    _body_arrays(header, [_body(view)])
+                    kept.append((header, view))
+                except PacketError:
+                    pass
+            rejected = len(records) - len(kept)
+            if not kept:
+                return Received(sender, mid, "per_fragment", None, _NO_ITEMS, state.header.k,
+                                len(records), None, state.duplicates, rejected,
+                                "no fragment passed its checks")
+            try:
+                arrays = _joined(kept)
+            except PacketError as exc:     # cannot happen: every check is per item
+                return Received(sender, mid, "per_fragment", None, _NO_ITEMS, state.header.k,
+                                len(records), None, state.duplicates, rejected, str(exc))
+        indices = np.concatenate([np.arange(h.first, h.first + h.n) for h, _ in kept])
+        return Received(sender, mid, "per_fragment", _packet(state.header, arrays), indices,
+                        state.header.k, len(records), None, state.duplicates, rejected)
 
 
-def _join(records: list[Record]) -> Packet:
-    """One packet of the items of several records of one message (same context)."""
-    head = records[0].packet
-    if isinstance(head, BoxPacket):
-        return BoxPacket(head.agent_id, head.frame, head.timestamp_s, head.pose,
-                         np.concatenate([r.packet.boxes for r in records]),
-                         np.concatenate([r.packet.scores for r in records]))
-    return QueryPacket(head.agent_id, head.frame, head.timestamp_s, head.pose,
-                       np.concatenate([r.packet.queries for r in records]),
-                       np.concatenate([r.packet.centres for r in records]),
-                       np.concatenate([r.packet.scores for r in records]), head.precision)
+def _joined(records: list[tuple[Header, memoryview]]) -> list[np.ndarray]:
+    """Item arrays of a message's records in rank order: runs of equal n stack at once."""
+    parts: list[list[np.ndarray]] = []
+    start = 0
+    while start < len(records):
+        stop = start
+        n = records[start][0].n
+        while stop < len(records) and records[stop][0].n == n:
+            stop += 1
+        header = records[start][0]
+        parts.append(_body_arrays(header, [_body(v) for _, v in records[start:stop]]))
+        start = stop
+    if len(parts) == 1:
+        return parts[0]
+    return [np.concatenate(column) for column in zip(*parts)]
 
 
 def reassemble(packets, *, sender: int = 0, **limits) -> tuple[list[Received], int]:

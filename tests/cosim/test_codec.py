@@ -201,8 +201,18 @@ def test_every_corruption_is_a_packet_error(name):
         r.add(bad)
     except PacketError:
         return
-    # only a record re-typed as a chunk gets in: as bytes of an unfinished message
-    assert name == "chunk type" and all(m.packet is None for m in r.finish())
+    # what passes the header and CRC (a re-typed chunk, re-signed bad values) yields nothing
+    got = r.finish()
+    assert got and all(m.packet is None for m in got)
+    assert name == "chunk type" or (got[0].rejected == 1 and got[0].error)
+
+
+def test_bad_values_drop_only_their_fragment():
+    pieces = codec.fragment(make_queries(3, 16), layout="per_fragment", mtu_bytes=200)
+    assert len(pieces) == 3
+    bad = patch(pieces[1], 80, "<f", float("nan"))     # re-signed: passes header and CRC
+    (got,), rejected = codec.reassemble([pieces[0], bad, pieces[2]])
+    assert rejected == 0 and got.rejected == 1 and list(got.indices) == [0, 2]
 
 
 def test_per_fragment_record_is_not_a_message():
@@ -318,3 +328,33 @@ def test_open_messages_are_bounded():
     with pytest.raises(PacketError):
         r.add(codec.encode(make_queries(1), message_id=2))
     assert len(r.finish()) == 2
+
+
+SEEDS = [codec.encode(make_queries(3, 8), p, message_id=i) for i, p in enumerate(["fp32", "int8"])]
+SEEDS += codec.fragment(make_queries(4, 8), "fp16", layout="per_fragment", mtu_bytes=120)
+SEEDS += codec.fragment(make_queries(4, 8), layout="whole_message", mtu_bytes=120, message_id=9)
+SEEDS += codec.fragment(make_boxes(5), layout="per_fragment", mtu_bytes=150, message_id=3)
+
+
+@settings(max_examples=400, deadline=None)
+@given(seed=st.sampled_from(SEEDS), edits=st.lists(st.tuples(st.integers(0, 400),
+                                                             st.integers(0, 255)), max_size=4),
+       cut=st.integers(0, 500), resign=st.booleans(), noise=st.binary(max_size=64))
+def test_mutated_packets_only_ever_raise_packet_error(seed, edits, cut, resign, noise):
+    data = bytearray(seed[:cut] + noise if cut < len(seed) else seed)
+    for offset, value in edits:
+        if offset < len(data):
+            data[offset] = value
+    data = with_crc(bytes(data)) if resign and len(data) > 4 else bytes(data)
+    try:
+        codec.decode(data)
+    except PacketError:
+        pass
+    r = Reassembler()
+    for piece in (data, *SEEDS):
+        try:
+            r.add(piece, sender=1)
+        except PacketError:
+            pass
+    for message in r.finish():
+        assert message.packet is None or len(message.indices) == message.packet.k

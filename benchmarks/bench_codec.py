@@ -1,0 +1,125 @@
+"""Wire format and channel: speed, and the exact bits a CoCMT message costs.
+
+Run: .venv/bin/python benchmarks/bench_codec.py
+Prints three tables:
+1. bits per message for 50 queries (D = 256) at each precision and layout, with the
+   overhead over the paper's payload (50 x 1,040 B = 416,000 bit at fp32): in total,
+   and as framing only (without the timestamp + pose every per-fragment record repeats,
+   which the paper does not count);
+2. codec throughput (best of several runs of many calls) for the 52 KB message;
+3. channel decisions (fragment fates) per second for ego + 4 CAVs x 50 fragments.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from cosim import codec
+from cosim.channel import (Bernoulli, Channel, GilbertElliott, Medium, NoLoss, Offer, Physical,
+                           Scene)
+from cosim.codec import QueryPacket
+from cosim.world import pose_matrix
+
+K, WIDTH = 50, 256
+
+
+def message(k: int = K) -> QueryPacket:
+    rng = np.random.default_rng(0)
+    return QueryPacket(3, 7, 12.3, pose_matrix(105.0, -42.5, 1.9, 0.7),
+                       rng.standard_normal((k, WIDTH)).astype(np.float32),
+                       (rng.standard_normal((k, 3)) * 30).astype(np.float32),
+                       np.sort(rng.random(k).astype(np.float32))[::-1].copy())
+
+
+def best_s(fn: Callable[[], object], calls: int, rounds: int = 7) -> float:
+    """Best mean seconds per call over ``rounds`` rounds (the machine is shared)."""
+    fn()
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best
+
+
+def sizes_table() -> None:
+    payload = K * codec.item_bytes("query", "fp32", WIDTH) * 8
+    print(f"bits per message, k = {K}, D = {WIDTH}, MTU {codec.DEFAULT_MTU_BYTES} B; "
+          f"paper payload {payload:,} bit")
+    print(f"{'precision':>9} {'layout':>14} {'fragments':>9} {'bits':>9} {'payload':>9} "
+          f"{'overhead':>9} {'framing':>8} {'max B':>6}")
+    for precision in ("fp32", "fp16", "int8"):
+        body = K * codec.item_bytes("query", precision, WIDTH) * 8
+        for layout in ("message", "whole_message", "per_fragment"):
+            packets = codec.fragment(message(), precision, layout=layout)
+            bits = 8 * sum(map(len, packets))
+            assert bits == codec.encoded_bits(K, precision=precision, layout=layout)
+            context = 8 * codec.CONTEXT_BYTES * (len(packets) if layout == "per_fragment" else 1)
+            print(f"{precision:>9} {layout:>14} {len(packets):>9} {bits:>9,} {body:>9,} "
+                  f"{100 * (bits - body) / body:>8.2f}% {100 * (bits - body - context) / body:>7.2f}%"
+                  f" {max(map(len, packets)):>6}")
+    for budget in (0.1e6, 0.2e6, 0.416e6, 0.5e6, 1e6):
+        for layout in ("per_fragment", "whole_message"):
+            k, precision, bits = codec.fit_k(budget, 120, precisions=("fp32", "fp16", "int8"),
+                                             layout=layout)
+            k32 = codec.fit_k(budget, 120, layout=layout)[0]
+            print(f"  budget {budget / 1e6:.3g} Mb {layout:>13}: fp32 only k = {k32:3d}; "
+                  f"fp32/fp16/int8 -> k = {k:3d} at {precision} ({bits:,} bit)")
+
+
+def speed_table() -> None:
+    msg = message()
+    blob = codec.encode(msg)
+    mb = len(blob) / 1e6
+    print(f"\ncodec speed, one {len(blob):,} B message (MB/s of encoded bytes, best of 7)")
+    print(f"{'operation':>40} {'us/call':>9} {'MB/s':>8}")
+    rows = []
+    for precision in ("fp32", "fp16", "int8"):
+        enc = best_s(lambda: codec.encode(msg, precision), 1000)
+        data = codec.encode(msg, precision)
+        dec = best_s(lambda: codec.decode(data), 1000)
+        size = len(data) / 1e6
+        rows += [(f"encode {precision}", enc, size), (f"decode {precision}", dec, size),
+                 (f"encode + decode {precision}", enc + dec, size)]
+    for layout in ("whole_message", "per_fragment"):
+        packets = codec.fragment(msg, layout=layout)
+        frag = best_s(lambda: codec.fragment(msg, layout=layout), 300)
+        back = best_s(lambda: codec.reassemble(packets), 300)
+        rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
+                 (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
+    for name, seconds, size in rows:
+        print(f"{name:>40} {seconds * 1e6:>9.1f} {size / seconds:>8.0f}")
+
+
+def channel_table() -> None:
+    rng = np.random.default_rng(1)
+    buildings = np.array([[x, y, 7.5, 40, 40, 15, 0.0] for x in (-40, 40) for y in (-40, 40)])
+    vehicles = np.column_stack([rng.uniform(-70, 70, (40, 2)), np.full(40, 0.8),
+                                np.full(40, 4.5), np.full(40, 1.8), np.full(40, 1.6),
+                                rng.uniform(-np.pi, np.pi, 40)])
+    scene = Scene(buildings, vehicles)
+    bits = np.full(K, 1124 * 8)
+    offers = [Offer(i + 1, np.array([*rng.uniform(-60, 60, 2), 1.9]), bits, vehicle=i)
+              for i in range(4)]
+    print(f"\nchannel decisions, one frame: 4 senders x {K} fragments, {len(buildings)} "
+          f"buildings, {len(vehicles)} vehicles")
+    print(f"{'loss model':>16} {'us/frame':>9} {'fragments/s':>12}")
+    for name, loss in (("none", NoLoss()), ("bernoulli", Bernoulli(0.1)),
+                       ("gilbert_elliott", GilbertElliott.from_loss(0.1, 4)),
+                       ("physical", Physical())):
+        chan = Channel(seed=0, medium=Medium(), loss=loss)
+        frame = iter(range(10**9))
+        seconds = best_s(lambda: chan.transmit(frame=next(frame), capture_s=0.0, receiver=0,
+                                               receiver_position_m=np.array([0, 0, 1.9]),
+                                               offers=offers, scene=scene), 200)
+        print(f"{name:>16} {seconds * 1e6:>9.0f} {4 * K / seconds:>12,.0f}")
+
+
+if __name__ == "__main__":
+    sizes_table()
+    speed_table()
+    channel_table()
