@@ -204,24 +204,30 @@ def los_probability(distance_m: float, environment: Environment) -> float:
 
 
 def segment_hits_boxes(start: np.ndarray, end: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(N,) True where the 3-D segment start -> end passes through an oriented box.
+    """True where a 3-D segment start -> end passes through an oriented box.
 
-    Boxes are (N, 7) x, y, z (centre), l, w, h, yaw. The segment is moved into each
-    box's frame and clipped against its three slabs (Kay-Kajiya).
+    ``start``/``end`` are (3,) or (S, 3); boxes (N, 7) are x, y, z (centre), l, w, h,
+    yaw. Returns (N,) or (S, N). Each segment is moved into each box's frame and
+    clipped against its three slabs (Kay-Kajiya), all pairs at once.
     """
+    start = np.asarray(start, dtype=np.float64)
+    single = start.ndim == 1
+    p_start = start.reshape(-1, 1, 3)                                 # (S, 1, 3)
+    p_end = np.asarray(end, dtype=np.float64).reshape(-1, 1, 3)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    if not len(boxes):
-        return np.zeros(0, dtype=bool)
     centre, half, yaw = boxes[:, :3], boxes[:, 3:6] / 2.0, boxes[:, 6]
     cos, sin = np.cos(yaw), np.sin(yaw)
 
-    def local(p: np.ndarray) -> np.ndarray:          # (N, 3) point in every box's frame
-        d = np.asarray(p, dtype=np.float64) - centre
-        return np.stack([cos * d[:, 0] + sin * d[:, 1], -sin * d[:, 0] + cos * d[:, 1],
-                         d[:, 2]], axis=1)
+    def local(p: np.ndarray) -> np.ndarray:          # (S, N, 3): points in every box's frame
+        d = p - centre
+        out = np.empty(d.shape)
+        out[..., 0] = cos * d[..., 0] + sin * d[..., 1]
+        out[..., 1] = cos * d[..., 1] - sin * d[..., 0]
+        out[..., 2] = d[..., 2]
+        return out
 
-    p0 = local(start)
-    step = local(end) - p0
+    p0 = local(p_start)
+    step = local(p_end) - p0
     parallel = step == 0.0
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t_a = (-half - p0) / step
@@ -229,22 +235,38 @@ def segment_hits_boxes(start: np.ndarray, end: np.ndarray, boxes: np.ndarray) ->
     inside = np.abs(p0) <= half
     t_in = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t_a, t_b))
     t_out = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t_a, t_b))
-    enter, leave = t_in.max(axis=1), t_out.min(axis=1)
-    return (enter <= leave) & (leave >= 0.0) & (enter <= 1.0)
+    enter, leave = t_in.max(axis=2), t_out.min(axis=2)                 # (S, N)
+    hits = (enter <= leave) & (leave >= 0.0) & (enter <= 1.0)
+    return hits[0] if single else hits
+
+
+def link_conditions(tx_m: np.ndarray, rx_m: np.ndarray, scene: Scene,
+                    exclude: Sequence[Sequence[int]] = ()) -> list[tuple[Condition, float]]:
+    """Per link (S,) of tx (S, 3) -> rx (3,): LOS, NLOSv (a vehicle on the line, with
+    the top height of the tallest such) or NLOS (a building); ``exclude`` lists, per
+    link, the vehicles that carry its own antennas."""
+    tx = np.asarray(tx_m, dtype=np.float64).reshape(-1, 3)
+    rx = np.broadcast_to(np.asarray(rx_m, dtype=np.float64), tx.shape)
+    walls = segment_hits_boxes(tx, rx, scene.building_boxes).any(axis=1)
+    hits = segment_hits_boxes(tx, rx, scene.vehicle_boxes)            # (S, V)
+    tops = scene.vehicle_boxes[:, 2] + scene.vehicle_boxes[:, 5] / 2.0
+    out: list[tuple[Condition, float]] = []
+    for s in range(len(tx)):
+        own = [i for i in (exclude[s] if s < len(exclude) else ()) if 0 <= i < hits.shape[1]]
+        hits[s, own] = False
+        if walls[s]:
+            out.append(("NLOS", 0.0))
+        elif hits[s].any():
+            out.append(("NLOSv", float(tops[hits[s]].max())))
+        else:
+            out.append(("LOS", 0.0))
+    return out
 
 
 def link_condition(tx_m: np.ndarray, rx_m: np.ndarray, scene: Scene,
                    exclude: Sequence[int] = ()) -> tuple[Condition, float]:
-    """LOS, NLOSv (a vehicle on the line; with its top height) or NLOS (a building)."""
-    if segment_hits_boxes(tx_m, rx_m, scene.building_boxes).any():
-        return "NLOS", 0.0
-    hits = segment_hits_boxes(tx_m, rx_m, scene.vehicle_boxes)
-    if exclude:
-        hits[[i for i in exclude if 0 <= i < len(hits)]] = False
-    if not hits.any():
-        return "LOS", 0.0
-    tops = scene.vehicle_boxes[hits, 2] + scene.vehicle_boxes[hits, 5] / 2.0
-    return "NLOSv", float(tops.max())
+    """One link's condition; see :func:`link_conditions`."""
+    return link_conditions(np.asarray(tx_m).reshape(1, 3), rx_m, scene, [list(exclude)])[0]
 
 
 # ---------------------------------------------------------------- loss models
@@ -382,13 +404,26 @@ class Channel:
         turns = self.medium.turn_order(senders, frame)
         finish = self.medium.finish_times_s([o.fragment_bits for o in offers], turns)
         rx = np.asarray(receiver_position_m, dtype=np.float64)
+        tx = np.array([np.asarray(o.position_m, dtype=np.float64) for o in offers]).reshape(-1, 3)
+        geometry = None
+        if self.use_geometry and scene is not None and offers:
+            own = [[i for i in (o.vehicle, receiver_vehicle) if i is not None] for o in offers]
+            geometry = link_conditions(tx, rx, scene, own)
         outcomes = []
-        for offer, done in zip(offers, finish):
+        for s, (offer, done) in enumerate(zip(offers, finish)):
             rng = link_generator(self.seed, frame, offer.sender, receiver)
             shadow_z, blockage_z, los_u = rng.standard_normal(), rng.standard_normal(), rng.random()
             delay = self.latency.delay_s(rng.gamma(2.0))
             uniforms = rng.random(len(done))                # one per fragment slot
-            link = self._link(offer, rx, scene, receiver_vehicle, shadow_z, blockage_z, los_u)
+            distance = float(np.linalg.norm(tx[s] - rx))
+            if geometry is not None:
+                condition, blocker = geometry[s]
+            elif los_u < los_probability(distance, self.environment):
+                condition, blocker = "LOS", 0.0
+            else:
+                condition, blocker = "NLOSv", CAR_HEIGHT_M
+            link = Link(distance, condition, float(tx[s, 2]), float(rx[2]), blocker, shadow_z,
+                        blockage_z)
             arrival = capture_s + delay + link.distance_m / SPEED_OF_LIGHT_MPS + done
             fate = np.where(arrival > capture_s + self.deadline_s, Fate.LATE, Fate.DELIVERED)
             lost = self.loss.lost(uniforms, link)
@@ -396,21 +431,6 @@ class Channel:
             outcomes.append(Outcome(offer.sender, fate, np.where(lost, np.nan, arrival), link,
                                     self.loss.error_rate(link)))
         return outcomes
-
-    def _link(self, offer: Offer, rx: np.ndarray, scene: Scene | None,
-              receiver_vehicle: int | None, shadow_z: float, blockage_z: float,
-              los_u: float) -> Link:
-        tx = np.asarray(offer.position_m, dtype=np.float64)
-        distance = float(np.linalg.norm(tx - rx))
-        if self.use_geometry and scene is not None:
-            exclude = [i for i in (offer.vehicle, receiver_vehicle) if i is not None]
-            condition, blocker = link_condition(tx, rx, scene, exclude)
-        elif los_u < los_probability(distance, self.environment):
-            condition, blocker = "LOS", 0.0
-        else:
-            condition, blocker = "NLOSv", CAR_HEIGHT_M
-        return Link(distance, condition, float(tx[2]), float(rx[2]), blocker, shadow_z,
-                    blockage_z)
 
 
 def build_channel(cfg, seed: int) -> Channel:

@@ -346,3 +346,25 @@ def test_gilbert_elliott_needs_a_reachable_mean_loss():
         overridden("channel.loss.model=gilbert_elliott", "channel.loss.probability=0.9",
                    "channel.loss.burst_length=2")
     assert info.value.path == "channel.loss.burst_length"
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**16), segments=st.integers(1, 6))
+def test_batched_segment_test_equals_one_at_a_time(seed, segments):
+    rng = np.random.default_rng(seed)
+    starts = rng.uniform(-30, 30, (segments, 3))
+    ends = rng.uniform(-30, 30, (segments, 3))
+    boxes = np.column_stack([rng.uniform(-30, 30, (20, 3)), rng.uniform(0.5, 10, (20, 3)),
+                             rng.uniform(-np.pi, np.pi, 20)])
+    batched = ch.segment_hits_boxes(starts, ends, boxes)
+    assert batched.shape == (segments, 20)
+    for s in range(segments):
+        np.testing.assert_array_equal(batched[s], ch.segment_hits_boxes(starts[s], ends[s], boxes))
+        # an independent reference: points along the segment found inside a box mean a hit
+        points = starts[s] + np.linspace(0, 1, 2001)[:, None] * (ends[s] - starts[s])
+        d = points[:, None, :] - boxes[None, :, :3]                       # (P, N, 3)
+        c, sn = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+        local = np.stack([c * d[..., 0] + sn * d[..., 1], c * d[..., 1] - sn * d[..., 0],
+                          d[..., 2]], axis=-1)
+        inside = (np.abs(local) <= boxes[:, 3:6] / 2).all(axis=-1).any(axis=0)
+        assert not (inside & ~batched[s]).any()
