@@ -14,18 +14,23 @@ sizes in bits, in send order); the channel
    buildings and vehicles, SNR -> PER from the 802.11p table of Sepulcre et al.);
 4. marks fragments that arrive after ``capture + deadline`` late.
 
-Common random numbers: every draw comes from a generator seeded by (run seed, frame,
-sender, receiver), nothing else. Its first draws are the link's (shadowing, blockage,
-LOS, jitter), always the same number of them; then one uniform per fragment slot. So
-two methods that send the same number of fragments on a link see the same loss
-pattern, and a method that sends fewer fragments sees a prefix of it; the loss of a
-fragment never depends on its size, on other links or on earlier frames. A frame's
-medium starts empty: a sender drops what it could not send before its next message.
+Common random numbers: every per-frame draw comes from a generator seeded by (run
+seed, frame, sender, receiver), nothing else. Its first draws are the link's
+(blockage, LOS, jitter), always the same number of them; then one uniform per
+fragment slot. So two methods that send the same number of fragments on a link see
+the same loss pattern, and a method that sends fewer fragments sees a prefix of it;
+whether a fragment is lost never depends on its size, on other links or on earlier
+frames (its arrival time does depend on the load, which is the point of the medium).
+Shadowing is a random field over the two antennas' positions, seeded by (run seed,
+link) only, so it is correlated from frame to frame as the vehicles move (10 m / 13 m
+decorrelation, TR 37.885) and is the same for every method. A frame's medium starts
+empty: a sender drops what it could not send before its next message.
 """
 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 
 from dataclasses import dataclass
@@ -44,6 +49,8 @@ PER_TABLE = np.array([1.0, 1.0, 0.4, 1.5e-2, 4e-3, 3e-3, 2e-3, 1e-3])
 
 # TR 37.885 shadowing standard deviations, dB; blocker height when no geometry is given.
 SHADOW_SIGMA_DB = {"LOS": 3.0, "NLOSv": 3.0, "NLOS": 4.0}
+SHADOW_DECORRELATION_M = {"LOS": 10.0, "NLOSv": 10.0, "NLOS": 13.0}
+SHADOW_TERMS = 64                 # sinusoids per shadowing field
 CAR_HEIGHT_M = 1.6
 
 Condition = Literal["LOS", "NLOSv", "NLOS"]
@@ -83,8 +90,8 @@ class Link:
     tx_height_m: float
     rx_height_m: float
     blocker_height_m: float          # top of the tallest vehicle on the line (NLOSv)
-    shadow_z: float                  # standard normal draws of this link and frame
-    blockage_z: float
+    shadow_z: float                  # standard normal: shadowing field at the two antennas
+    blockage_z: float                # standard normal draw of this link and frame
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,6 +276,36 @@ def link_condition(tx_m: np.ndarray, rx_m: np.ndarray, scene: Scene,
     return link_conditions(np.asarray(tx_m).reshape(1, 3), rx_m, scene, [list(exclude)])[0]
 
 
+@functools.lru_cache(maxsize=4096)
+def _shadow_field(seed: int, low: int, high: int, end: int,
+                  decorrelation_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Wave vectors (M, 2) and phases (M,) of one end's field of one (unordered) link."""
+    rng = np.random.default_rng(np.random.SeedSequence(
+        [seed, low, high, end, int(round(decorrelation_m * 1000)), 0x5AD0]))
+    # exp(-r / d) in 2-D has a bivariate Student-t (1 dof) spectrum: normal / |normal| / d
+    k = rng.standard_normal((SHADOW_TERMS, 2)) / (
+        decorrelation_m * np.abs(rng.standard_normal((SHADOW_TERMS, 1))))
+    return k, rng.uniform(0.0, 2 * np.pi, SHADOW_TERMS)
+
+
+def shadow_z(seed: int, a: int, b: int, position_a_m: np.ndarray, position_b_m: np.ndarray,
+             decorrelation_m: float) -> float:
+    """Shadowing of link a <-> b as a standard normal, a pure function of where its ends are.
+
+    The sum of two random-phase fields, one per end, each a sum of sinusoids whose
+    correlation is exp(-distance / decorrelation) (Gudmundson's model, in space): a
+    vehicle that moves 1 m keeps nearly the same fade, one that moves 50 m draws a new
+    one. Symmetric in a and b, so both directions of a link see the same shadowing.
+    """
+    if a > b:
+        a, b, position_a_m, position_b_m = b, a, position_b_m, position_a_m
+    total = 0.0
+    for end, position in enumerate((position_a_m, position_b_m)):
+        k, phase = _shadow_field(seed, a, b, end, decorrelation_m)
+        total += float(np.cos(k @ np.asarray(position, dtype=np.float64)[:2] + phase).sum())
+    return total * math.sqrt(2.0 / SHADOW_TERMS) / math.sqrt(2.0)
+
+
 # ---------------------------------------------------------------- loss models
 
 
@@ -412,7 +449,7 @@ class Channel:
         outcomes = []
         for s, (offer, done) in enumerate(zip(offers, finish)):
             rng = link_generator(self.seed, frame, offer.sender, receiver)
-            shadow_z, blockage_z, los_u = rng.standard_normal(), rng.standard_normal(), rng.random()
+            blockage_z, los_u = rng.standard_normal(), rng.random()
             delay = self.latency.delay_s(rng.gamma(2.0))
             uniforms = rng.random(len(done))                # one per fragment slot
             distance = float(np.linalg.norm(tx[s] - rx))
@@ -422,7 +459,9 @@ class Channel:
                 condition, blocker = "LOS", 0.0
             else:
                 condition, blocker = "NLOSv", CAR_HEIGHT_M
-            link = Link(distance, condition, float(tx[s, 2]), float(rx[2]), blocker, shadow_z,
+            shadow = shadow_z(self.seed, offer.sender, receiver, tx[s], rx,
+                              SHADOW_DECORRELATION_M[condition])
+            link = Link(distance, condition, float(tx[s, 2]), float(rx[2]), blocker, shadow,
                         blockage_z)
             arrival = capture_s + delay + link.distance_m / SPEED_OF_LIGHT_MPS + done
             fate = np.where(arrival > capture_s + self.deadline_s, Fate.LATE, Fate.DELIVERED)

@@ -368,3 +368,25 @@ def test_batched_segment_test_equals_one_at_a_time(seed, segments):
                           d[..., 2]], axis=-1)
         inside = (np.abs(local) <= boxes[:, 3:6] / 2).all(axis=-1).any(axis=0)
         assert not (inside & ~batched[s]).any()
+
+
+def test_shadowing_is_a_spatially_correlated_standard_normal():
+    """Over many links: unit variance, the same value in place, exp(-d / 10 m) correlation
+    when both ends move d, and the same fade in both directions of a link."""
+    a, b = np.array([3.0, 4.0, 1.9]), np.array([60.0, -20.0, 1.9])
+    links = range(3000)
+    at = np.array([ch.shadow_z(7, i, 10_000, a, b, 10.0) for i in links])
+    assert abs(at.mean()) < 4 / math.sqrt(3000) and abs(at.var() - 1) < 0.12
+    assert ch.shadow_z(7, 5, 9, a, b, 10.0) == ch.shadow_z(7, 9, 5, b, a, 10.0)
+    for d in (2.0, 10.0, 30.0):
+        shift = np.array([d, 0.0, 0.0])
+        moved = np.array([ch.shadow_z(7, i, 10_000, a + shift, b + shift, 10.0) for i in links])
+        assert abs(np.corrcoef(at, moved)[0, 1] - math.exp(-d / 10.0)) < 0.07
+
+
+def test_shadowing_follows_the_vehicles_not_the_frame():
+    chan = Channel(seed=3, loss=Physical(), latency=NO_DELAY)
+    same = {send(chan, [offer(1, [10])], frame=f)[0].link.shadow_z for f in range(5)}
+    assert len(same) == 1                                   # parked: one fade every frame
+    far = send(chan, [offer(1, [10], x=150.0)], frame=0)[0].link.shadow_z
+    assert far not in same
