@@ -29,20 +29,27 @@ class ModelConfig:
     # the backbone's cost scales with the cell count, so this is a 4x saving, and a
     # car (4.5 x 1.8 m) still covers ~6 x 2 pillars.
     pillar_m: float = 0.8
-    pillar_channels: int = 64
+    # 32 (paper 64): the per-point features are the largest tensor of stage 1 (5 x 40k
+    # points x C), and on CPU their Linear/BN/scatter passes are memory-bound.
+    pillar_channels: int = 32
     # Extra 3x3 convs after each block's stride-2 conv (paper 3/5/8); thin and shallow
     # because the backbone dominates stage-1 time on CPU.
     backbone_layers: tuple[int, int, int] = (1, 2, 2)
     backbone_channels: tuple[int, int, int] = (32, 64, 128)
-    upsample_channels: int = 64
+    # 32 (paper 128): the stride-2 3x3 neck conv on the 3 x U concatenation dominated the
+    # backbone's FLOPs (0.9 GFLOP per agent at U = 64).
+    upsample_channels: int = 32
     # Width D stays 256 so a query costs on the wire what the paper's does (0.416 Mb at k=50).
     width: int = 256
 
     # ---- stage 1: transformer decoder ----
-    # 200 queries (paper 900): the scenes hold far fewer than 100 vehicles within 51.2 m,
-    # and the decoder's cost is linear in the query count.
-    num_queries: int = 200
-    decoder_layers: int = 3          # paper 6; deep supervision still gives 3 single-agent losses
+    # 150 queries (paper 900 over 4x the area, ~225 for this range): the scenes hold far
+    # fewer than 100 vehicles within 51.2 m, messages carry k <= 64 of them, and the
+    # decoder's self-attention, cross-attention and FFN costs grow with the query count.
+    num_queries: int = 150
+    # 3 (paper 6): each layer re-projects all 1024 BEV tokens to keys and values, the
+    # largest single cost of the decoder; deep supervision still gives 3 single-agent losses.
+    decoder_layers: int = 3
     heads: int = 8
     ffn_dim: int = 1024
     dropout: float = 0.1
@@ -116,7 +123,7 @@ class ModelConfig:
 
     @classmethod
     def paper(cls, **overrides: Any) -> "ModelConfig":
-        sizes = dict(range_xy_m=102.4, pillar_m=0.4, backbone_layers=(3, 5, 8),
+        sizes = dict(range_xy_m=102.4, pillar_m=0.4, pillar_channels=64, backbone_layers=(3, 5, 8),
                      backbone_channels=(64, 128, 256), upsample_channels=128,
                      num_queries=900, decoder_layers=6, fusion_queries=120)
         sizes.update(overrides)

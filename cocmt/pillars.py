@@ -73,10 +73,21 @@ class PillarEncoder(nn.Module):
                               torch.full_like(points[:, 2], (self.z_min_m + self.z_max_m) / 2)], dim=1)
         feats = torch.cat([points, points[:, :3] - mean, points[:, :3] - centre], dim=1)  # (M, 10)
 
-        feats = torch.relu(self.norm(self.linear(feats)))  # (M, C), >= 0
+        feats = self._point_net(feats)  # (M, C), >= 0
         # Max over each pillar's points straight into the grid; empty cells stay 0, which is
         # also the max's identity here because the features are non-negative after ReLU.
-        bev = feats.new_zeros(cells, self.channels)
-        bev = bev.scatter_reduce(0, cell[:, None].expand(-1, self.channels), feats,
-                                 reduce="amax", include_self=True)  # (B*H*W, C)
-        return bev.view(batch_size, g, g, self.channels).permute(0, 3, 1, 2).contiguous()  # (B, C, H, W)
+        index = cell[:, None].expand(-1, self.channels)  # (M, C) view, no copy
+        bev = feats.new_zeros(cells, self.channels).scatter_reduce_(0, index, feats, "amax")  # (B*H*W, C)
+        # (B, H, W, C) viewed as (B, C, H, W): channels-last strides, which the convs take as is.
+        return bev.view(batch_size, g, g, self.channels).permute(0, 3, 1, 2)
+
+    def _point_net(self, feats: Tensor) -> Tensor:
+        """Linear + BN + ReLU per point; in eval the BN is folded into the linear layer, which
+        saves a pass over the (M, C) point features, the largest tensor of stage 1."""
+        if self.training:
+            return torch.relu_(self.norm(self.linear(feats)))
+        n = self.norm
+        scale = n.weight / torch.sqrt(n.running_var + n.eps)  # (C,)
+        weight = self.linear.weight * scale[:, None]  # (C, 10)
+        bias = n.bias - n.running_mean * scale
+        return torch.relu_(torch.addmm(bias, feats, weight.T))

@@ -15,6 +15,7 @@ def test_paper_preset_has_reference_sizes():
     assert cfg.grid_size == 512 and cfg.token_grid_size == 128
     assert cfg.num_queries == 900 and cfg.decoder_layers == 6
     assert cfg.backbone_layers == (3, 5, 8) and cfg.backbone_channels == (64, 128, 256)
+    assert cfg.pillar_channels == 64 and cfg.upsample_channels == 128 and cfg.fusion_queries == 120
 
 
 def test_bits_per_query_matches_paper_message_size():

@@ -53,3 +53,22 @@ def test_forward_backward():
     bev = enc(pts, torch.zeros(100, dtype=torch.long), 1)
     bev.sum().backward()
     assert enc.linear.weight.grad is not None and enc.linear.weight.grad.abs().sum() > 0
+
+
+def test_eval_folds_batch_norm_without_changing_the_result():
+    enc = encoder().train()
+    pts = torch.rand(500, 4) * 6 - 3
+    idx = torch.zeros(500, dtype=torch.long)
+    for _ in range(3):  # move the running statistics away from their start
+        enc(pts * 1.5 + 0.2, idx, 1)
+    with torch.no_grad():
+        torch.nn.init.uniform_(enc.norm.weight, 0.5, 2.0)
+        torch.nn.init.uniform_(enc.norm.bias, -0.5, 0.5)
+    enc.eval()
+    folded = enc(pts, idx, 1)
+    # the same pillar net, unfolded: train-mode code path with eval statistics
+    enc.norm.eval()
+    enc.train()
+    enc.norm.eval()
+    unfolded = enc(pts, idx, 1)
+    torch.testing.assert_close(folded, unfolded, atol=1e-5, rtol=1e-5)
