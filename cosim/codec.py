@@ -58,6 +58,20 @@ the record it carries checks the reassembled bytes)::
 
 The pose travels as float32 (0.5 mm at 8 km from the origin, 1e-7 in rotation) so
 that a per-fragment header stays small; the decoder returns it as float64.
+
+Sizes for 50 fp32 queries (416,000 bit of payload, MTU 1,398 B): whole-message
+419,712 bit in 38 packets (+0.89 %); per-fragment 449,600 bit in 50 packets (+8.08 %,
+of which 2.69 % is framing and 5.38 % the timestamp and pose that let every fragment
+decode alone). :func:`encoded_bits` gives the exact figure for any k, precision,
+layout and MTU, and :func:`fit_k` the largest k within a budget.
+
+Checks: :func:`decode` and :class:`Reassembler` raise only PacketError. Lengths are
+compared with the header before anything is allocated; k, D and the chunk count are
+bounded; the CRC is checked before any value is read; then the values themselves
+(finite, scores in [0, 1], a rigid pose, non-negative scales and box sizes). The
+reassembler checks headers and CRCs as packets arrive and the values of a message's
+fragments together in ``finish`` (one pass per message, not per fragment), dropping
+only the fragments whose values fail.
 """
 
 from __future__ import annotations
@@ -684,7 +698,7 @@ class Reassembler:
                 raise PacketError(f"message {header.message_id} of sender {sender} arrived "
                                   f"twice, different")
             return
-        state = self._open.setdefault(key, _Pieces(header))
+        state = known if known is not None else self._open.setdefault(key, _Pieces(header))
         if not isinstance(state, _Pieces) or state.header.context != header.context:
             raise PacketError(f"fragment of message {header.message_id} contradicts its "
                               f"earlier fragments")
