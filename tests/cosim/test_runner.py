@@ -1,0 +1,102 @@
+"""End to end: real SUMO, LiDAR, a tiny real CoCMT, codec, channel and Zenoh sessions."""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from cocmt.config import ModelConfig
+from cocmt.model import build_model
+from cosim.config import load_scenario
+from cosim.runner import run
+
+SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "intersection.yaml"
+FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m",
+        "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
+        "channel.loss.probability": 0.2, "channel.deadline": "1s"}
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0), 0).eval()
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def _run(model, out, **kw):
+    scenario = load_scenario(SCENARIO, {**FAST, **kw.pop("overrides", {})})
+    return run(scenario, out=out, model=model, checkpoint_hash="tiny", frames=4,
+               budget_bits=kw.pop("budget_bits", 0.15e6), **kw)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_bytes_cross_zenoh_and_ap_is_scored(model, cache, tmp_path):
+    result = _run(model, tmp_path / "a")
+    links, frames = result.links, result.frames
+    cocmt = links[links.method == "cocmt"]
+    assert (cocmt.bits_sent <= 0.15e6).all() and cocmt.bits_sent.sum() > 0
+    # What arrived through Zenoh is what the channel let through: never more than sent,
+    # nothing for fully lost messages, and some bytes in total.
+    assert (links.bits_delivered <= links.bits_sent).all()
+    assert links.bits_delivered.sum() > 0
+    assert ((links.lost == links.fragments) <= (links.bits_delivered == 0)).all()
+    for m in ("no_fusion", "late", "cocmt", "cocmt_whole"):
+        s = result.summary["methods"][m]
+        assert 0.0 <= s["ap50"] <= 1.0 or np.isnan(s["ap50"])
+    assert set(frames.method) == {"no_fusion", "late", "cocmt", "cocmt_whole"}
+    assert (frames[frames.method == "no_fusion"].bits_sent == 0).all()
+    for name in ("frames.csv", "links.csv", "summary.json", "ap_vs_bandwidth.png",
+                 "bits_per_frame.png", "bev.png", "config.yaml", "timings.csv"):
+        assert (result.directory / name).stat().st_size > 0
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_per_fragment_keeps_more_queries_than_whole_message_under_loss(model, cache, tmp_path):
+    links = _run(model, tmp_path / "a", overrides={"channel.loss.probability": 0.5}).links
+    held = links.groupby("method").items_held.sum()
+    sent = links.groupby("method")["items"].sum()
+    frags = links[links.method == "cocmt_whole"].fragments
+    assert frags.min() >= 3  # the tiny model's 64-wide queries: ~4 fragments per message
+    # 50 % fragment loss: per-fragment decoding keeps ~50 % of the queries, a whole
+    # message survives only when all of its fragments do (0.5^4 ~ 6 %).
+    assert held["cocmt"] > 0.35 * sent["cocmt"]
+    assert held["cocmt"] > 3 * held["cocmt_whole"]
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_one_seed_gives_identical_tables_from_scratch_and_from_the_cache(model, cache, tmp_path):
+    first = _run(model, tmp_path / "a", use_cache=True)      # fills the perception cache
+    again = _run(model, tmp_path / "b", use_cache=True)      # reads it back
+    fresh = _run(model, tmp_path / "c", use_cache=False)     # recomputes everything
+    assert again.summary["perception_cache_hits"] == 4 and first.summary["perception_cache_hits"] == 0
+    for name in ("frames.csv", "links.csv"):
+        a = (tmp_path / "a" / name).read_bytes()
+        assert a == (tmp_path / "b" / name).read_bytes() == (tmp_path / "c" / name).read_bytes()
+    other = _run(model, tmp_path / "d", seed=9)
+    assert not other.frames.equals(first.frames)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_budget_shapes_what_is_sent(model, cache, tmp_path):
+    small = _run(model, tmp_path / "a", budget_bits=0.03e6).links
+    large = _run(model, tmp_path / "b", budget_bits=0.12e6).links
+    for links, budget in ((small, 0.03e6), (large, 0.12e6)):
+        assert (links.bits_sent <= budget).all()
+    k_small = small[small.method == "cocmt"]["items"].max()
+    k_large = large[large.method == "cocmt"]["items"].max()
+    assert 0 < k_small < k_large <= 16
