@@ -13,6 +13,7 @@ Prints three tables:
 from __future__ import annotations
 
 import time
+import zlib
 from collections.abc import Callable
 
 import numpy as np
@@ -91,8 +92,12 @@ def speed_table() -> None:
         back = best_s(lambda: codec.reassemble(packets), 300)
         rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
                  (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
+    crc = best_s(lambda: zlib.crc32(blob), 1000)
+    rows.append(("reference: zlib.crc32 of the message", crc, mb))
     for name, seconds, size in rows:
         print(f"{name:>40} {seconds * 1e6:>9.1f} {size / seconds:>8.0f}")
+    print("  (encode + decode checksums the message twice: their MB/s cannot exceed half "
+          "the crc32 figure)")
 
 
 def channel_table() -> None:

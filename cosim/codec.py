@@ -323,11 +323,6 @@ def _check_scores(scores: np.ndarray) -> None:
 
 
 def _finite(array: np.ndarray) -> bool:
-    """All elements finite. The sum is the fast test (NaN or inf if any element is); when
-    it is not finite, large finite values may have overflowed it, so look exactly."""
-    with np.errstate(invalid="ignore", over="ignore"):
-        if math.isfinite(float(array.sum())):
-            return True
     return bool(np.isfinite(array).all())
 
 
@@ -489,10 +484,16 @@ def _body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
     """
     n, width, precision = header.n, header.width, header.precision
     rows = len(bodies)
-    raw = np.frombuffer(b"".join(bodies), np.uint8).reshape(rows, -1)  # (M, body bytes)
+    joined = bodies[0] if rows == 1 else b"".join(bodies)
+    raw = np.frombuffer(joined, np.uint8).reshape(rows, -1)          # (M, body bytes)
 
-    def column(start: int, stop: int, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
-        return np.ascontiguousarray(raw[:, start:stop]).view(dtype).reshape(rows * n, *shape)
+    def column(start: int, stop: int, dtype: np.dtype, shape: tuple[int, ...],
+               copy: bool = True) -> np.ndarray:
+        """Items' bytes [start, stop) of every record as one array; a writable copy
+        unless ``copy`` is False (then possibly a read-only view of the input)."""
+        block = raw[:, start:stop]
+        block = block.copy() if copy else np.ascontiguousarray(block)
+        return block.view(dtype).reshape(rows * n, *shape)
 
     if header.is_box:
         cut = 4 * BOX_DIM * n
@@ -501,21 +502,26 @@ def _body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
             raise PacketError("boxes must be finite with non-negative sizes")
         _decoded_scores(scores)
         return [boxes, scores]
-    at = 0
-    scales = None
-    if precision == "int8":
-        scales, at = column(0, 4 * n, _F4, ()), 4 * n
-        if scales.size and not scales.min() >= 0:
-            raise PacketError("int8 scales must be non-negative")
-    centres = column(at, at + 12 * n, _F4, (3,))
-    scores = column(at + 12 * n, at + 16 * n, _F4, ())
-    features = column(at + 16 * n, raw.shape[1], _FEATURE_DTYPE[precision], (width,))
-    queries = features.astype(_F4)
+    lead = n if precision == "int8" else 0          # the int8 scales come first
+    floats = raw[:, :4 * (lead + 4 * n)].copy().view(_F4)           # (M, 4n or 5n)
+    if not _finite(floats):
+        raise PacketError("a scale, centre or score is not finite")
+    scales = floats[:, :n].reshape(-1) if lead else None
+    if scales is not None and scales.size and scales.min() < 0:
+        raise PacketError("int8 scales must be non-negative")
+    centres = floats[:, lead:lead + 3 * n].reshape(rows * n, 3)
+    scores = floats[:, lead + 3 * n:].reshape(rows * n)
+    at = 4 * (lead + 4 * n)
+    if precision == "fp32":
+        queries = column(at, raw.shape[1], _F4, (width,))
+    else:                                # the conversion to float32 makes the copy
+        queries = column(at, raw.shape[1], _FEATURE_DTYPE[precision], (width,),
+                         copy=False).astype(_F4)
     if scales is not None:
         with np.errstate(over="ignore"):      # a scale near the maximum: caught as non-finite
             queries *= scales[:, None]
-    if not (_finite(centres) and _finite(queries)):   # NaN/inf codes, an int8 scale near max
-        raise PacketError("queries and centres must be finite")
+    if not _finite(queries):                  # NaN/inf codes, an int8 scale near the maximum
+        raise PacketError("a query feature is not finite")
     _decoded_scores(scores)
     return [centres, scores, queries]
 
