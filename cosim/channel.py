@@ -145,7 +145,7 @@ class Medium:
         sequential, each sender sends its whole message in its turn.
         """
         rank = {s: i for i, s in enumerate(turns)}
-        keys, times, owners = [], [], []
+        keys, times = [], []
         for s, bits in enumerate(fragment_bits):
             bits = np.asarray(bits, dtype=np.float64)
             index = np.arange(len(bits))
@@ -153,7 +153,6 @@ class Medium:
             secondary = np.full(len(bits), rank[s]) if self.scheduling == "interleave" else index
             keys.append(np.stack([primary, secondary], 1))
             times.append(airtime_s(bits, self.rate_bps, self.overhead_s, self.mac_header_bits))
-            owners.append(np.full(len(bits), s))
         if not keys:
             return []
         key = np.concatenate(keys)                       # (T, 2) round/turn keys
