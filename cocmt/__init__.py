@@ -21,7 +21,7 @@ Public API::
     cfg = ModelConfig.cpu()            # or ModelConfig.paper(); ModelConfig() == cpu
     model = build_model(cfg, seed)     # CoCMT(detector, fusion)
     det = model.detect(clouds)         # DetectorOutput
-    msg = model.message(det, i, k=50, pose=T_sensor_to_world, agent_id=..., frame=...)
+    msg = model.message(det, i, pose=T_sensor_to_world, agent_id=..., frame=..., k=50)
     fused = model.fuse(ego_msg, received)   # FusionOutput
     boxes, scores = model.boxes(fused)      # numpy (K, 7), (K,) in the ego frame
 """

@@ -5,6 +5,12 @@ For every frame: T(agent -> ego) from the poses, centres moved into the ego fram
 agent's queries zero-padded to N slots with a validity flag and the agents padded to L,
 then the EQFormer and its co-heads over the L * N sequence. Messages may hold any number
 of queries from 0 to N; padding is ordinary data, so no case is special.
+
+While the validity mask is on, padded slots can neither see nor be seen, so the padding
+is trimmed to what the batch needs (the most agents and the largest message in it): the
+real slots' outputs are the same, and a frame with two CAVs at k = 10 costs a fraction
+of the full 5 x 64. With the validity mask off (the paper's no-mask ablation) padding
+takes part in attention, so the sequence is always padded to the full L x N.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from cocmt.mln import MotionLayerNorm
 
 @dataclass(frozen=True)
 class FusedBatch:
-    """B frames packed: ``queries`` (B, L, N, D) as received, ``centres`` (B, L, N, 3, ego frame),
+    """B frames packed (L agents, N slots each): ``queries`` (B, L, N, D) as received, ``centres`` (B, L, N, 3, ego frame),
     ``scores`` (B, L, N), ``valid`` (B, L, N), ``transforms`` (B, L, 4, 4) agent -> ego."""
 
     queries: Tensor
@@ -39,7 +45,7 @@ class FusedBatch:
 
 @dataclass(frozen=True)
 class FusionOutput:
-    """EQFormer predictions over S = L * N slots per frame.
+    """EQFormer predictions over S = L * N slots per frame (L, N trimmed to the batch's need).
 
     ``layer_codes`` (layers, B, S, 8) and ``layer_logits`` (layers, B, S, C) feed the
     losses; ``valid`` (B, S) marks real slots; ``scores`` (B, S) are the last layer's
@@ -60,9 +66,11 @@ def relative_transform(sender_to_world: np.ndarray, ego_to_world: np.ndarray) ->
 
 class CooperativeFusion(nn.Module):
     def __init__(self, *, width: int, max_agents: int, slots: int, range_xy_m: float, z_min_m: float,
-                 z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str):
+                 z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str,
+                 trim_padding: bool = True):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
+        self.trim_padding = trim_padding
         self.range = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         self.mln = MotionLayerNorm(width, mln_frequencies)
         self.eqformer = eqformer
@@ -70,17 +78,24 @@ class CooperativeFusion(nn.Module):
 
     def pack(self, frames: Sequence[Sequence[QueryMessage]]) -> FusedBatch:
         """Frames of messages (ego's own first) -> padded tensors in the ego frame."""
+        if not frames:
+            raise ValueError("fusion needs at least one frame")
+        for frame in frames:
+            if not 1 <= len(frame) <= self.max_agents:
+                raise ValueError(f"a frame needs 1..{self.max_agents} messages (ego first), got {len(frame)}")
+            for m in frame:
+                if m.k > self.slots:
+                    raise ValueError(f"message of agent {m.agent_id!r} holds {m.k} queries > {self.slots} slots")
         l, n = self.max_agents, self.slots
+        if self.trim_padding:
+            l = max(len(frame) for frame in frames)
+            n = max(1, max(m.k for frame in frames for m in frame))
         queries, centres, scores, valid, transforms = [], [], [], [], []
         for frame in frames:
-            if not 1 <= len(frame) <= l:
-                raise ValueError(f"a frame needs 1..{l} messages (ego first), got {len(frame)}")
             ego_pose = frame[0].pose_matrix()
             for slot in range(l):
                 if slot < len(frame):
                     m = frame[slot]
-                    if m.k > n:
-                        raise ValueError(f"message of agent {m.agent_id!r} holds {m.k} queries > {n} slots")
                     t = torch.as_tensor(np.eye(4) if slot == 0 else relative_transform(m.pose_matrix(), ego_pose),
                                         dtype=torch.float32, device=m.queries.device)
                     c = m.centres @ t[:3, :3].T + t[:3, 3]  # (k, 3) ego frame; the ego's own unchanged
@@ -137,4 +152,5 @@ def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = Non
     return seeded_build(lambda: CooperativeFusion(
         width=cfg.width, max_agents=cfg.max_agents, slots=cfg.fusion_queries, range_xy_m=cfg.range_xy_m,
         z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
-        eqformer=build_eqformer(cfg), classification=cfg.classification), generator)
+        eqformer=build_eqformer(cfg), classification=cfg.classification,
+        trim_padding=cfg.use_validity_mask), generator)

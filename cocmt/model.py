@@ -3,7 +3,7 @@
 The simulator's loop, per frame::
 
     det = model.detect(clouds)                           # all agents, one batched forward
-    msg = model.message(det, i, k=k, pose=pose, agent_id=a, frame=f)
+    msg = model.message(det, i, pose=pose, agent_id=a, frame=f, k=k)
     fused = model.fuse(ego_message, received_messages)   # ego frame
     boxes, scores = model.boxes(fused)                   # (K, 7), (K,) after post-processing
 """
@@ -35,9 +35,14 @@ class CoCMT(nn.Module):
         """Stage 1 on B clouds ((P_i, 4) each, own sensor frame) in one batched forward."""
         return self.detector(clouds)
 
-    def message(self, output: DetectorOutput, index: int, *, k: int, pose: np.ndarray | Tensor,
-                agent_id: str | int, frame: int) -> QueryMessage:
-        """The top-``k`` queries of cloud ``index``; ``pose`` is its sensor -> world (4, 4)."""
+    def message(self, output: DetectorOutput, index: int, *, pose: np.ndarray | Tensor,
+                agent_id: str | int, frame: int, k: int | None = None) -> QueryMessage:
+        """The top-``k`` queries of cloud ``index``; ``pose`` is its sensor -> world (4, 4).
+
+        ``k`` defaults to the fusion's per-agent slots N, which is also what the ego keeps
+        of its own queries; a CAV's k is set by the bandwidth budget.
+        """
+        k = self.config.fusion_queries if k is None else k
         return select_top_k(output, index, k, pose=pose, agent_id=agent_id, frame=frame)
 
     def fuse(self, ego: QueryMessage, received: Sequence[QueryMessage] = ()) -> FusionOutput:

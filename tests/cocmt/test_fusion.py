@@ -31,9 +31,9 @@ def test_any_agent_count_and_partial_messages(ks):
     frame = [message(k, pose(5.0 * i, -3.0 * i, 0.4 * i), seed=i, agent=i) for i, k in enumerate(ks)]
     with torch.no_grad():
         out = fusion([frame])
-    s = CFG.max_agents * CFG.fusion_queries
-    assert out.layer_codes.shape == (CFG.eqformer_layers, 1, s, 8) and out.valid.shape == (1, s)
-    expected = torch.zeros(CFG.max_agents, CFG.fusion_queries, dtype=torch.bool)
+    l, n = len(ks), max(1, max(ks))  # padding trimmed to what the frame needs
+    assert out.layer_codes.shape == (CFG.eqformer_layers, 1, l * n, 8) and out.valid.shape == (1, l * n)
+    expected = torch.zeros(l, n, dtype=torch.bool)
     for i, k in enumerate(ks):
         expected[i, :k] = True
     assert torch.equal(out.valid[0], expected.flatten())
@@ -47,7 +47,26 @@ def test_empty_message_is_the_same_as_no_message():
     empty = message(0, pose(-4, 4, 1.0), 2, agent=2)
     with torch.no_grad():
         a, b = fusion([[ego, cav]]), fusion([[ego, cav, empty]])
-    torch.testing.assert_close(a.layer_codes, b.layer_codes)
+    assert torch.equal(a.valid.sum(), b.valid.sum())
+    torch.testing.assert_close(a.layer_codes[:, a.valid], b.layer_codes[:, b.valid])
+
+
+def test_trimmed_padding_gives_the_same_real_outputs_as_full_padding():
+    trimmed, full = build_fusion(CFG, 0).eval(), build_fusion(CFG, 0).eval()
+    full.trim_padding = False
+    frame = [message(3, pose(0, 0, 0), 0), message(5, pose(6, 1, 0.3), 1, agent=1)]
+    with torch.no_grad():
+        a, b = trimmed([frame]), full([frame])
+    assert b.valid.shape == (1, CFG.max_agents * CFG.fusion_queries) and a.valid.shape == (1, 2 * 5)
+    torch.testing.assert_close(a.layer_codes[:, a.valid], b.layer_codes[:, b.valid])
+    torch.testing.assert_close(a.scores[a.valid], b.scores[b.valid])
+
+
+def test_without_validity_mask_the_sequence_is_always_full():
+    fusion = build_fusion(ModelConfig.tiny(use_validity_mask=False), 0).eval()
+    with torch.no_grad():
+        out = fusion([[message(2, pose(0, 0, 0), 0)]])
+    assert out.valid.shape == (1, CFG.max_agents * CFG.fusion_queries) and int(out.valid.sum()) == 2
 
 
 def test_centres_are_moved_into_the_ego_frame():
@@ -74,6 +93,8 @@ def test_too_many_agents_or_queries_rejected():
         fusion([[message(CFG.fusion_queries + 1, pose(0, 0, 0), 0)]])
     with pytest.raises(ValueError):
         fusion([[]])
+    with pytest.raises(ValueError):
+        fusion([])
 
 
 def test_batched_frames_and_gradient_reaches_messages():
