@@ -12,6 +12,7 @@ times go to a table of their own.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -149,15 +150,20 @@ def _one_method(fp: FramePerception, method: Method, mi: int, budget: float, cha
 
     t0 = time.perf_counter()
     ego = fp.agents[0]
-    channel_offers = [Offer(sender=slot, position_m=fp.agents[slot].position_m,
+    # The channel keys its random streams and shadowing by sender: use the vehicle's
+    # stable number, not the slot, which changes as CAVs come and go.
+    link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offers}
+    channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
                             fragment_bits=np.array([8 * len(f) for f in o.fragments], float),
                             vehicle=int(fp.agent_vehicles[slot]))
                       for slot, o in offers.items()]
-    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s, receiver=0,
+    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
+                                receiver=vehicle_number(ego.vehicle_id),
                                 receiver_position_m=ego.position_m, offers=channel_offers,
                                 scene=Scene(fp.building_boxes, fp.vehicle_boxes),
                                 receiver_vehicle=int(fp.agent_vehicles[0]))
-    fates = {o.sender: o for o in outcomes}
+    by_link = {o.sender: o for o in outcomes}
+    fates = {slot: by_link[link_ids[slot]] for slot in offers}
     timings["channel_s"] += time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -207,6 +213,11 @@ def _one_method(fp: FramePerception, method: Method, mi: int, budget: float, cha
                      "latency_ms": float(np.mean(latency)),
                      "missing": slot in delivery.missing})
     return fused, rows
+
+
+def vehicle_number(vehicle_id: str) -> int:
+    """A stable 32-bit number for a SUMO vehicle id (the channel's link key)."""
+    return int.from_bytes(hashlib.blake2b(vehicle_id.encode(), digest_size=4).digest(), "little")
 
 
 def _frame_totals(rows: list[dict]) -> dict:
