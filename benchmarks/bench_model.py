@@ -11,6 +11,7 @@ on the ground, denser near the sensor, the rest on car-sized boxes.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -37,14 +38,16 @@ def lidar_like_cloud(rng: np.random.Generator, points: int, range_m: float) -> n
     return np.c_[xyz, rng.random(points)].astype(np.float32)
 
 
-def median_ms(fn: Callable[[], object], repeats: int) -> float:
+def timed_ms(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """(min, median) ms. On a shared machine the minimum is the better estimate of the
+    uncontended cost; a median far above it says the cores were busy."""
     fn()  # warm-up (allocator, oneDNN kernels)
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
+    return min(times), statistics.median(times)
 
 
 def gflops(fn: Callable[[], object]) -> float:
@@ -73,12 +76,12 @@ def bench(name: str, agents: int, points: int, k: int, repeats: int, train: bool
         stage1 = lambda: model.detect(clouds)  # noqa: E731
         fusion = lambda: model.fuse(msgs[0], msgs[1:])  # noqa: E731
         rows.append((name, f"stage 1, {agents} agents x {points // 1000}k pts", params_m(model.detector),
-                     gflops(stage1), median_ms(stage1, repeats)))
+                     gflops(stage1), *timed_ms(stage1, repeats)))
         rows.append((name, f"fusion, {agents} agents x k={k}", params_m(model.fusion),
-                     gflops(fusion), median_ms(fusion, max(repeats, 5))))
-        rows.append((name, "messages + post-processing", 0.0, 0.0,
-                     median_ms(lambda: model.boxes(model.fuse(msgs[0], msgs[1:])), max(repeats, 5))
-                     - rows[-1][-1]))
+                     gflops(fusion), *timed_ms(fusion, max(repeats, 5))))
+        post = lambda: model.boxes(model.fuse(msgs[0], msgs[1:]))  # noqa: E731
+        rows.append((name, "fusion + post-processing (NMS)", params_m(model.fusion), gflops(post),
+                     *timed_ms(post, max(repeats, 5))))
     if train:
         model.train()
         loss = SetLoss(classification=cfg.classification)
@@ -97,29 +100,31 @@ def bench(name: str, agents: int, points: int, k: int, repeats: int, train: bool
             opt.step()
 
         rows.append((name, f"train step, 1 frame ({agents} clouds, k={cfg.fusion_queries})",
-                     params_m(model), gflops(step), median_ms(step, repeats)))
+                     params_m(model), gflops(step), *timed_ms(step, repeats)))
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"], choices=sorted(PRESETS))
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, nargs="+", default=[2])
     parser.add_argument("--agents", type=int, default=5)
     parser.add_argument("--points", type=int, default=40_000)
     parser.add_argument("--k", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--train", action="store_true", help="also time one training step (cpu preset)")
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
     rows = []
-    for name in args.presets:
-        repeats = args.repeats if name != "paper" else max(2, args.repeats // 2)
-        rows += bench(name, args.agents, args.points, args.k, repeats, args.train and name != "paper")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"{'preset':<7} {'what':<44} {'params M':>9} {'GFLOP':>8} {'ms':>9}")
-    for name, what, p, f, ms in rows:
-        print(f"{name:<7} {what:<44} {p:>9.2f} {f:>8.2f} {ms:>9.1f}")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for name in args.presets:
+            repeats = args.repeats if name != "paper" else max(2, args.repeats // 2)
+            rows += [(threads, *r) for r in
+                     bench(name, args.agents, args.points, args.k, repeats, args.train and name != "paper")]
+    print(f"torch {torch.__version__}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"{'thr':>3} {'preset':<7} {'what':<44} {'params M':>9} {'GFLOP':>8} {'min ms':>9} {'median':>9}")
+    for threads, name, what, p, f, lo, med in rows:
+        print(f"{threads:>3} {name:<7} {what:<44} {p:>9.2f} {f:>8.2f} {lo:>9.1f} {med:>9.1f}")
     for name in args.presets:
         c = PRESETS[name]()
         print(f"{name}: grid {c.grid_size}x{c.grid_size} ({c.pillar_m} m), tokens {c.token_grid_size}^2, "

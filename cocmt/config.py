@@ -52,7 +52,10 @@ class ModelConfig:
     decoder_layers: int = 3
     heads: int = 8
     ffn_dim: int = 1024
-    dropout: float = 0.1
+    dropout: float = 0.1             # residual and FFN dropout, as the reference
+    # 0 (paper 0.1) on the attention weights: on CPU it forces the unfused attention path
+    # and its Bernoulli draws over (B, heads, Q, T) took 30 % of a training step.
+    attention_dropout: float = 0.0
     head_hidden: int = 64
 
     # ---- classes and classification loss ----
@@ -90,8 +93,8 @@ class ModelConfig:
                 problems.append(f"{name} must be >= 1")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:
             problems.append("backbone_layers and backbone_channels hold three blocks")
-        if not 0.0 <= self.dropout < 1.0:
-            problems.append("dropout must be in [0, 1)")
+        if not (0.0 <= self.dropout < 1.0 and 0.0 <= self.attention_dropout < 1.0):
+            problems.append("dropout and attention_dropout must be in [0, 1)")
         if problems:
             raise ValueError("invalid ModelConfig: " + "; ".join(problems))
 
@@ -125,7 +128,7 @@ class ModelConfig:
     def paper(cls, **overrides: Any) -> "ModelConfig":
         sizes = dict(range_xy_m=102.4, pillar_m=0.4, pillar_channels=64, backbone_layers=(3, 5, 8),
                      backbone_channels=(64, 128, 256), upsample_channels=128,
-                     num_queries=900, decoder_layers=6, fusion_queries=120)
+                     num_queries=900, decoder_layers=6, fusion_queries=120, attention_dropout=0.1)
         sizes.update(overrides)
         return cls(**sizes)
 
@@ -135,7 +138,7 @@ class ModelConfig:
         sizes = dict(range_xy_m=12.8, pillar_m=0.8, pillar_channels=16, backbone_layers=(0, 1, 1),
                      backbone_channels=(16, 32, 32), upsample_channels=16, width=64, num_queries=24,
                      decoder_layers=2, heads=4, ffn_dim=128, head_hidden=32, max_agents=3,
-                     fusion_queries=8, eqformer_layers=2)
+                     fusion_queries=8, eqformer_layers=2, attention_dropout=0.1)
         sizes.update(overrides)
         return cls(**sizes)
 

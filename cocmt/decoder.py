@@ -54,10 +54,10 @@ class FeedForward(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    def __init__(self, width: int, heads: int, ffn_dim: int, dropout: float):
+    def __init__(self, width: int, heads: int, ffn_dim: int, dropout: float, attention_dropout: float):
         super().__init__()
-        self.self_attn = MultiHeadAttention(width, heads, dropout)
-        self.cross_attn = MultiHeadAttention(width, heads, dropout)
+        self.self_attn = MultiHeadAttention(width, heads, attention_dropout)
+        self.cross_attn = MultiHeadAttention(width, heads, attention_dropout)
         self.ffn = FeedForward(width, ffn_dim, dropout)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(width), nn.LayerNorm(width), nn.LayerNorm(width)
         self.drop = nn.Dropout(dropout)
@@ -73,9 +73,10 @@ class TransformerDecoder(nn.Module):
     """Queries (B, Q, D) + BEV tokens (B, T, D) -> every layer's queries (layers, B, Q, D)."""
 
     def __init__(self, *, width: int = 256, heads: int = 8, ffn_dim: int = 1024,
-                 dropout: float = 0.1, layers: int = 6):
+                 dropout: float = 0.1, attention_dropout: float = 0.1, layers: int = 6):
         super().__init__()
-        self.layers = nn.ModuleList(DecoderLayer(width, heads, ffn_dim, dropout) for _ in range(layers))
+        self.layers = nn.ModuleList(DecoderLayer(width, heads, ffn_dim, dropout, attention_dropout)
+                                    for _ in range(layers))
 
     def forward(self, x: Tensor, query_pos: Tensor, memory: Tensor, memory_pos: Tensor) -> list[Tensor]:
         assert x.shape == query_pos.shape and memory.shape == memory_pos.shape, (x.shape, memory.shape)

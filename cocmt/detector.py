@@ -49,6 +49,7 @@ class CMTDetector(nn.Module):
                  pillar_channels: int, backbone_layers: tuple[int, int, int],
                  backbone_channels: tuple[int, int, int], upsample_channels: int, width: int,
                  num_queries: int, decoder_layers: int, heads: int, ffn_dim: int, dropout: float,
+                 attention_dropout: float,
                  head_hidden: int, num_logits: int, classification: str):
         super().__init__()
         self.classification = classification
@@ -62,6 +63,7 @@ class CMTDetector(nn.Module):
         self.register_buffer("token_xy", bev_cell_centres(tokens, tokens), persistent=False)  # (T, 2)
         self.reference = nn.Parameter(torch.empty(num_queries, 3))  # (Q, 3) in [0, 1]
         self.decoder = TransformerDecoder(width=width, heads=heads, ffn_dim=ffn_dim, dropout=dropout,
+                                          attention_dropout=attention_dropout,
                                           layers=decoder_layers)
         self.heads = build_heads(decoder_layers, width=width, hidden=head_hidden, num_logits=num_logits,
                                  range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m,
@@ -100,5 +102,6 @@ def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = N
         pillar_channels=cfg.pillar_channels, backbone_layers=cfg.backbone_layers,
         backbone_channels=cfg.backbone_channels, upsample_channels=cfg.upsample_channels,
         width=cfg.width, num_queries=cfg.num_queries, decoder_layers=cfg.decoder_layers,
-        heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, head_hidden=cfg.head_hidden,
+        heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout,
+        attention_dropout=cfg.attention_dropout, head_hidden=cfg.head_hidden,
         num_logits=cfg.num_logits, classification=cfg.classification), generator)

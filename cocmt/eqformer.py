@@ -30,9 +30,9 @@ class EQFormerOutput:
 
 
 class EncoderLayer(nn.Module):
-    def __init__(self, width: int, heads: int, ffn_dim: int, dropout: float):
+    def __init__(self, width: int, heads: int, ffn_dim: int, dropout: float, attention_dropout: float):
         super().__init__()
-        self.attn = MultiHeadAttention(width, heads, dropout)
+        self.attn = MultiHeadAttention(width, heads, attention_dropout)
         self.ffn = FeedForward(width, ffn_dim, dropout)
         self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
         self.drop = nn.Dropout(dropout)
@@ -44,11 +44,13 @@ class EncoderLayer(nn.Module):
 
 class EQFormer(nn.Module):
     def __init__(self, *, width: int = 256, heads: int = 8, ffn_dim: int = 1024, dropout: float = 0.1,
+                 attention_dropout: float = 0.1,
                  layers: int = 3, head_hidden: int = 64, num_logits: int = 2, range_xy_m: float,
                  z_min_m: float, z_max_m: float, softmax: bool = True, tau_m: float | None = 10.0,
                  theta: float | None = 0.2, use_validity: bool = True):
         super().__init__()
-        self.layers = nn.ModuleList(EncoderLayer(width, heads, ffn_dim, dropout) for _ in range(layers))
+        self.layers = nn.ModuleList(EncoderLayer(width, heads, ffn_dim, dropout, attention_dropout)
+                                    for _ in range(layers))
         self.heads = build_heads(layers, width=width, hidden=head_hidden, num_logits=num_logits,
                                  range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m, softmax=softmax)
         self.tau_m, self.theta, self.use_validity = tau_m, theta, use_validity

@@ -140,6 +140,7 @@ class CooperativeFusion(nn.Module):
 
 def build_eqformer(cfg: ModelConfig) -> EQFormer:
     return EQFormer(width=cfg.width, heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout,
+                    attention_dropout=cfg.attention_dropout,
                     layers=cfg.eqformer_layers, head_hidden=cfg.head_hidden, num_logits=cfg.num_logits,
                     range_xy_m=cfg.range_xy_m, z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m,
                     softmax=cfg.classification == "softmax",
