@@ -71,7 +71,7 @@ class CooperativeFusion(nn.Module):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
         self.trim_padding = trim_padding
-        self.range = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
+        self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         self.mln = MotionLayerNorm(width, mln_frequencies)
         self.eqformer = eqformer
         self.classification = classification
@@ -128,7 +128,7 @@ class CooperativeFusion(nn.Module):
         aligned = self.mln(batch.queries[:, 1:], batch.transforms[:, 1:])  # (B, L-1, N, D)
         x = torch.cat([batch.queries[:, :1], aligned], dim=1)  # (B, L, N, D), ego untouched
         x = x * batch.valid[..., None]  # padding stays zero after MLN's shift
-        reference = normalise_centres(batch.centres, **self.range)  # (B, L, N, 3) in [0, 1]
+        reference = normalise_centres(batch.centres, **self.range_kwargs)  # (B, L, N, 3) in [0, 1]
         out: EQFormerOutput = self.eqformer(
             x.reshape(b, l * n, d), reference.reshape(b, l * n, 3), batch.valid.reshape(b, l * n),
             batch.centres.reshape(b, l * n, 3), batch.scores.reshape(b, l * n))  # S = L * N

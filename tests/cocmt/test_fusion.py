@@ -106,3 +106,19 @@ def test_batched_frames_and_gradient_reaches_messages():
     (out.layer_codes.sum() + out.layer_logits.sum()).backward()
     assert cav.queries.grad is not None and cav.queries.grad.abs().sum() > 0
     assert fusion.mln.gamma.weight.grad.abs().sum() > 0
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.permutations([1, 2]), st.integers(0, 1000))
+def test_reordering_cavs_only_permutes_fused_outputs(order, seed):
+    fusion = build_fusion(CFG, 0).eval()
+    torch.nn.init.normal_(fusion.mln.gamma.weight, std=0.05, generator=torch.Generator().manual_seed(seed))
+    ks = [6, 4, 5]
+    frame = [message(k, pose(4.0 * i, 2.0 - i, 0.3 * i), seed=seed + i, agent=i) for i, k in enumerate(ks)]
+    with torch.no_grad():
+        a = fusion([frame])
+        b = fusion([[frame[0]] + [frame[i] for i in order]])
+    slots = a.valid.shape[1] // 3
+    rows = torch.cat([torch.arange(i * slots, (i + 1) * slots) for i in [0, *order]])
+    torch.testing.assert_close(b.layer_codes, a.layer_codes[:, :, rows], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(b.valid, a.valid[:, rows])
