@@ -5,7 +5,8 @@ offsets to its pillar's centre), a shared Linear+BN+ReLU maps them to C channels
 a max over the pillar's points gives the pillar feature, scattered into the BEV grid.
 The max is taken with ``scatter_reduce`` straight into the grid, so no dense
 (N, P, 10) tensor and no cap on the points per pillar P are needed: the result does
-not depend on point order and no point is dropped at random.
+not depend on point order and no point is dropped at random. In eval mode the same
+function is evaluated in a cheaper order (see ``_eval_forward``).
 """
 
 from __future__ import annotations
@@ -64,30 +65,60 @@ class PillarEncoder(nn.Module):
         if len(points) == 0:  # BatchNorm cannot normalise zero points; an empty grid is the answer
             return points.new_zeros(batch_size, self.channels, g, g)
 
-        # Per-pillar point mean, gathered back to the points.
         count = torch.zeros(cells, dtype=points.dtype).index_add_(0, cell, torch.ones_like(ix, dtype=points.dtype))
-        xyz_sum = torch.zeros(cells, 3, dtype=points.dtype).index_add_(0, cell, points[:, :3])
-        mean = xyz_sum[cell] / count[cell, None]
+        mean = torch.zeros(cells, 3, dtype=points.dtype).index_add_(0, cell, points[:, :3])
+        mean = mean / count.clamp_min(1.0)[:, None]  # (B*H*W, 3) per-pillar point mean
+        if self.training:
+            return self._train_forward(points, cell, ix, iy, mean, batch_size)
+        return self._eval_forward(points, cell, mean, batch_size)
+
+    def _cell_centres(self, dtype: torch.dtype) -> Tensor:
+        """(H*W, 3) pillar centres in metres, row-major (y, x)."""
+        r, g = self.range_xy_m, self.grid
+        c = (torch.arange(g, dtype=dtype) + 0.5) * self.pillar_m - r
+        cy, cx = torch.meshgrid(c, c, indexing="ij")
+        cz = torch.full_like(cx, (self.z_min_m + self.z_max_m) / 2)
+        return torch.stack([cx, cy, cz], dim=-1).view(g * g, 3)
+
+    def _to_grid(self, bev: Tensor, batch_size: int) -> Tensor:
+        # (B, H, W, C) viewed as (B, C, H, W): channels-last strides, which the convs take as is.
+        g = self.grid
+        return bev.view(batch_size, g, g, self.channels).permute(0, 3, 1, 2)
+
+    def _train_forward(self, points: Tensor, cell: Tensor, ix: Tensor, iy: Tensor, mean: Tensor,
+                       batch_size: int) -> Tensor:
+        """The textbook path: 10 features per point, Linear + BN (batch statistics) + ReLU, max."""
+        r = self.range_xy_m
         centre = torch.stack([(ix.to(points.dtype) + 0.5) * self.pillar_m - r,
                               (iy.to(points.dtype) + 0.5) * self.pillar_m - r,
                               torch.full_like(points[:, 2], (self.z_min_m + self.z_max_m) / 2)], dim=1)
-        feats = torch.cat([points, points[:, :3] - mean, points[:, :3] - centre], dim=1)  # (M, 10)
-
-        feats = self._point_net(feats)  # (M, C), >= 0
+        xyz = points[:, :3]
+        feats = torch.cat([points, xyz - mean[cell], xyz - centre], dim=1)  # (M, 10)
+        feats = torch.relu_(self.norm(self.linear(feats)))  # (M, C), >= 0
         # Max over each pillar's points straight into the grid; empty cells stay 0, which is
         # also the max's identity here because the features are non-negative after ReLU.
         index = cell[:, None].expand(-1, self.channels)  # (M, C) view, no copy
-        bev = feats.new_zeros(cells, self.channels).scatter_reduce_(0, index, feats, "amax")  # (B*H*W, C)
-        # (B, H, W, C) viewed as (B, C, H, W): channels-last strides, which the convs take as is.
-        return bev.view(batch_size, g, g, self.channels).permute(0, 3, 1, 2)
+        bev = feats.new_zeros(len(mean), self.channels).scatter_reduce_(0, index, feats, "amax")
+        return self._to_grid(bev, batch_size)
 
-    def _point_net(self, feats: Tensor) -> Tensor:
-        """Linear + BN + ReLU per point; in eval the BN is folded into the linear layer, which
-        saves a pass over the (M, C) point features, the largest tensor of stage 1."""
-        if self.training:
-            return torch.relu_(self.norm(self.linear(feats)))
+    def _eval_forward(self, points: Tensor, cell: Tensor, mean: Tensor, batch_size: int) -> Tensor:
+        """The same function, reordered for speed once BN is a fixed affine map.
+
+        With BN folded into the linear layer, W f = W_p xyz + w_i i - W_m mean - W_c centre,
+        and the last two terms are constant within a pillar. Since ReLU and adding a
+        per-pillar constant are monotonic, max_i relu(a_i + c) = relu(max_i a_i + c): only a
+        4 -> C product is computed per point, and the pillar terms once per cell. An empty
+        cell's max is -inf, so its ReLU is 0 as in the textbook path.
+        """
         n = self.norm
         scale = n.weight / torch.sqrt(n.running_var + n.eps)  # (C,)
-        weight = self.linear.weight * scale[:, None]  # (C, 10)
+        w = self.linear.weight * scale[:, None]  # (C, 10): [xyz, i, xyz - mean, xyz - centre]
         bias = n.bias - n.running_mean * scale
-        return torch.relu_(torch.addmm(bias, feats, weight.T))
+        w_point = torch.cat([w[:, 0:3] + w[:, 4:7] + w[:, 7:10], w[:, 3:4]], dim=1)  # (C, 4)
+        point_term = points @ w_point.T  # (M, C)
+        index = cell[:, None].expand(-1, self.channels)  # (M, C) view, no copy
+        best = point_term.new_full((len(mean), self.channels), float("-inf"))
+        best = best.scatter_reduce_(0, index, point_term, "amax")  # (B*H*W, C)
+        centres = self._cell_centres(points.dtype).repeat(batch_size, 1)  # (B*H*W, 3)
+        cell_term = bias - mean @ w[:, 4:7].T - centres @ w[:, 7:10].T  # (B*H*W, C)
+        return self._to_grid(torch.relu_(best.add_(cell_term)), batch_size)
