@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from cocmt import ModelConfig, SetLoss, build_model, deep_supervision_loss
+from cocmt import SetLoss, build_model, deep_supervision_loss
 from cocmt.config import PRESETS
 
 

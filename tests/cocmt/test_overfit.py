@@ -110,3 +110,4 @@ def test_tiny_model_overfits_synthetic_frames(one_thread):
     first, last = np.mean(losses[:5]), np.mean(losses[-5:])
     assert last < first / 5, (first, last)
     assert ap_after[0.3] > max(ap_before[0.3], 0.0) + 0.3, (ap_before, ap_after)
+    assert ap_after[0.5] > 0.4, ap_after
