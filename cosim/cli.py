@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from cosim.config import Scenario, load_scenario, parse_override
-from cosim.errors import CosimError
+from cosim.errors import ConfigError, CosimError
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -88,6 +88,59 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from cosim import units
+    from cosim.sweep import sweep
+
+    scenario = load_scenario(args.scenario, dict(parse_override(t) for t in args.set or []))
+    budgets = [b.strip() for b in args.bw.split(",") if b.strip()]
+    for b in budgets:
+        units.budget_bits(b, scenario.frame_rate_hz)  # reject a bad unit before any point runs
+    try:
+        losses = [float(x) for x in args.loss.split(",")]
+    except ValueError:
+        raise ConfigError(f"--loss {args.loss!r}: expected comma-separated probabilities") from None
+    if any(not 0 <= x <= 1 for x in losses):
+        raise ConfigError(f"--loss {args.loss!r}: probabilities lie in [0, 1]")
+    extra = [f"--set={t}" for t in args.set or []]
+    if args.frames is not None:
+        extra += ["--frames", str(args.frames)]
+    if args.seed is not None:
+        extra += ["--seed", str(args.seed)]
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-sweep"
+    results = sweep(str(args.scenario), budgets, losses, out, workers=args.workers,
+                    executor=args.executor, extra=extra,
+                    on_point=lambda p: print(f"done {p.name}", flush=True))
+    table = results.pivot_table(index=["budget_bits", "loss"], columns="method", values="ap50")
+    print("AP@0.5 by budget (bits) and loss:")
+    print(table.round(3).to_string())
+    print(f"results in {out}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from cosim.training import TrainConfig, train
+
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    options = {"stage": args.stage}
+    for text in args.option or []:
+        key, value = parse_override(text)
+        if key not in fields or key == "model":
+            raise ConfigError(f"--option {key}: unknown training option "
+                              f"(accepted: {', '.join(sorted(fields - {'model'}))})")
+        options[key] = value
+    model = dict(parse_override(text) for text in args.model or [])
+    cfg = TrainConfig(**options, model=model)
+    path = train(cfg, [Path(d) for d in args.data], Path(args.out),
+                 val=[Path(d) for d in args.val or []], init=Path(args.init) if args.init else None,
+                 resume=args.resume, progress=not args.quiet,
+                 stop_after_s=args.stop_after_s)
+    print(f"model: {path}" if path.exists() else f"stopped; resume with --resume ({args.out})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cosim", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
@@ -119,6 +172,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run)
+
+    p = scenario_command("sweep", "run a grid of budgets x loss rates, resumable")
+    p.add_argument("--bw", required=True, help="comma-separated budgets, e.g. 0.05Mb,0.1Mb,0.5Mb")
+    p.add_argument("--loss", default="0", help="comma-separated Bernoulli loss rates")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--executor", choices=("local", "dask"), default="local")
+    p.add_argument("--frames", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out")
+    p.set_defaults(func=_sweep)
+
+    p = sub.add_parser("train", help="train CoCMT on datasets written by `cosim dataset`")
+    p.add_argument("--data", nargs="+", required=True, help="training dataset directories")
+    p.add_argument("--val", nargs="*", help="validation dataset directories")
+    p.add_argument("--stage", type=int, choices=(1, 2), required=True)
+    p.add_argument("--out", required=True, help="training directory (last.pt, log.csv, model.pt)")
+    p.add_argument("--init", help="stage 2: the stage-1 model.pt")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="training option (steps, batch, lr, warmup_steps, ...)")
+    p.add_argument("--model", action="append", metavar="KEY=VALUE",
+                   help="stage 1: ModelConfig override (e.g. num_queries=150)")
+    p.add_argument("--stop-after-s", type=float, default=None,
+                   help="checkpoint and stop after this many seconds")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_train)
     return parser
 
 

@@ -32,7 +32,7 @@ import torch
 
 from cocmt.checkpoint import CheckpointError as ModelCheckpointError
 from cocmt.checkpoint import load_checkpoint, save_checkpoint
-from cocmt.config import ModelConfig
+from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, deep_supervision_loss
 from cocmt.model import CoCMT, build_model
@@ -211,8 +211,12 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int) -> dict[f
 
 def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if cfg.stage == 1:
+        sizes = dict(cfg.model)
+        preset = sizes.pop("preset", "cpu")
         try:
-            model_cfg = ModelConfig(**cfg.model)
+            if preset not in PRESETS:
+                raise ValueError(f"unknown preset {preset!r} (accepted: {', '.join(PRESETS)})")
+            model_cfg = PRESETS[preset](**sizes)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"model settings: {exc}") from None
         return build_model(model_cfg, generator=cfg.seed)

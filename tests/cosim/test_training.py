@@ -1,0 +1,74 @@
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from cocmt.checkpoint import load_checkpoint
+from cosim.config import load_scenario
+from cosim.dataset import export
+from cosim.errors import CheckpointError
+from cosim.training import TrainConfig, lr_factor, train
+
+SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "intersection.yaml"
+TINY = {"preset": "tiny", "max_agents": 5, "fusion_queries": 12, "range_xy_m": 25.6}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train-data")
+    export(load_scenario(SCENARIO, {"lidar.beams": 8, "traffic.warmup": "30s"}), out, frames=6, seed=1)
+    return out
+
+
+def _cfg(**kw):
+    base = dict(stage=1, steps=4, batch=2, warmup_steps=1, val_every=0, model=TINY, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_warmup_then_cosine():
+    cfg = TrainConfig(steps=100, warmup_steps=10)
+    assert lr_factor(0, cfg) == pytest.approx(0.1)
+    assert lr_factor(9, cfg) == pytest.approx(1.0)
+    assert lr_factor(55, cfg) == pytest.approx(0.5)
+    assert lr_factor(100, cfg) == pytest.approx(0.0)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_resume_continues_exactly(data, tmp_path):
+    straight = train(_cfg(), [data], tmp_path / "a")
+    train(_cfg(), [data], tmp_path / "b", stop_after_s=0.0)          # stops after one step
+    log = pd.read_csv(tmp_path / "b" / "log.csv")
+    assert list(log.step) == [1] and not (tmp_path / "b" / "model.pt").exists()
+    resumed = train(_cfg(), [data], tmp_path / "b", resume=True)
+    a, b = load_checkpoint(straight).model.state_dict(), load_checkpoint(resumed).model.state_dict()
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert list(pd.read_csv(tmp_path / "b" / "log.csv").step) == [1, 2, 3, 4]
+    meta = load_checkpoint(resumed).metadata
+    assert meta["steps"] == 4 and meta["data"]["frames"] == 6 and meta["data"]["samples_seen"] == 8
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_trains_fusion_only_from_stage1(data, tmp_path):
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    stage2 = train(_cfg(stage=2, steps=3, val_every=3, val_frames=2), [data], tmp_path / "s2",
+                   init=stage1, val=[data])
+    before, after = load_checkpoint(stage1).model, load_checkpoint(stage2).model
+    det_b, det_a = before.detector.state_dict(), after.detector.state_dict()
+    assert all(torch.equal(det_b[k], det_a[k]) for k in det_b)          # frozen detector
+    fus_b, fus_a = before.fusion.state_dict(), after.fusion.state_dict()
+    assert any(not torch.equal(fus_b[k], fus_a[k]) for k in fus_b)      # fusion learned
+    log = pd.read_csv(tmp_path / "s2" / "log.csv")
+    assert {"single", "val_ap50"} <= set(log.columns) and log.val_ap50.notna().sum() == 1
+
+
+def test_bad_state_and_missing_init_are_clear_errors(data, tmp_path):
+    (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="cannot resume"):
+        train(_cfg(), [data], tmp_path, resume=True)
+    with pytest.raises(Exception, match="--init"):
+        train(_cfg(stage=2), [data], tmp_path / "x")
