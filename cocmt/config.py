@@ -65,9 +65,9 @@ class ModelConfig:
 
     # ---- stage 2: fusion ----
     max_agents: int = 5              # L: ego + 4 CAVs, as on OPV2V
-    # N: per-agent slots of the fused sequence (paper trains with 120). 64 is above the
-    # paper's inference k=50 and above the vehicle count of the simulated scenes.
-    fusion_queries: int = 64
+    # N: per-agent slots of the fused sequence, as the paper trains (120): the top-k
+    # sweep runs up to k = 120, and trimmed padding keeps small-k frames cheap.
+    fusion_queries: int = 120
     eqformer_layers: int = 3
     proximity_m: float = 10.0        # tau of the proximity mask (paper ablation best)
     score_threshold: float = 0.2     # theta of the score mask (= post-processing threshold)
