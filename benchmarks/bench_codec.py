@@ -3,10 +3,13 @@
 Run: .venv/bin/python benchmarks/bench_codec.py
 Prints three tables:
 1. bits per message for 50 queries (D = 256) at each precision and layout, with the
-   overhead over the paper's payload (50 x 1,040 B = 416,000 bit at fp32): in total,
-   and as framing only (without the timestamp + pose every per-fragment record repeats,
-   which the paper does not count);
-2. codec throughput (best of several runs of many calls) for the 52 KB message;
+   fragment count and the overhead over the payload (50 x 1,040 B = 416,000 bit at
+   fp32; targets: <= 1 % whole-message, <= 3 % per-fragment), then what fit_k picks
+   for a few budgets;
+2. codec throughput (best of several runs of many calls) for the 52 KB message
+   (goal: encode + decode >= 1 GB/s, fp32, unfragmented), beside the check values
+   alone: zlib.crc32 (version 1's check, computed on encode and on decode) and
+   Fletcher-64 (version 2's), timed in the same run since the machine is shared;
 3. channel decisions (fragment fates) per second for ego + 4 CAVs x 50 fragments.
 """
 
@@ -52,16 +55,15 @@ def sizes_table() -> None:
     print(f"bits per message, k = {K}, D = {WIDTH}, MTU {codec.DEFAULT_MTU_BYTES} B; "
           f"paper payload {payload:,} bit")
     print(f"{'precision':>9} {'layout':>14} {'fragments':>9} {'bits':>9} {'payload':>9} "
-          f"{'overhead':>9} {'framing':>8} {'max B':>6}")
+          f"{'overhead':>9} {'B/packet':>8} {'max B':>6}")
     for precision in ("fp32", "fp16", "int8"):
         body = K * codec.item_bytes("query", precision, WIDTH) * 8
         for layout in ("message", "whole_message", "per_fragment"):
             packets = codec.fragment(message(), precision, layout=layout)
             bits = 8 * sum(map(len, packets))
             assert bits == codec.encoded_bits(K, precision=precision, layout=layout)
-            context = 8 * codec.CONTEXT_BYTES * (len(packets) if layout == "per_fragment" else 1)
             print(f"{precision:>9} {layout:>14} {len(packets):>9} {bits:>9,} {body:>9,} "
-                  f"{100 * (bits - body) / body:>8.2f}% {100 * (bits - body - context) / body:>7.2f}%"
+                  f"{100 * (bits - body) / body:>8.2f}% {(bits - body) / 8 / len(packets):>8.1f}"
                   f" {max(map(len, packets)):>6}")
     for budget in (0.1e6, 0.2e6, 0.416e6, 0.5e6, 1e6):
         for layout in ("per_fragment", "whole_message"):
@@ -93,11 +95,15 @@ def speed_table() -> None:
         rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
                  (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
     crc = best_s(lambda: zlib.crc32(blob), 1000)
-    rows.append(("reference: zlib.crc32 of the message", crc, mb))
+    fletcher = best_s(lambda: codec.fletcher64(blob), 1000)
+    rows += [("check: zlib.crc32 (version 1)", crc, mb),
+             ("check: Fletcher-64 (version 2)", fletcher, mb)]
     for name, seconds, size in rows:
         print(f"{name:>40} {seconds * 1e6:>9.1f} {size / seconds:>8.0f}")
-    print("  (encode + decode checksums the message twice: their MB/s cannot exceed half "
-          "the crc32 figure)")
+    both = rows[2][1]
+    print(f"  encode + decode fp32: {mb / both:,.0f} MB/s (goal >= 1,000); the same machine "
+          f"checksums at {mb / crc:,.0f} MB/s with crc32, so version 1's two crc32 passes alone "
+          f"capped it at {mb / crc / 2:,.0f} MB/s; Fletcher-64 is {crc / fletcher:.1f}x crc32")
 
 
 def channel_table() -> None:
@@ -107,7 +113,7 @@ def channel_table() -> None:
                                 np.full(40, 4.5), np.full(40, 1.8), np.full(40, 1.6),
                                 rng.uniform(-np.pi, np.pi, 40)])
     scene = Scene(buildings, vehicles)
-    bits = np.full(K, 1124 * 8)
+    bits = np.full(K, codec.encoded_bits(1, layout="per_fragment"))   # one fp32 query each
     offers = [Offer(i + 1, np.array([*rng.uniform(-60, 60, 2), 1.9]), bits, vehicle=i)
               for i in range(4)]
     print(f"\nchannel decisions, one frame: 4 senders x {K} fragments, {len(buildings)} "

@@ -5,8 +5,9 @@ Every input goes to ``codec.decode`` and into a ``Reassembler`` (with valid frag
 mixed in, ``finish`` every batch). Anything but a decoded packet or a PacketError is
 a crash; an input that takes longer than a second is a hang. Mutations: bit flips,
 byte overwrites, truncation, extension, splices, random bytes, header fields set to
-edge values, and the same with the CRC re-signed so that the checks behind the
-checksum are reached. Prints the counts; exits 1 on any crash or hang.
+edge values, and the same with the check value re-signed (Fletcher-64 of a full
+record, CRC-16 of a compact fragment) so that the checks behind it are reached.
+Prints the counts; exits 1 on any crash or hang.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import sys
 import time
 import traceback
 import warnings
-import zlib
 
 import numpy as np
 
@@ -64,10 +64,23 @@ def corpus(rng: np.random.Generator) -> tuple[list[bytes], list[bytes]]:
     return records, chunks
 
 
+def is_fragment(data: bytes | bytearray) -> bool:
+    return bool(data) and data[0] >> 4 == codec.FRAGMENT_TAG >> 4
+
+
 def resign(data: bytearray) -> bytes:
-    if len(data) >= 4:
-        struct.pack_into("<I", data, len(data) - 4, zlib.crc32(bytes(data[:-4])))
+    if is_fragment(data) and len(data) >= 2:
+        struct.pack_into("<H", data, len(data) - 2, codec._crc16(bytes(data[:-2])))
+    elif len(data) >= 8:
+        struct.pack_into("<II", data, len(data) - 8, *codec.fletcher64(bytes(data[:-8])))
     return bytes(data)
+
+
+# (offset, format) of the header fields of a full record / chunk and of a compact fragment
+FULL_FIELDS = [(1, "<B"), (2, "<B"), (3, "<B"), (4, "<I"), (6, "<H"), (8, "<H"), (16, "<H"),
+               (18, "<H"), (20, "<H"), (22, "<H")]
+FRAGMENT_FIELDS = [(0, "<B"), (1, "<H"), (3, "<B"), (4, "<H"), (6, "<I"), (10, "<I"),
+                   (10, "<H"), (12, "<B"), (13, "<B"), (23, "<h"), (25, "<h")]
 
 
 def mutate(rng: np.random.Generator, records: list[bytes], chunks: list[bytes]) -> bytes:
@@ -90,14 +103,16 @@ def mutate(rng: np.random.Generator, records: list[bytes], chunks: list[bytes]) 
         cut = int(rng.integers(0, min(len(base), len(other)) + 1))
         return bytes(base[:cut]) + other[cut:]
     if op in (5, 6) and len(base) >= 32:          # header field at an edge value
-        offset, fmt = [(1, "<B"), (2, "<B"), (3, "<B"), (4, "<I"), (6, "<H"), (8, "<H"),
-                       (16, "<H"), (18, "<H"), (20, "<H"), (22, "<H")][int(rng.integers(10))]
+        fields = FRAGMENT_FIELDS if is_fragment(base) else FULL_FIELDS
+        offset, fmt = fields[int(rng.integers(len(fields)))]
         width = struct.calcsize(fmt)
-        value = int(rng.choice([v for v in EDGE if v < 256 ** width]))
+        lo = -(256 ** width) // 2 if fmt.endswith("h") else 0
+        value = int(rng.choice([v for v in EDGE if lo <= v < lo + 256 ** width]))
         struct.pack_into(fmt, base, offset, value)
         return resign(base) if op == 6 else bytes(base)
-    if op == 7 and len(base) >= 84:               # float field -> NaN / inf / huge, re-signed
-        offset = 4 * int(rng.integers(6, (len(base) - 4) // 4))
+    start = codec.FRAGMENT_HEADER_BYTES if is_fragment(base) else 24
+    if op == 7 and len(base) >= start + 12:       # float field -> NaN / inf / huge, re-signed
+        offset = start + 4 * int(rng.integers(0, (len(base) - start - 8) // 4))
         struct.pack_into("<f", base, offset, float(rng.choice([np.nan, np.inf, -np.inf,
                                                                 3e38, -1.0, 2.0])))
         return resign(base)

@@ -1,20 +1,20 @@
 """The V2V wire format: CoCMT query messages and late-fusion box messages as bytes.
 
-A CAV's message for one frame is a *record*: a fixed header, a body of whole items
-(queries or boxes) in column blocks, and a CRC-32. It travels in one of two layouts:
+A CAV's message for one frame is a set of *records*, each a header, a body of whole
+items (queries or boxes) in column blocks, and a check value. It travels in one of
+three layouts:
 
-* ``per_fragment`` (the default): the items are split over several records, each no
-  larger than the MTU and each carrying the full header, so every fragment that
-  arrives decodes on its own and the ego fuses the queries it holds.
-* ``whole_message``: one record cut into byte chunks behind a 10-byte chunk header;
-  one lost chunk loses the message (what the peers do; kept for comparison).
+* ``per_fragment`` (the default): the items are split over compact records, each no
+  larger than the MTU and each carrying what it needs to be fused alone (sender,
+  frame, time, pose, its items' positions), so every fragment that arrives decodes on
+  its own and the ego fuses the queries it holds.
+* ``whole_message``: one full record cut into byte chunks behind a 10-byte chunk
+  header; one lost chunk loses the message (what the peers do; kept for comparison).
+* ``message``: one full record, unfragmented (``encode``/``decode``).
 
-An unfragmented record (``encode``/``decode``) is the ``message`` layout.
-
-Byte layout (version 1, little-endian)
+Byte layout (version 2, little-endian)
 --------------------------------------
-Record (types 1 = query message, 2 = box message, 4 = query fragment, 5 = box
-fragment), 84 bytes of overhead::
+Full record (types 1 = query message, 2 = box message), 88 bytes of overhead::
 
     off size type     field
       0    1 u8       magic 0xC7
@@ -24,67 +24,107 @@ fragment), 84 bytes of overhead::
       4    4 u32      message id (chosen by the sender, unique per sender and message)
       8    4 u32      agent id
      12    4 u32      frame
-     16    2 u16      k: items in the whole message
-     18    2 u16      first: index of this record's first item (0 for a message)
-     20    2 u16      n: items in this record (n = k for a message)
+     16    2 u16      k: items in the message
+     18    2 u16      first: 0
+     20    2 u16      n: k
      22    2 u16      width D of a query feature (boxes: 7)
      24    8 f64      timestamp_s, sim time of capture
      32   48 f32[3,4] pose rows 0..2, sender sensor frame -> world (row 3 is 0 0 0 1)
      80    .          body, n items
-    -4     4 u32      zlib.crc32 of every preceding byte
+    -8     8 u32[2]   Fletcher-64 of every preceding byte: sum1, then sum2
 
-Query body, column blocks (float32 blocks first, so every float32 block starts on a
+Compact fragment (the ``per_fragment`` layout), 31 bytes of overhead::
+
+    off size type     field
+      0    1 u8       tag: 0xD0 | box << 2 | precision (0xD: a version 2 fragment;
+                      box 1 for boxes, which are fp32; bit 3 reserved, 0)
+      1    2 u16      message id mod 65,536
+      3    1 u8       agent id (0..255)
+      4    2 u16      frame mod 65,536 (the message id tells wrapped frames apart)
+      6    4 u32      timestamp, whole milliseconds of sim time (49 days)
+     10    4 u32      k (bits 0-11) | first (bits 12-23) | n (bits 24-31): items in
+                      the message (<= 4,095), index of this fragment's first item,
+                      items in this fragment (<= 255; 0 only when k is 0)
+     14    9 i24[3]   sensor position x, y, z, millimetres (|x| <= 8,388.607 m)
+     23    6 i16[3]   yaw, pitch, roll (Z-Y'-X''), units of 2 pi / 65,536 rad
+     29    .          body, n items; the width D follows from its length and n
+    -2     2 u16      CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) of every preceding byte
+
+Bodies, column blocks (float32 blocks first, so every float32 block starts on a
 4-byte boundary whatever n and D are)::
 
-    int8 only: scales  n   x f32   per-query scale, feature = int8 x scale
-               centres n x 3 f32   metres, sender sensor frame
-               scores  n   x f32   foreground probability in [0, 1]
-               features n x D      f32 (fp32), f16 (fp16) or i8 (int8)
+    queries, int8 only: scales  n   x f32   per-query scale, feature = int8 x scale
+                        centres n x 3 f32   metres, sender sensor frame
+                        scores  n   x f32   foreground probability in [0, 1]
+                        features n x D      f32 (fp32), f16 (fp16) or i8 (int8)
+    boxes:              boxes   n x 7 f32   x, y, z, l, w, h, yaw, sender frame
+                        scores  n   x f32
 
 Centres and scores stay float32 at every precision: fp16 would round a centre 60 m
 away to 3 cm, and together they are 16 of a query's 1,040 bytes. A fp32 query is
-1,040 B, fp16 528 B, int8 276 B. Box body: boxes n x 7 f32 (x, y, z, l, w, h, yaw,
-sender frame), then scores n x f32; 32 B per box.
+1,040 B, fp16 528 B, int8 276 B; a box 32 B.
 
-Whole-message chunk (type 3), 10 bytes of header, no checksum of its own (the CRC of
-the record it carries checks the reassembled bytes)::
+Whole-message chunk (type 3), 10 bytes of header, no check value of its own (the
+Fletcher-64 of the record it carries checks the reassembled bytes)::
 
       0    1 u8   magic 0xC7
       1    1 u8   version << 4 | 3
       2    4 u32  message id
       6    2 u16  index
       8    2 u16  count
-     10    .      bytes [index * (mtu - 10), ...) of the encoded record
+     10    .      bytes [index * (mtu - 10), ...) of the encoded full record
 
-The pose travels as float32 (0.5 mm at 8 km from the origin, 1e-7 in rotation) so
-that a per-fragment header stays small; the decoder returns it as float64.
+What the compact fragment rounds, and why it may
+------------------------------------------------
+Position to the millimetre (error <= 0.5 mm per axis; float32 itself steps by 1 mm at
+8 km). Each angle to 2 pi / 65,536 = 9.6e-5 rad (error <= 4.8e-5 rad); the rotation
+rebuilt from the three is exactly orthonormal and within 1.5e-4 rad of the sent one,
+so a point 60 m away moves at most 60 x 1.44e-4 + 0.9e-3 = 9.5 mm (2.9 mm + 0.9 mm for
+the yaw-only poses of a flat road network). The timestamp to the millisecond (SUMO
+steps are whole milliseconds, so no error there). The frame and message id wrap at
+65,536; the decoder returns them modulo 65,536. Messages that do not fit (a sender
+beyond +-8.39 km, an agent id above 255, k above 4,095) raise PacketError and must
+travel ``whole_message``. The full record keeps float32 poses (0.5 mm at 8 km, 1e-7
+in rotation) and a float64 timestamp.
+
+Check values. The compact fragment's CRC-16 detects every burst of up to 16 bits and
+every odd number of flipped bits, and misses random corruption with p ~ 1.5e-5; a
+32-bit check would cost 2 of the 31 bytes that keep per-fragment overhead under 3 %,
+and every packet already passed the 802.11p frame's CRC-32, so this one guards the
+end-to-end path (transport, reassembly, splices). The full record's Fletcher-64 (two
+sums of the little-endian 32-bit words modulo 2^32 - 1, the last word zero-padded)
+misses random corruption with p ~ 2^-64 and detects every change within two adjacent
+words, except a word turning from 0x00000000 into 0xFFFFFFFF or back (an all-ones
+float32 word is a NaN, which the value checks catch). It is used instead of CRC-32
+because zlib's CRC-32 runs at ~3 GB/s here and sat twice on a 52 KB message's
+encode + decode path; the Fletcher sums vectorise (a numba kernel, 2-3x faster).
 
 Sizes for 50 fp32 queries (416,000 bit of payload, MTU 1,398 B): whole-message
-419,712 bit in 38 packets (+0.89 %); per-fragment 449,600 bit in 50 packets (+8.08 %,
-of which 2.69 % is framing and 5.38 % the timestamp and pose that let every fragment
-decode alone). :func:`encoded_bits` gives the exact figure for any k, precision,
-layout and MTU, and :func:`fit_k` the largest k within a budget.
+419,744 bit in 38 packets (+0.90 %); per-fragment 428,400 bit in 50 packets (+2.98 %).
+:func:`encoded_bits` gives the exact figure for any k, precision, layout and MTU, and
+:func:`fit_k` the largest k within a budget.
 
 Checks: :func:`decode` and :class:`Reassembler` raise only PacketError. Lengths are
 compared with the header before anything is allocated; k, D and the chunk count are
-bounded; the CRC is checked before any value is read; then the values themselves
-(finite, scores in [0, 1], a rigid pose, non-negative scales and box sizes). The
-reassembler checks headers and CRCs as packets arrive and the values of a message's
-fragments together in ``finish`` (one pass per message, not per fragment), dropping
-only the fragments whose values fail.
+bounded; the check value is verified before any value is read; then the values
+themselves (finite, scores in [0, 1], a rigid pose, non-negative scales and box
+sizes). The reassembler (cosim/reassembly.py) checks headers and check values as
+packets arrive and the values of a message's fragments together in ``finish``.
 """
 
 from __future__ import annotations
 
+import binascii
 import functools
 import math
 import struct
-import zlib
 
 from dataclasses import dataclass
 from typing import Literal, NamedTuple, Union
 
 import numpy as np
+
+from numba import njit
 
 from cosim.errors import PacketError
 
@@ -92,23 +132,36 @@ Precision = Literal["fp32", "fp16", "int8"]
 Layout = Literal["per_fragment", "whole_message", "message"]
 Kind = Literal["query", "box"]
 
-VERSION = 1
+VERSION = 2
 MAGIC = 0xC7
+FRAGMENT_TAG = 0xD0            # high nibble of a compact fragment's first byte
 DEFAULT_MTU_BYTES = 1398       # GeoNetworking payload limit
 HEADER_BYTES = 80
-CRC_BYTES = 4
-RECORD_OVERHEAD_BYTES = HEADER_BYTES + CRC_BYTES
+CHECK_BYTES = 8
+RECORD_OVERHEAD_BYTES = HEADER_BYTES + CHECK_BYTES
+FRAGMENT_HEADER_BYTES = 29
+FRAGMENT_CHECK_BYTES = 2
+FRAGMENT_OVERHEAD_BYTES = FRAGMENT_HEADER_BYTES + FRAGMENT_CHECK_BYTES
 CHUNK_HEADER_BYTES = 10
-CONTEXT_BYTES = 8 + 48         # timestamp + pose: the sender context every record repeats
+MAX_FRAGMENT_ITEMS = 0xFF      # n is 8 bits
+MAX_FRAGMENTED_K = 0xFFF       # k and first are 12 bits
+MAX_FRAGMENT_AGENT = 0xFF
+POSITION_STEP_M = 1e-3
+ANGLE_STEP_RAD = 2 * math.pi / 65536
+MAX_POSITION_M = (2**23 - 1) * POSITION_STEP_M
 BOX_DIM = 7
 
-_T_QUERY, _T_BOX, _T_CHUNK, _T_QUERY_FRAG, _T_BOX_FRAG = 1, 2, 3, 4, 5
+_T_QUERY, _T_BOX, _T_CHUNK = 1, 2, 3
+_T_QUERY_FRAG, _T_BOX_FRAG = 6, 7        # Header.rtype of compact fragments (not on the wire)
 _PRECISIONS: tuple[Precision, ...] = ("fp32", "fp16", "int8")
 _FEATURE_DTYPE = {"fp32": np.dtype("<f4"), "fp16": np.dtype("<f2"), "int8": np.dtype("i1")}
 _HEADER = struct.Struct("<BBBBIIIHHHHd")    # up to and including timestamp_s (32 B)
+_FRAG = struct.Struct("<BHBHII")             # up to and including k | first | n (14 B)
 _CHUNK = struct.Struct("<BBIHH")
-_CRC = struct.Struct("<I")
+_CHECK = struct.Struct("<II")
+_CRC16 = struct.Struct("<H")
 _F4 = np.dtype("<f4")
+_U4 = np.dtype("<u4")
 _ORTHO_TOL = 1e-4
 _U16 = 0xFFFF
 _U32 = 0xFFFFFFFF
@@ -171,8 +224,9 @@ def item_bytes(kind: Kind = "query", precision: Precision = "fp32", width: int =
 
 def items_per_fragment(kind: Kind = "query", precision: Precision = "fp32", width: int = 256,
                        mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
-    """Whole items that fit one per-fragment record; 0 when the MTU cannot hold one."""
-    return max(0, (mtu_bytes - RECORD_OVERHEAD_BYTES) // item_bytes(kind, precision, width))
+    """Whole items that fit one compact fragment (at most 255); 0 when not even one does."""
+    fit = (mtu_bytes - FRAGMENT_OVERHEAD_BYTES) // item_bytes(kind, precision, width)
+    return max(0, min(MAX_FRAGMENT_ITEMS, fit))
 
 
 def fragment_count(k: int, *, kind: Kind = "query", precision: Precision = "fp32",
@@ -197,12 +251,12 @@ def fragment_count(k: int, *, kind: Kind = "query", precision: Precision = "fp32
 def encoded_bits(k: int, *, kind: Kind = "query", precision: Precision = "fp32",
                  width: int = 256, layout: Layout = "per_fragment",
                  mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
-    """Exact bits on the wire for a message of k items: every header, chunk and CRC."""
+    """Exact bits on the wire for a message of k items: every header, chunk and check."""
     body = k * item_bytes(kind, precision, width)
     count = fragment_count(k, kind=kind, precision=precision, width=width, layout=layout,
                            mtu_bytes=mtu_bytes)
     if layout == "per_fragment":
-        return 8 * (count * RECORD_OVERHEAD_BYTES + body)
+        return 8 * (count * FRAGMENT_OVERHEAD_BYTES + body)
     if layout == "whole_message":
         return 8 * (RECORD_OVERHEAD_BYTES + body + count * CHUNK_HEADER_BYTES)
     return 8 * (RECORD_OVERHEAD_BYTES + body)
@@ -217,10 +271,13 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
     wins, so spare bandwidth buys fidelity; otherwise the one carrying the most items
     (the earlier on a tie), since a missing query costs more AP than a coarse one.
     Returns (k, precision, bits). When not even an empty message fits, returns
-    (0, precisions[0], 0): send nothing.
+    (0, precisions[0], 0): send nothing. In the ``per_fragment`` layout k is at most
+    4,095, what a compact fragment can number.
     """
     if not precisions:
         raise ValueError("precisions must name at least one precision")
+    if layout == "per_fragment":
+        k_max = min(k_max, MAX_FRAGMENTED_K)
     best: tuple[int, Precision, int] | None = None
     for precision in precisions:
         def bits(k: int) -> int:
@@ -245,7 +302,117 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
     return best if best is not None else (0, precisions[0], 0)
 
 
-# ---------------------------------------------------------------- encoding
+# ---------------------------------------------------------------- check values
+
+_M32 = np.uint64(0xFFFFFFFF)
+_BLOCK_WORDS = 1 << 15       # per block the u64 sums stay below 2^63
+
+
+@njit(cache=True, nogil=True)
+def _fletcher_kernel(words):                # pragma: no cover - compiled
+    """Fletcher-64 sums (mod 2^32 - 1) of uint32 words, blockwise.
+
+    Over a block of L words, sum2 gains L x sum1 (before the block) plus
+    sum_j (L - j) w_j = L x sum_j w_j - sum_j j w_j: two plain reductions, which the
+    compiler vectorises, rather than the serial running sum of the definition.
+    """
+    u = np.uint64
+    sum1, sum2 = u(0), u(0)
+    for i in range(0, len(words), _BLOCK_WORDS):
+        block = words[i:i + _BLOCK_WORDS]
+        size = u(len(block))
+        total, weighted = u(0), u(0)
+        for j in range(len(block)):
+            w = u(block[j])
+            total += w
+            weighted += u(j) * w
+        sum2 = (sum2 + size * sum1 + size * total - weighted) % _M32
+        sum1 = (sum1 + total) % _M32
+    return sum1, sum2
+
+
+@njit(cache=True, nogil=True)
+def _finite_kernel(words):                  # pragma: no cover - compiled
+    """True when no float32 bit pattern among ``words`` is NaN or infinite: adding
+    2^23 to the exponent bits carries into bit 31 exactly when they are all set."""
+    flags = np.uint32(0)
+    for j in range(len(words)):
+        flags |= (words[j] & np.uint32(0x7F800000)) + np.uint32(0x00800000)
+    return (flags & np.uint32(0x80000000)) == 0
+
+
+@njit(cache=True, nogil=True)
+def _probability_kernel(words):             # pragma: no cover - compiled
+    """True when every float32 bit pattern is a number in [0, 1] (-0.0 included)."""
+    ok = True
+    for j in range(len(words)):
+        ok &= (words[j] <= np.uint32(0x3F800000)) | (words[j] == np.uint32(0x80000000))
+    return ok
+
+
+@njit(cache=True, nogil=True)
+def _scan_kernel(words, float_lo, float_hi, score_lo, score_hi):   # pragma: no cover
+    """One call per full record: Fletcher-64 of every word, whether the float32 words
+    [float_lo, float_hi) are finite and the scores [score_lo, score_hi) probabilities."""
+    sum1, sum2 = _fletcher_kernel(words)
+    return (sum1, sum2, _finite_kernel(words[float_lo:float_hi]),
+            _probability_kernel(words[score_lo:score_hi]))
+
+
+def _tail(sums: tuple[int, int], view: memoryview) -> tuple[int, int]:
+    """Fold the zero-padded last partial word of ``view`` into Fletcher sums."""
+    sum1, sum2 = int(sums[0]), int(sums[1])
+    if len(view) % 4:
+        sum1 = (sum1 + int.from_bytes(view[len(view) // 4 * 4:], "little")) % 0xFFFFFFFF
+        sum2 = (sum2 + sum1) % 0xFFFFFFFF
+    return sum1, sum2
+
+
+def fletcher64(data: bytes | bytearray | memoryview) -> tuple[int, int]:
+    """(sum1, sum2) of Fletcher-64 over ``data`` as little-endian 32-bit words, the last
+    partial word zero-padded."""
+    view = memoryview(data).cast("B")
+    return _tail(_fletcher_kernel(np.frombuffer(view, _U4, len(view) // 4)), view)
+
+
+def _scan(view: memoryview, floats: tuple[int, int], scores: tuple[int, int]
+          ) -> tuple[tuple[int, int], str]:
+    """(Fletcher sums, "" or what is wrong with the values) of a full record's bytes
+    before its check value; ``floats`` and ``scores`` are word ranges."""
+    s1, s2, finite, probabilities = _scan_kernel(np.frombuffer(view, _U4, len(view) // 4),
+                                                 *floats, *scores)
+    problem = ("" if finite else "a float value is not finite") or \
+        ("" if probabilities else "scores are not probabilities in [0, 1]")
+    return _tail((s1, s2), view), problem
+
+
+def _value_words(rtype: int, precision: Precision, n: int, width: int
+                 ) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Word ranges of a full record's float32 values that travel verbatim (all of a
+    fp32 body; scales, centres and scores otherwise) and of its scores."""
+    at = HEADER_BYTES // 4
+    if rtype == _T_BOX:
+        return (at, at + 8 * n), (at + 7 * n, at + 8 * n)
+    lead = n if precision == "int8" else 0
+    floats = 4 * n + (n * width if precision == "fp32" else lead)
+    return (at, at + floats), (at + lead + 3 * n, at + lead + 4 * n)
+
+
+def _finite(array: np.ndarray) -> bool:
+    """Exact: every element of a float array is finite."""
+    if array.dtype == _F4 and array.flags.c_contiguous:
+        return bool(_finite_kernel(array.reshape(-1).view(_U4)))
+    return bool(np.isfinite(array).all())
+
+
+def _crc16(*parts) -> int:
+    crc = 0xFFFF
+    for part in parts:
+        crc = binascii.crc_hqx(part, crc)
+    return crc
+
+
+# ---------------------------------------------------------------- poses
 
 
 def _check_pose(pose: np.ndarray) -> bool:
@@ -265,21 +432,89 @@ def _check_pose(pose: np.ndarray) -> bool:
     return True
 
 
-def _context(msg: Packet) -> tuple[int, int, float, bytes]:
+def _compact_pose(pose: np.ndarray) -> bytes:
+    """15 bytes of a checked rigid pose: position in mm (i24), Z-Y'-X'' angles (i16)."""
+    r = pose.tolist()
+    if max(abs(r[0][3]), abs(r[1][3]), abs(r[2][3])) > MAX_POSITION_M:
+        raise PacketError(f"a sender position beyond +-{MAX_POSITION_M:.3f} m cannot travel "
+                          f"per fragment: use the whole_message layout")
+    pitch = math.asin(max(-1.0, min(1.0, -r[2][0])))
+    if math.hypot(r[0][0], r[1][0]) > 1e-9:
+        yaw, roll = math.atan2(r[1][0], r[0][0]), math.atan2(r[2][1], r[2][2])
+    else:                            # pitch +-90 deg: only yaw -+ roll is defined; roll = 0
+        yaw, roll = math.atan2(-r[0][1], r[1][1]), 0.0
+    out = b"".join(round(r[i][3] / POSITION_STEP_M).to_bytes(3, "little", signed=True)
+                   for i in range(3))
+    angles = [(round(a / ANGLE_STEP_RAD) + 32768) % 65536 - 32768 for a in (yaw, pitch, roll)]
+    return out + struct.pack("<hhh", *angles)
+
+
+@functools.lru_cache(maxsize=256)
+def _pose_of_compact(raw: bytes) -> np.ndarray:
+    """The float64 pose of 15 compact bytes; every value decodes to a rigid transform."""
+    x, y, z = (int.from_bytes(raw[3 * i:3 * i + 3], "little", signed=True) * POSITION_STEP_M
+               for i in range(3))
+    yaw, pitch, roll = (a * ANGLE_STEP_RAD for a in struct.unpack_from("<hhh", raw, 9))
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    pose = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, x],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, y],
+                     [-sp, cp * sr, cp * cr, z],
+                     [0.0, 0.0, 0.0, 1.0]])
+    pose.flags.writeable = False
+    return pose
+
+
+@functools.lru_cache(maxsize=256)
+def _pose_of_full(raw: bytes) -> np.ndarray:
+    """The checked float64 pose of 48 header bytes; cached, as a message's chunks share it."""
+    pose = np.zeros((4, 4))
+    pose[:3] = np.frombuffer(raw, _F4, 12).reshape(3, 4)           # (3, 4) rows of the pose
+    pose[3, 3] = 1.0
+    if not _check_pose(pose):
+        raise PacketError("pose is not a finite rigid transform")
+    pose.flags.writeable = False
+    return pose
+
+
+# ---------------------------------------------------------------- encoding
+
+
+@functools.lru_cache(maxsize=256)
+def _pose_bytes(raw: bytes) -> tuple[bytes, bytes | None]:
+    """(48 B float32 rows, 15 B compact form or None when out of its range) of a
+    float64 pose given as its 128 bytes; cached, as a sender's pose recurs per method."""
+    pose = np.frombuffer(raw, np.float64).reshape(4, 4)
+    if not _check_pose(pose):
+        raise PacketError("pose must be a finite rigid 4x4 transform")
+    try:
+        compact = _compact_pose(pose)
+    except PacketError:
+        compact = None
+    return pose[:3].astype(_F4).tobytes(), compact
+
+
+def _context(msg: Packet) -> tuple[int, int, float, tuple[bytes, bytes | None]]:
     """Validated (agent, frame, timestamp, pose bytes) of a message about to be encoded."""
     if not (0 <= int(msg.agent_id) <= _U32 and 0 <= int(msg.frame) <= _U32):
         raise PacketError("agent_id and frame must fit an unsigned 32-bit integer")
     ts = float(msg.timestamp_s)
     if not (math.isfinite(ts) and ts >= 0.0):
         raise PacketError(f"timestamp_s must be finite and >= 0, got {ts!r}")
-    pose = np.asarray(msg.pose, dtype=np.float64)
-    if not _check_pose(pose):
+    try:
+        pose = np.ascontiguousarray(msg.pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PacketError("pose must be a finite rigid 4x4 transform") from None
+    if pose.shape != (4, 4):
         raise PacketError("pose must be a finite rigid 4x4 transform")
-    return int(msg.agent_id), int(msg.frame), ts, pose[:3].astype(_F4).tobytes()
+    return int(msg.agent_id), int(msg.frame), ts, _pose_bytes(pose.tobytes())
 
 
-def _blocks(msg: Packet, precision: Precision) -> tuple[int, int, list[np.ndarray]]:
-    """(type, width, column blocks with k rows each) of a validated message."""
+def _blocks(msg: Packet, precision: Precision, scanned: bool = False
+            ) -> tuple[int, int, list[np.ndarray]]:
+    """(type, width, column blocks with k rows each) of a validated message. With
+    ``scanned``, the float32 blocks that travel verbatim are left for the scan of the
+    encoded record to check (one pass instead of one per block)."""
     if isinstance(msg, BoxPacket):
         if precision != "fp32":
             raise ValueError("box messages travel at fp32 only")
@@ -288,9 +523,10 @@ def _blocks(msg: Packet, precision: Precision) -> tuple[int, int, list[np.ndarra
         if boxes.ndim != 2 or boxes.shape[1] != BOX_DIM or scores.shape != (len(boxes),):
             raise PacketError(f"boxes must be (n, 7) with scores (n,), got {boxes.shape}, "
                               f"{scores.shape}")
-        if not (np.isfinite(boxes).all() and (boxes[:, 3:6] >= 0).all()):
+        if not ((scanned or _finite(boxes)) and (boxes[:, 3:6] >= 0).all()):
             raise PacketError("boxes must be finite with non-negative sizes")
-        _check_scores(scores)
+        if not scanned:
+            _check_scores(scores)
         return _T_BOX, BOX_DIM, [boxes, scores]
     if precision not in _FEATURE_DTYPE:
         raise ValueError(f"unknown precision {precision!r} (accepted: {', '.join(_PRECISIONS)})")
@@ -300,11 +536,16 @@ def _blocks(msg: Packet, precision: Precision) -> tuple[int, int, list[np.ndarra
     if queries.ndim != 2 or centres.shape != (len(queries), 3) or scores.shape != (len(queries),):
         raise PacketError(f"queries (k, D), centres (k, 3), scores (k,) expected, got "
                           f"{queries.shape}, {centres.shape}, {scores.shape}")
-    if not (_finite(queries) and _finite(centres)):
-        raise PacketError("queries and centres must be finite")
-    _check_scores(scores)
+    if not scanned:
+        if not _finite(centres):
+            raise PacketError("centres must be finite")
+        _check_scores(scores)
     if precision == "fp32":
+        if not (scanned or _finite(queries)):
+            raise PacketError("queries must be finite")
         return _T_QUERY, queries.shape[1], [centres, scores, queries]
+    if not _finite(queries):
+        raise PacketError("queries must be finite")
     if precision == "fp16":
         if queries.size and np.abs(queries).max() > 65504.0:
             raise PacketError("a query feature exceeds the fp16 range")
@@ -317,45 +558,51 @@ def _blocks(msg: Packet, precision: Precision) -> tuple[int, int, list[np.ndarra
 
 
 def _check_scores(scores: np.ndarray) -> None:
-    # min/max are NaN when any score is, and NaN fails both comparisons
-    if scores.size and not (scores.min() >= 0.0 and scores.max() <= 1.0):
+    if scores.dtype == _F4 and scores.flags.c_contiguous:
+        ok = _probability_kernel(scores.view(_U4))
+    else:          # min/max are NaN when any score is, and NaN fails both comparisons
+        ok = not scores.size or (scores.min() >= 0.0 and scores.max() <= 1.0)
+    if not ok:
         raise PacketError("scores must be probabilities in [0, 1]")
 
 
-def _finite(array: np.ndarray) -> bool:
-    return bool(np.isfinite(array).all())
+def _bytes_of(block: np.ndarray) -> memoryview:
+    return memoryview(block.reshape(-1).view(np.uint8))   # C-contiguous blocks: no copy
 
 
-def _record(rtype: int, precision: Precision, message_id: int, context: tuple, k: int,
-            first: int, width: int, blocks: list[np.ndarray]) -> bytes:
-    """One record of the rows ``blocks`` hold (already sliced to this record)."""
-    agent, frame, ts, pose_bytes = context
-    header = _HEADER.pack(MAGIC, VERSION << 4 | rtype, _PRECISIONS.index(precision), 0,
-                          message_id, agent, frame, k, first, len(blocks[0]), width,
-                          ts) + pose_bytes
-    parts = [header, *(memoryview(np.ascontiguousarray(b)).cast("B") for b in blocks if b.nbytes)]
-    crc = 0
-    for part in parts:
-        crc = zlib.crc32(part, crc)
-    parts.append(_CRC.pack(crc))
-    return b"".join(parts)              # the one copy of the body
-
-
-def _prepare(msg: Packet, precision: Precision, message_id: int):
+def _prepare(msg: Packet, precision: Precision, message_id: int, scanned: bool = False):
     if not 0 <= message_id <= _U32:
         raise ValueError("message_id must fit an unsigned 32-bit integer")
     context = _context(msg)
-    rtype, width, blocks = _blocks(msg, precision)
+    rtype, width, blocks = _blocks(msg, precision, scanned)
     k = len(blocks[0])
     if k > _U16 or width > _U16:
         raise PacketError(f"k = {k} and D = {width} must each be at most {_U16}")
     return context, rtype, width, blocks, k
 
 
+def _full_record(rtype: int, precision: Precision, message_id: int, context: tuple, k: int,
+                 width: int, blocks: list[np.ndarray]) -> bytes:
+    agent, frame, ts, (pose_bytes, _) = context
+    at = HEADER_BYTES
+    out = bytearray(at + sum(b.nbytes for b in blocks) + CHECK_BYTES)
+    _HEADER.pack_into(out, 0, MAGIC, VERSION << 4 | rtype, _PRECISIONS.index(precision), 0,
+                      message_id, agent, frame, k, 0, k, width, ts)
+    out[32:at] = pose_bytes
+    for block in blocks:
+        out[at:at + block.nbytes] = _bytes_of(block)
+        at += block.nbytes
+    sums, problem = _scan(memoryview(out)[:at], *_value_words(rtype, precision, k, width))
+    if problem:
+        raise PacketError(f"cannot encode: {problem}")
+    _CHECK.pack_into(out, at, *sums)
+    return bytes(out)
+
+
 def encode(msg: Packet, precision: Precision = "fp32", *, message_id: int = 0) -> bytes:
-    """One unfragmented record (the ``message`` layout), read back by :func:`decode`."""
-    context, rtype, width, blocks, k = _prepare(msg, precision, message_id)
-    return _record(rtype, precision, message_id, context, k, 0, width, blocks)
+    """One unfragmented full record (the ``message`` layout), read back by :func:`decode`."""
+    context, rtype, width, blocks, k = _prepare(msg, precision, message_id, scanned=True)
+    return _full_record(rtype, precision, message_id, context, k, width, blocks)
 
 
 def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEFAULT_MTU_BYTES,
@@ -368,24 +615,42 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
     """
     if layout == "message":
         return [encode(msg, precision, message_id=message_id)]
-    context, rtype, width, blocks, k = _prepare(msg, precision, message_id)
+    context, rtype, width, blocks, k = _prepare(msg, precision, message_id,
+                                                scanned=layout == "whole_message")
     kind: Kind = "box" if rtype == _T_BOX else "query"
     count = fragment_count(k, kind=kind, precision=precision, width=width, layout=layout,
                            mtu_bytes=mtu_bytes)
     if count > _U16:
         raise ValueError(f"{count} fragments exceed the {_U16} a message may have")
     if layout == "whole_message":
-        record = _record(rtype, precision, message_id, context, k, 0, width, blocks)
+        record = _full_record(rtype, precision, message_id, context, k, width, blocks)
         room = mtu_bytes - CHUNK_HEADER_BYTES
         return [_CHUNK.pack(MAGIC, VERSION << 4 | _T_CHUNK, message_id, i, count)
                 + record[i * room:(i + 1) * room] for i in range(count)]
     if layout != "per_fragment":
         raise ValueError(f"unknown layout {layout!r}")
+    agent, frame, ts, (_, pose_bytes) = context
+    if pose_bytes is None:
+        raise PacketError(f"a sender position beyond +-{MAX_POSITION_M:.3f} m cannot travel "
+                          f"per fragment: use the whole_message layout")
+    if agent > MAX_FRAGMENT_AGENT or k > MAX_FRAGMENTED_K:
+        raise PacketError(f"agent id {agent} (<= {MAX_FRAGMENT_AGENT}) or k = {k} "
+                          f"(<= {MAX_FRAGMENTED_K}) does not fit a compact fragment: use the "
+                          f"whole_message layout")
+    ts_ms = round(ts * 1000.0)
+    if ts_ms > _U32:
+        raise PacketError(f"timestamp {ts} s does not fit a compact fragment")
+    tag = FRAGMENT_TAG | (4 if rtype == _T_BOX else 0) | _PRECISIONS.index(precision)
     per = items_per_fragment(kind, precision, width, mtu_bytes)
-    ftype = _T_BOX_FRAG if rtype == _T_BOX else _T_QUERY_FRAG
-    return [_record(ftype, precision, message_id, context, k, first, width,
-                    [b[first:first + per] for b in blocks])
-            for first in range(0, max(k, 1), per)]
+    packets = []
+    for first in range(0, max(k, 1), per):
+        n = min(per, k - first)
+        header = _FRAG.pack(tag, message_id & _U16, agent, frame & _U16, ts_ms,
+                            k | first << 12 | n << 24) + pose_bytes
+        parts = [header, *(_bytes_of(b[first:first + n]) for b in blocks if b.nbytes)]
+        parts.append(_CRC16.pack(_crc16(*parts)))
+        packets.append(b"".join(parts))
+    return packets
 
 
 # ---------------------------------------------------------------- decoding
@@ -402,7 +667,11 @@ def _as_view(data: object) -> memoryview:
 
 class Header(NamedTuple):
     """The checked header of a record. ``context`` is the bytes every record of one
-    message repeats (all but first and n), compared to match fragments."""
+    message repeats (all but first and n), compared to match fragments; the body
+    lies in bytes [body_start, body_stop) of the record. ``value_error`` is None for a
+    compact fragment (its values are checked with its message's other fragments);
+    for a full record, whose float32 values the check-value pass also read, it is ""
+    or what is wrong with them, raised when the body is read."""
 
     rtype: int
     precision: Precision
@@ -415,6 +684,10 @@ class Header(NamedTuple):
     width: int
     timestamp_s: float
     context: bytes
+    pose: np.ndarray
+    body_start: int
+    body_stop: int
+    value_error: str | None = None
 
     @property
     def is_box(self) -> bool:
@@ -427,12 +700,14 @@ class Header(NamedTuple):
 
 def read_header(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
                 max_width: int = 1024) -> Header:
-    """Every check of a record but its body's values: limits, lengths, CRC, time, pose."""
+    """Every check of a record but its body's values: limits, lengths, check value, pose."""
     view = _as_view(data)
+    if len(view) and view[0] >> 4 == FRAGMENT_TAG >> 4:
+        return _read_fragment_header(view, max_items, max_width)
     size = len(view)
     if size < RECORD_OVERHEAD_BYTES:
         raise PacketError(f"truncated: {size} B is shorter than the {RECORD_OVERHEAD_BYTES} B "
-                          f"header and checksum")
+                          f"header and check value")
     magic, vt, pcode, flags, mid, agent, frame, k, first, n, width, ts = \
         _HEADER.unpack_from(view, 0)
     if magic != MAGIC:
@@ -440,89 +715,127 @@ def read_header(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
     if vt >> 4 != VERSION:
         raise PacketError(f"version {vt >> 4} is not the supported {VERSION}")
     rtype = vt & 0x0F
-    if rtype not in (_T_QUERY, _T_BOX, _T_QUERY_FRAG, _T_BOX_FRAG):
+    if rtype not in (_T_QUERY, _T_BOX):
         raise PacketError(f"packet type {rtype} is not a record")
     if pcode >= len(_PRECISIONS) or flags != 0:
         raise PacketError(f"bad precision {pcode} or flags {flags}")
     precision = _PRECISIONS[pcode]
-    is_box = rtype in (_T_BOX, _T_BOX_FRAG)
+    is_box = rtype == _T_BOX
     if is_box and (precision != "fp32" or width != BOX_DIM):
         raise PacketError("a box record must be fp32 with width 7")
     if k > max_items or width > max_width:
         raise PacketError(f"k = {k} or D = {width} exceeds the limits {max_items} / {max_width}")
-    if first + n > k or (rtype in (_T_QUERY, _T_BOX) and (first != 0 or n != k)):
-        raise PacketError(f"items [{first}, {first + n}) do not lie in a message of {k}")
+    if first != 0 or n != k:
+        raise PacketError(f"items [{first}, {first + n}) are not the message's {k}")
     per_item = item_bytes("box" if is_box else "query", precision, width)
     if size != RECORD_OVERHEAD_BYTES + n * per_item:
         raise PacketError(f"length {size} B does not match {n} items of {per_item} B")
-    (crc,) = _CRC.unpack_from(view, size - CRC_BYTES)
-    if zlib.crc32(view[:size - CRC_BYTES]) != crc:
+    sums, problem = _scan(view[:size - CHECK_BYTES], *_value_words(rtype, precision, n, width))
+    if sums != _CHECK.unpack_from(view, size - CHECK_BYTES):
         raise PacketError("checksum mismatch")
     if not (math.isfinite(ts) and ts >= 0.0):
         raise PacketError(f"timestamp {ts!r} is not a sim time")
+    pose = _pose_of_full(bytes(view[32:HEADER_BYTES]))
     context = bytes(view[1:18]) + bytes(view[22:HEADER_BYTES])
-    _pose(context[-48:])
-    return Header(rtype, precision, mid, agent, frame, k, first, n, width, ts, context)
+    return Header(rtype, precision, mid, agent, frame, k, first, n, width, ts, context, pose,
+                  HEADER_BYTES, size - CHECK_BYTES, problem)
 
 
-@functools.lru_cache(maxsize=256)
-def _pose(raw: bytes) -> np.ndarray:
-    """The checked float64 pose of 48 header bytes; cached, as every fragment repeats it."""
-    pose = np.zeros((4, 4))
-    pose[:3] = np.frombuffer(raw, _F4, 12).reshape(3, 4)           # (3, 4) rows of the pose
-    pose[3, 3] = 1.0
-    if not _check_pose(pose):
-        raise PacketError("pose is not a finite rigid transform")
-    return pose
+def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> Header:
+    size = len(view)
+    if size < FRAGMENT_OVERHEAD_BYTES:
+        raise PacketError(f"truncated: {size} B is shorter than the {FRAGMENT_OVERHEAD_BYTES} B "
+                          f"fragment header and check value")
+    tag, mid, agent, frame, ts_ms, kfn = _FRAG.unpack_from(view, 0)
+    is_box, pcode = bool(tag & 4), tag & 3
+    if tag & 8 or pcode >= len(_PRECISIONS) or (is_box and pcode):
+        raise PacketError(f"bad fragment tag 0x{tag:02X}")
+    precision = _PRECISIONS[pcode]
+    k, first, n = kfn & 0xFFF, kfn >> 12 & 0xFFF, kfn >> 24
+    if k > max_items:
+        raise PacketError(f"k = {k} exceeds the limit {max_items}")
+    if first + n > k or (n == 0 and k != 0):
+        raise PacketError(f"items [{first}, {first + n}) do not lie in a message of {k}")
+    body = size - FRAGMENT_OVERHEAD_BYTES
+    if is_box:
+        width = BOX_DIM
+        if body != n * item_bytes("box"):
+            raise PacketError(f"length {size} B does not match {n} boxes")
+    elif n == 0:
+        width = 0
+        if body:
+            raise PacketError(f"an empty fragment of {size} B")
+    else:
+        fixed, step = item_bytes("query", precision, 0), _FEATURE_DTYPE[precision].itemsize
+        per_item = body // n
+        width = (per_item - fixed) // step
+        if body % n or per_item < fixed or (per_item - fixed) % step or width > max_width:
+            raise PacketError(f"length {size} B is not {n} queries of a width <= {max_width}")
+    (crc,) = _CRC16.unpack_from(view, size - FRAGMENT_CHECK_BYTES)
+    if _crc16(view[:size - FRAGMENT_CHECK_BYTES]) != crc:
+        raise PacketError("checksum mismatch")
+    pose_bytes = bytes(view[14:FRAGMENT_HEADER_BYTES])
+    context = bytes(view[:10]) + struct.pack("<HH", k, width) + pose_bytes
+    return Header(_T_BOX_FRAG if is_box else _T_QUERY_FRAG, precision, mid, agent, frame, k,
+                  first, n, width, ts_ms / 1000.0, context, _pose_of_compact(pose_bytes),
+                  FRAGMENT_HEADER_BYTES, size - FRAGMENT_CHECK_BYTES)
 
 
-def _body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
-    """Checked item arrays of records that each hold ``header.n`` items, joined in order.
+def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
+    """Checked, writable item arrays of records that each hold ``header.n`` items, joined
+    in order: [boxes, scores] or [centres, scores, queries].
 
-    The bodies stack into one (M, bytes) array, so a message of many fragments costs
-    a handful of numpy calls, not a handful per fragment.
+    The bodies are copied once into one buffer (M, bytes) and every array is a view
+    of it (one record) or one copy of a column of it (several records), so a message
+    of many fragments costs a handful of numpy calls, not a handful per fragment.
     """
     n, width, precision = header.n, header.width, header.precision
     rows = len(bodies)
-    joined = bodies[0] if rows == 1 else b"".join(bodies)
-    raw = np.frombuffer(joined, np.uint8).reshape(rows, -1)          # (M, body bytes)
+    scanned = header.value_error is not None and rows == 1
+    if scanned and header.value_error:
+        raise PacketError(header.value_error)
+    buffer = bytearray(bodies[0]) if rows == 1 else bytearray(b"".join(bodies))
+    raw = np.frombuffer(buffer, np.uint8).reshape(rows, -1)          # (M, body bytes)
 
-    def column(start: int, stop: int, dtype: np.dtype, shape: tuple[int, ...],
-               copy: bool = True) -> np.ndarray:
-        """Items' bytes [start, stop) of every record as one array; a writable copy
-        unless ``copy`` is False (then possibly a read-only view of the input)."""
-        block = raw[:, start:stop]
-        block = block.copy() if copy else np.ascontiguousarray(block)
-        return block.view(dtype).reshape(rows * n, *shape)
+    def block(start: int, stop: int, dtype: np.dtype) -> np.ndarray:
+        """Bytes [start, stop) of every body as (M, values): a view for one record."""
+        part = raw[:, start:stop]
+        return (part if rows == 1 else np.ascontiguousarray(part)).view(dtype)
 
     if header.is_box:
         cut = 4 * BOX_DIM * n
-        boxes, scores = column(0, cut, _F4, (BOX_DIM,)), column(cut, cut + 4 * n, _F4, ())
-        if not (_finite(boxes) and (not boxes.size or boxes[:, 3:6].min() >= 0)):
+        boxes = block(0, cut, _F4).reshape(rows * n, BOX_DIM)
+        scores = block(cut, cut + 4 * n, _F4).reshape(rows * n)
+        if not ((scanned or _finite(boxes)) and (not boxes.size or boxes[:, 3:6].min() >= 0)):
             raise PacketError("boxes must be finite with non-negative sizes")
-        _decoded_scores(scores)
+        if not scanned:
+            _decoded_scores(scores)
         return [boxes, scores]
     lead = n if precision == "int8" else 0          # the int8 scales come first
-    floats = raw[:, :4 * (lead + 4 * n)].copy().view(_F4)           # (M, 4n or 5n)
-    if not _finite(floats):
-        raise PacketError("a scale, centre or score is not finite")
-    scales = floats[:, :n].reshape(-1) if lead else None
-    if scales is not None and scales.size and scales.min() < 0:
-        raise PacketError("int8 scales must be non-negative")
-    centres = floats[:, lead:lead + 3 * n].reshape(rows * n, 3)
-    scores = floats[:, lead + 3 * n:].reshape(rows * n)
     at = 4 * (lead + 4 * n)
-    if precision == "fp32":
-        queries = column(at, raw.shape[1], _F4, (width,))
-    else:                                # the conversion to float32 makes the copy
-        queries = column(at, raw.shape[1], _FEATURE_DTYPE[precision], (width,),
-                         copy=False).astype(_F4)
-    if scales is not None:
-        with np.errstate(over="ignore"):      # a scale near the maximum: caught as non-finite
-            queries *= scales[:, None]
-    if not _finite(queries):                  # NaN/inf codes, an int8 scale near the maximum
-        raise PacketError("a query feature is not finite")
-    _decoded_scores(scores)
+    if precision == "fp32":                         # every word of the body is a float32
+        floats = raw.view(_F4)                      # (M, 4n + nD)
+        if not (scanned or _finite(floats)):
+            raise PacketError("a centre, score or query feature is not finite")
+        queries = floats[:, 4 * n:].reshape(rows * n, width)
+    else:
+        floats = block(0, at, _F4)                  # (M, 4n or 5n)
+        if not (scanned or _finite(floats)):
+            raise PacketError("a scale, centre or score is not finite")
+        if lead and n and floats[:, :n].min() < 0:
+            raise PacketError("int8 scales must be non-negative")
+        # the conversion to float32 makes the copy
+        queries = block(at, raw.shape[1], _FEATURE_DTYPE[precision]).reshape(
+            rows * n, width).astype(_F4)
+        if lead:
+            with np.errstate(over="ignore"):   # a scale near the maximum: caught as non-finite
+                queries *= floats[:, :n].reshape(rows * n, 1)
+        if not _finite(queries):            # NaN/inf codes, an int8 scale near the maximum
+            raise PacketError("a query feature is not finite")
+    centres = floats[:, lead:lead + 3 * n].reshape(rows * n, 3)
+    scores = floats[:, lead + 3 * n:lead + 4 * n].reshape(rows * n)
+    if not scanned:
+        _decoded_scores(scores)
     return [centres, scores, queries]
 
 
@@ -533,33 +846,35 @@ def _decoded_scores(scores: np.ndarray) -> None:
         raise PacketError("scores are not probabilities in [0, 1]") from None
 
 
-def _packet(header: Header, arrays: list[np.ndarray]) -> Packet:
-    pose = _pose(header.context[-48:]).copy()
+def packet_of(header: Header, arrays: list[np.ndarray]) -> Packet:
+    """The packet a header and its checked arrays describe (pose copied: caller's to keep)."""
+    pose = header.pose.copy()
     if header.is_box:
         return BoxPacket(header.agent_id, header.frame, header.timestamp_s, pose, *arrays)
     return QueryPacket(header.agent_id, header.frame, header.timestamp_s, pose, arrays[2],
                        arrays[0], arrays[1], header.precision)
 
 
-def _body(view: memoryview) -> memoryview:
-    return view[HEADER_BYTES:len(view) - CRC_BYTES]
+def body_of(header: Header, view: memoryview) -> memoryview:
+    return view[header.body_start:header.body_stop]
 
 
 def decode_record(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
                   max_width: int = 1024) -> tuple[Header, Packet]:
-    """Check and read one record (message or per-fragment); raises only PacketError."""
+    """Check and read one record (full or compact fragment); raises only PacketError."""
     view = _as_view(data)
     header = read_header(view, max_items=max_items, max_width=max_width)
-    return header, _packet(header, _body_arrays(header, [_body(view)]))
+    return header, packet_of(header, body_arrays(header, [body_of(header, view)]))
 
 
 def decode(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
            max_width: int = 1024) -> Packet:
     """Read an unfragmented message from :func:`encode`; raises only PacketError."""
-    header, packet = decode_record(data, max_items=max_items, max_width=max_width)
+    view = _as_view(data)
+    header = read_header(view, max_items=max_items, max_width=max_width)
     if not header.is_message:
         raise PacketError("a per-fragment record, not a whole message: use a Reassembler")
-    return packet
+    return packet_of(header, body_arrays(header, [body_of(header, view)]))
 
 
 def read_chunk(data: bytes | bytearray | memoryview) -> tuple[int, int, int, bytes]:
@@ -576,10 +891,12 @@ def read_chunk(data: bytes | bytearray | memoryview) -> tuple[int, int, int, byt
 
 
 def packet_type(data: bytes | bytearray | memoryview) -> str:
-    """``"chunk"`` or ``"record"`` from the first two bytes; PacketError for anything else."""
+    """``"chunk"`` or ``"record"`` from the first bytes; PacketError for anything else."""
     view = _as_view(data)
     if len(view) < 2:
         raise PacketError("truncated: no header")
+    if view[0] >> 4 == FRAGMENT_TAG >> 4:
+        return "record"
     magic, vt = view[0], view[1]
     if magic != MAGIC:
         raise PacketError(f"bad magic 0x{magic:02X}")
@@ -588,226 +905,8 @@ def packet_type(data: bytes | bytearray | memoryview) -> str:
     return "chunk" if vt & 0x0F == _T_CHUNK else "record"
 
 
-# ---------------------------------------------------------------- reassembly
+from cosim.reassembly import Received, Reassembler, reassemble  # noqa: E402  (re-exported)
 
-
-@dataclass(frozen=True, eq=False)
-class Received:
-    """What the ego holds of one message after a frame's fragments arrived.
-
-    ``packet`` is None when nothing of it can be fused (a whole message with a chunk
-    missing, or bytes that failed their checks: ``error`` says which). ``indices``
-    (n,) gives each held item's position in the sender's message, so the ego knows
-    which of the sender's top-k it holds. ``k`` and ``expected`` (fragments the
-    sender sent) are None where the arrived bytes do not tell. ``rejected`` counts
-    fragments whose header and CRC passed but whose values did not (NaN, a score
-    outside [0, 1]): dropped here, not in ``add``.
-    """
-
-    sender: int
-    message_id: int
-    layout: Literal["per_fragment", "whole_message", "message"]
-    packet: Packet | None
-    indices: np.ndarray
-    k: int | None
-    fragments: int
-    expected: int | None
-    duplicates: int
-    rejected: int = 0
-    error: str | None = None
-
-    @property
-    def complete(self) -> bool:
-        return self.packet is not None and self.k == len(self.indices)
-
-
-class _Chunks:
-    def __init__(self, count: int):
-        self.count = count
-        self.parts: dict[int, bytes] = {}
-        self.bytes = 0
-        self.duplicates = 0
-
-
-class _Pieces:
-    def __init__(self, header: Header):
-        self.header = header
-        self.held = bytearray(header.k)                  # 1 at item positions received
-        self.records: dict[int, tuple[Header, memoryview]] = {}
-        self.duplicates = 0
-
-
-_NO_ITEMS = np.zeros(0, dtype=np.int64)
-
-
-class Reassembler:
-    """Collects the packets of many messages in any order, with duplicates and gaps.
-
-    Messages are told apart by (sender, message id); ``sender`` comes from the
-    transport (the key a packet arrived on). ``add`` raises PacketError for a packet
-    that is malformed or contradicts what already arrived of its message, and keeps
-    what it had; ``finish`` decodes and hands over every open message and starts
-    afresh. Memory is bounded by the limits, never by a length field in the input.
-    """
-
-    def __init__(self, *, max_items: int = 1024, max_width: int = 1024,
-                 max_messages: int = 1024, max_fragments: int = 4096,
-                 max_message_bytes: int = 8_000_000):
-        self.max_items = max_items
-        self.max_width = max_width
-        self.max_messages = max_messages
-        self.max_fragments = max_fragments
-        self.max_message_bytes = max_message_bytes
-        self._open: dict[tuple[int, int], _Chunks | _Pieces | tuple[Header, memoryview]] = {}
-
-    def add(self, data: bytes | bytearray | memoryview, sender: int = 0) -> None:
-        view = _as_view(data)
-        if packet_type(view) == "chunk":
-            self._add_chunk(view, sender)
-        else:
-            view = _as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
-            self._add_record(read_header(view, max_items=self.max_items,
-                                         max_width=self.max_width), view, sender)
-
-    def _slot(self, key: tuple[int, int]) -> None:
-        if key not in self._open and len(self._open) >= self.max_messages:
-            raise PacketError(f"more than {self.max_messages} messages open at once")
-
-    def _add_chunk(self, view: memoryview, sender: int) -> None:
-        mid, index, count, part = read_chunk(view)
-        if count > self.max_fragments:
-            raise PacketError(f"a message of {count} chunks exceeds {self.max_fragments}")
-        key = (sender, mid)
-        self._slot(key)
-        state = self._open.setdefault(key, _Chunks(count))
-        if not isinstance(state, _Chunks) or state.count != count:
-            raise PacketError(f"chunk {index}/{count} contradicts message {mid} of sender "
-                              f"{sender}")
-        if index in state.parts:
-            if state.parts[index] != part:
-                raise PacketError(f"chunk {index} of message {mid} arrived twice, different")
-            state.duplicates += 1
-            return
-        if state.bytes + len(part) > self.max_message_bytes:
-            raise PacketError(f"message {mid} grows past {self.max_message_bytes} B")
-        state.parts[index] = part
-        state.bytes += len(part)
-
-    def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
-        key = (sender, header.message_id)
-        self._slot(key)
-        known = self._open.get(key)
-        if header.is_message:
-            if known is None:
-                self._open[key] = (header, view)
-            elif not (isinstance(known, tuple) and known[1] == view):
-                raise PacketError(f"message {header.message_id} of sender {sender} arrived "
-                                  f"twice, different")
-            return
-        state = known if known is not None else self._open.setdefault(key, _Pieces(header))
-        if not isinstance(state, _Pieces) or state.header.context != header.context:
-            raise PacketError(f"fragment of message {header.message_id} contradicts its "
-                              f"earlier fragments")
-        if header.first in state.records and state.records[header.first][0].n == header.n:
-            state.duplicates += 1
-            return
-        first, stop = header.first, header.first + header.n
-        if any(state.held[first:stop]):
-            raise PacketError(f"fragment items [{first}, {stop}) overlap items already held")
-        state.held[first:stop] = b"\x01" * header.n
-        state.records[header.first] = (header, view)
-
-    def finish(self) -> list[Received]:
-        """Every open message, ordered by (sender, message id); the reassembler empties."""
-        out = [self._result(key, state) for key, state in sorted(self._open.items(),
-                                                                  key=lambda kv: kv[0])]
-        self._open.clear()
-        return out
-
-    def _result(self, key: tuple[int, int], state) -> Received:
-        sender, mid = key
-        if isinstance(state, tuple):
-            try:
-                header, packet = decode_record(state[1], max_items=self.max_items,
-                                               max_width=self.max_width)
-            except PacketError as exc:
-                return Received(sender, mid, "message", None, _NO_ITEMS, state[0].k, 1, 1, 0,
-                                1, str(exc))
-            return Received(sender, mid, "message", packet, np.arange(header.k), header.k, 1, 1, 0)
-        if isinstance(state, _Chunks):
-            return self._whole(sender, mid, state)
-        return self._pieces(sender, mid, state)
-
-    def _whole(self, sender: int, mid: int, state: _Chunks) -> Received:
-        got = len(state.parts)
-        if got < state.count:
-            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
-                            state.count, state.duplicates)
-        blob = b"".join(state.parts[i] for i in range(state.count))
-        try:
-            header, packet = decode_record(blob, max_items=self.max_items,
-                                           max_width=self.max_width)
-            if not header.is_message or header.message_id != mid:
-                raise PacketError("the chunks do not carry their message")
-        except PacketError as exc:
-            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
-                            state.count, state.duplicates, 0, str(exc))
-        return Received(sender, mid, "whole_message", packet, np.arange(header.k), header.k,
-                        got, state.count, state.duplicates)
-
-    def _pieces(self, sender: int, mid: int, state: _Pieces) -> Received:
-        records = [state.records[first] for first in sorted(state.records)]
-        try:
-            arrays = _joined(records)
-            kept = records
-            rejected = 0
-        except PacketError:          # some record's values are bad: find and drop it
-            kept = []
-            for header, view in records:
-                try:
-                    _body_arrays(header, [_body(view)])
-                    kept.append((header, view))
-                except PacketError:
-                    pass
-            rejected = len(records) - len(kept)
-            if not kept:
-                return Received(sender, mid, "per_fragment", None, _NO_ITEMS, state.header.k,
-                                len(records), None, state.duplicates, rejected,
-                                "no fragment passed its checks")
-            try:
-                arrays = _joined(kept)
-            except PacketError as exc:     # cannot happen: every check is per item
-                return Received(sender, mid, "per_fragment", None, _NO_ITEMS, state.header.k,
-                                len(records), None, state.duplicates, rejected, str(exc))
-        indices = np.concatenate([np.arange(h.first, h.first + h.n) for h, _ in kept])
-        return Received(sender, mid, "per_fragment", _packet(state.header, arrays), indices,
-                        state.header.k, len(records), None, state.duplicates, rejected)
-
-
-def _joined(records: list[tuple[Header, memoryview]]) -> list[np.ndarray]:
-    """Item arrays of a message's records in rank order: runs of equal n stack at once."""
-    parts: list[list[np.ndarray]] = []
-    start = 0
-    while start < len(records):
-        stop = start
-        n = records[start][0].n
-        while stop < len(records) and records[stop][0].n == n:
-            stop += 1
-        header = records[start][0]
-        parts.append(_body_arrays(header, [_body(v) for _, v in records[start:stop]]))
-        start = stop
-    if len(parts) == 1:
-        return parts[0]
-    return [np.concatenate(column) for column in zip(*parts)]
-
-
-def reassemble(packets, *, sender: int = 0, **limits) -> tuple[list[Received], int]:
-    """Reassemble one sender's packets; returns (messages, packets rejected as malformed)."""
-    reassembler = Reassembler(**limits)
-    rejected = 0
-    for data in packets:
-        try:
-            reassembler.add(data, sender)
-        except PacketError:
-            rejected += 1
-    return reassembler.finish(), rejected
+__all__ = ["BoxPacket", "QueryPacket", "Received", "Reassembler", "PacketError", "decode",
+           "encode", "encoded_bits", "fit_k", "fragment", "fragment_count", "item_bytes",
+           "items_per_fragment", "reassemble"]

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import math
 import struct
-import zlib
 
 import numpy as np
 import pytest
@@ -54,32 +54,42 @@ def test_paper_payload_and_fp32_query_size():
 def test_whole_message_overhead_within_one_percent():
     bits = codec.encoded_bits(50, layout="whole_message")
     assert bits <= 416_000 * 1.01
-    # 84 B of record header and CRC, 10 B per chunk, ceil(52,084 / 1,388) = 38 chunks
-    assert bits == 8 * (52_000 + 84 + 38 * 10)
+    # 88 B of record header and check value, 10 B per chunk, ceil(52,088 / 1,388) = 38
+    assert bits == 8 * (52_000 + 88 + 38 * 10)
 
 
-def test_per_fragment_carries_one_fp32_query_per_fragment():
+def test_per_fragment_overhead_within_three_percent():
     assert codec.items_per_fragment("query", "fp32", 256, 1398) == 1
     assert codec.fragment_count(50, layout="per_fragment") == 50
-    assert codec.encoded_bits(50, layout="per_fragment") == 8 * 50 * (1040 + 84)
+    bits = codec.encoded_bits(50, layout="per_fragment")
+    assert bits == 8 * 50 * (1040 + 31)
+    assert bits - 416_000 <= 0.03 * 416_000
+    packets = codec.fragment(make_queries(50), layout="per_fragment")
+    assert [len(p) for p in packets] == [1071] * 50
 
 
-@settings(max_examples=60, deadline=None)
+def test_a_fragment_holds_at_most_255_items():
+    assert codec.items_per_fragment("query", "int8", 1, 65535) == 255
+    assert codec.fragment_count(600, precision="int8", width=1, mtu_bytes=65535) == 3
+
+
+@settings(max_examples=150, deadline=None)
 @given(k=st.integers(0, 120), width=st.integers(1, 300),
        precision=st.sampled_from(["fp32", "fp16", "int8"]),
        layout=st.sampled_from(["per_fragment", "whole_message", "message"]),
-       mtu=st.integers(1100, 4000))
-def test_encoded_bits_is_exact(k, width, precision, layout, mtu):
-    msg = make_queries(k, width, seed=k)
-    if layout == "per_fragment" and codec.items_per_fragment("query", precision, width, mtu) == 0:
+       mtu=st.integers(100, 4000), boxes=st.booleans())
+def test_encoded_bits_is_exact(k, width, precision, layout, mtu, boxes):
+    msg = make_boxes(k, seed=k) if boxes else make_queries(k, width, seed=k)
+    kind, precision, width = ("box", "fp32", 7) if boxes else ("query", precision, width)
+    if layout == "per_fragment" and codec.items_per_fragment(kind, precision, width, mtu) == 0:
         with pytest.raises(ValueError):
             codec.fragment(msg, precision, mtu_bytes=mtu, layout=layout)
         return
     packets = codec.fragment(msg, precision, mtu_bytes=mtu, layout=layout)
     assert all(len(p) <= mtu for p in packets) or layout == "message"
     assert 8 * sum(map(len, packets)) == codec.encoded_bits(
-        k, precision=precision, width=width, layout=layout, mtu_bytes=mtu)
-    assert len(packets) == codec.fragment_count(k, precision=precision, width=width,
+        k, kind=kind, precision=precision, width=width, layout=layout, mtu_bytes=mtu)
+    assert len(packets) == codec.fragment_count(k, kind=kind, precision=precision, width=width,
                                                 layout=layout, mtu_bytes=mtu)
 
 
@@ -101,11 +111,16 @@ def test_fit_k_is_the_largest_k_that_fits(budget, k_max, layout, precisions):
 
 def test_fit_k_prefers_fidelity_when_all_queries_fit():
     assert codec.fit_k(1e7, 50, precisions=("fp32", "int8"))[:2] == (50, "fp32")
-    # 25 fp16 fragments of two queries: 25 x (84 + 2 x 528) B = 228,000 bit; fp32 holds 25
+    # 25 fp16 fragments of two queries: 25 x (31 + 2 x 528) B = 217,400 bit; fp32 holds 26
     k, precision, bits = codec.fit_k(230_000, 50, precisions=("fp32", "fp16", "int8"))
-    assert (k, precision, bits) == (50, "fp16", 228_000)
-    assert codec.fit_k(230_000, 50, precisions=("fp32",))[0] == 230_000 // 8 // 1124
-    assert codec.fit_k(416_000, 50)[0] == 46  # headers cost four fp32 queries at 0.416 Mb
+    assert (k, precision, bits) == (50, "fp16", 217_400)
+    assert codec.fit_k(230_000, 50, precisions=("fp32",))[0] == 230_000 // 8 // 1071 == 26
+    assert codec.fit_k(416_000, 50)[0] == 48  # headers cost two fp32 queries at 0.416 Mb
+
+
+def test_fit_k_stays_within_what_a_fragment_can_number():
+    assert codec.fit_k(1e12, 10_000, width=1)[0] == codec.MAX_FRAGMENTED_K
+    assert codec.fit_k(1e12, 10_000, width=1, layout="whole_message")[0] == 10_000
 
 
 # ---------------------------------------------------------------- round trips
@@ -145,22 +160,187 @@ def test_box_messages_refuse_reduced_precision():
         codec.encode(make_boxes(3), "fp16")
 
 
+# ---------------------------------------------------------------- check values
+
+
+def fletcher64_reference(data: bytes) -> tuple[int, int]:
+    """Fletcher-64 by its definition: running sums of 32-bit LE words mod 2^32 - 1."""
+    data = data + bytes(-len(data) % 4)
+    sum1 = sum2 = 0
+    for i in range(0, len(data), 4):
+        sum1 = (sum1 + int.from_bytes(data[i:i + 4], "little")) % 0xFFFFFFFF
+        sum2 = (sum2 + sum1) % 0xFFFFFFFF
+    return sum1, sum2
+
+
+@pytest.mark.parametrize("size", [0, 1, 3, 4, 5, 1071, 52_088, 4 * 32768 - 1, 4 * 32768 + 6])
+def test_fletcher64_matches_its_definition(size):
+    data = np.random.default_rng(size).bytes(size)
+    assert codec.fletcher64(data) == fletcher64_reference(data)
+    ones = b"\xff" * size                  # the largest sums: no overflow in the kernel
+    assert codec.fletcher64(ones) == fletcher64_reference(ones)
+
+
+def test_crc16_is_ccitt_false():
+    assert codec._crc16(b"123456789") == 0x29B1          # the catalogue's check value
+    assert codec._crc16(b"1234", b"56789") == 0x29B1
+
+
+def flip_every_bit(data: bytes):
+    for i in range(8 * len(data)):
+        out = bytearray(data)
+        out[i // 8] ^= 1 << (i % 8)
+        yield bytes(out)
+
+
+def test_every_single_bit_error_is_caught():
+    record = codec.encode(make_queries(2, 4), "int8", message_id=3)
+    piece = codec.fragment(make_queries(2, 4), "fp16", mtu_bytes=60)[1]
+    for bad in flip_every_bit(record):
+        with pytest.raises(PacketError):
+            codec.decode(bad)
+    for bad in flip_every_bit(piece):
+        with pytest.raises(PacketError):
+            codec.read_header(bad)
+
+
+def test_bursts_of_up_to_16_bits_are_caught_in_a_fragment():
+    piece = codec.fragment(make_queries(1), layout="per_fragment")[0]
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        length = int(rng.integers(1, 17))
+        start = int(rng.integers(0, 8 * len(piece) - length + 1))
+        # a burst: first and last bits flipped, the ones between at random
+        bits = [0, length - 1] + [i for i in range(1, length - 1) if rng.random() < 0.5]
+        bad = bytearray(piece)
+        for b in set(bits):
+            bad[(start + b) // 8] ^= 1 << ((start + b) % 8)
+        with pytest.raises(PacketError):
+            codec.read_header(bytes(bad))
+
+
+# ---------------------------------------------------------------- compact fragments
+
+angles = st.floats(-math.pi, math.pi)
+
+
+def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    cy, sy, cp, sp, cr, sr = (math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch),
+                              math.cos(roll), math.sin(roll))
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return rz @ ry @ rx
+
+
+def one_fragment_alone(msg, precision="fp32", **kw):
+    (got,), rejected = codec.reassemble(codec.fragment(msg, precision, **kw)[:1])
+    assert rejected == 0
+    return got
+
+
+@settings(max_examples=200, deadline=None)
+@given(yaw=angles, pitch=st.one_of(st.floats(-math.pi / 2, math.pi / 2),
+                                   st.sampled_from([math.pi / 2, -math.pi / 2, 1.5707963])),
+       roll=angles, position=st.lists(st.floats(-8000, 8000), min_size=3, max_size=3))
+def test_compact_pose_error_is_bounded(yaw, pitch, roll, position):
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation(yaw, pitch, roll), position
+    msg = QueryPacket(1, 2, 0.5, pose, np.ones((1, 4), np.float32), np.zeros((1, 3), np.float32),
+                      np.ones(1, np.float32))
+    out = one_fragment_alone(msg).packet.pose
+    assert out.dtype == np.float64 and out.shape == (4, 4)
+    np.testing.assert_allclose(out[:3, :3] @ out[:3, :3].T, np.eye(3), atol=1e-12)
+    np.testing.assert_array_equal(out[3], [0, 0, 0, 1])
+    assert np.abs(out[:3, 3] - pose[:3, 3]).max() <= 0.5e-3 + 1e-9          # millimetres
+    assert np.abs(out[:3, :3] - pose[:3, :3]).max() <= 1.5e-4              # three angle steps
+    # what it costs a point 60 m away, in every direction: under a centimetre
+    directions = np.random.default_rng(0).standard_normal((64, 3))
+    points = 60 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    moved = np.linalg.norm((points @ out[:3, :3].T + out[:3, 3])
+                           - (points @ pose[:3, :3].T + pose[:3, 3]), axis=1)
+    assert moved.max() <= 9.5e-3
+
+
+@settings(max_examples=100, deadline=None)
+@given(yaw=angles, x=st.floats(-8000, 8000), y=st.floats(-8000, 8000))
+def test_compact_yaw_only_pose_moves_a_point_60m_away_by_under_3mm(yaw, x, y):
+    pose = pose_matrix(x, y, 1.9, yaw)
+    msg = QueryPacket(1, 2, 0.5, pose, np.ones((1, 4), np.float32), np.zeros((1, 3), np.float32),
+                      np.ones(1, np.float32))
+    out = one_fragment_alone(msg).packet.pose
+    far = np.array([60.0 * math.cos(0.3), 60.0 * math.sin(0.3), 0.0])
+    assert np.linalg.norm(out[:3, :3] @ far + out[:3, 3] - (pose[:3, :3] @ far + pose[:3, 3])) \
+        <= 60 * math.pi / 65536 + 0.9e-3
+
+
+def test_every_fragment_decodes_alone():
+    msg = make_queries(5, 32, agent=4, frame=9)
+    pieces = codec.fragment(msg, "fp16", mtu_bytes=200, message_id=8)
+    assert len(pieces) == 3                      # 2 + 2 + 1 queries of 80 B
+    reference = codec.decode(codec.encode(msg, "fp16"))
+    for i, piece in enumerate(pieces):
+        (got,), _ = codec.reassemble([piece], sender=4)
+        rows = np.arange(2 * i, min(5, 2 * i + 2))
+        np.testing.assert_array_equal(got.indices, rows)
+        assert (got.k, got.message_id, got.packet.agent_id, got.packet.frame) == (5, 8, 4, 9)
+        assert got.packet.timestamp_s == 12.3 and got.packet.precision == "fp16"
+        np.testing.assert_array_equal(got.packet.queries, reference.queries[rows])
+        np.testing.assert_array_equal(got.packet.centres, msg.centres[rows])
+
+
+def test_compact_fields_wrap_and_round_as_documented():
+    msg = QueryPacket(7, 70_000, 12.3004, pose_matrix(1.0, 2.0, 0.0, 0.1),
+                      np.ones((1, 8), np.float32), np.zeros((1, 3), np.float32),
+                      np.ones(1, np.float32))
+    (got,), _ = codec.reassemble(codec.fragment(msg, message_id=70_001))
+    assert got.message_id == 70_001 % 65_536 and got.packet.frame == 70_000 % 65_536
+    assert got.packet.timestamp_s == 12.3                 # whole milliseconds
+    whole = codec.decode(codec.encode(msg, message_id=70_001))
+    assert whole.frame == 70_000 and whole.timestamp_s == 12.3004      # the full header
+
+
+@pytest.mark.parametrize("change", ["agent", "far", "k"])
+def test_what_a_compact_fragment_cannot_carry_is_refused(change):
+    msg = make_queries(4096 if change == "k" else 2, 1)
+    if change == "agent":
+        msg = QueryPacket(256, 1, 0.0, msg.pose, msg.queries, msg.centres, msg.scores)
+    if change == "far":
+        msg = QueryPacket(1, 1, 0.0, pose_matrix(8400.0, 0.0, 0.0, 0.0), msg.queries,
+                          msg.centres, msg.scores)
+    with pytest.raises(PacketError, match="whole_message"):
+        codec.fragment(msg, layout="per_fragment")
+    chunks = codec.fragment(msg, layout="whole_message", mtu_bytes=65535)
+    (got,), _ = codec.reassemble(chunks, max_items=5000)
+    assert got.complete
+
+
 # ---------------------------------------------------------------- corruption
+
+
+def resign(data: bytes) -> bytes:
+    """Re-sign a tampered record so that only the checks behind the check value see it."""
+    if data and data[0] >> 4 == codec.FRAGMENT_TAG >> 4:
+        return data[:-2] + struct.pack("<H", codec._crc16(data[:-2])) if len(data) > 2 else data
+    return data[:-8] + struct.pack("<II", *codec.fletcher64(data[:-8])) if len(data) > 8 else data
+
+
+def patch(data: bytes, offset: int, fmt: str, value) -> bytes:
+    buf = bytearray(data)
+    struct.pack_into(fmt, buf, offset, value)
+    return resign(bytes(buf))
 
 
 def valid() -> bytes:
     return codec.encode(make_queries(4, 16), "int8", message_id=11)
 
 
-def with_crc(body: bytes) -> bytes:
-    """Re-sign a tampered record so that only the semantic checks can catch it."""
-    return body[:-4] + struct.pack("<I", zlib.crc32(body[:-4]))
+def valid_fragment() -> bytes:
+    return codec.fragment(make_queries(4, 16), "int8", mtu_bytes=110, message_id=11)[1]
 
 
-def patch(data: bytes, offset: int, fmt: str, value) -> bytes:
-    buf = bytearray(data)
-    struct.pack_into(fmt, buf, offset, value)
-    return with_crc(bytes(buf))
+def kfn(k: int, first: int, n: int) -> int:
+    return k | first << 12 | n << 24
 
 
 CORRUPTIONS = {
@@ -171,9 +351,10 @@ CORRUPTIONS = {
     "bad checksum": lambda b: b[:-1] + bytes([b[-1] ^ 1]),
     "flipped body bit": lambda b: b[:100] + bytes([b[100] ^ 0x10]) + b[101:],
     "wrong magic": lambda b: patch(b, 0, "<B", 0x00),
-    "wrong version": lambda b: patch(b, 1, "<B", 2 << 4 | 1),
-    "chunk type": lambda b: patch(b, 1, "<B", 1 << 4 | 3),
-    "unknown type": lambda b: patch(b, 1, "<B", 1 << 4 | 9),
+    "version 1": lambda b: patch(b, 1, "<B", 1 << 4 | 1),
+    "chunk type": lambda b: patch(b, 1, "<B", 2 << 4 | 3),
+    "unknown type": lambda b: patch(b, 1, "<B", 2 << 4 | 9),
+    "version 1 fragment type": lambda b: patch(b, 1, "<B", 2 << 4 | 4),
     "bad precision": lambda b: patch(b, 2, "<B", 7),
     "flags set": lambda b: patch(b, 3, "<B", 1),
     "k above max": lambda b: patch(patch(b, 16, "<H", 5000), 20, "<H", 5000),
@@ -190,6 +371,29 @@ CORRUPTIONS = {
     "score above 1": lambda b: patch(b, 144, "<f", 1.5),
 }
 
+# the fragment: int8, 16 wide, queries 2 and 3 of 36 B (scales at 29, centres 37, scores 61)
+FRAGMENT_CORRUPTIONS = {
+    "empty": lambda b: b"",
+    "truncated": lambda b: b[:-1],
+    "header only": lambda b: b[:20],
+    "oversized": lambda b: b + b"\0",
+    "bad checksum": lambda b: b[:-1] + bytes([b[-1] ^ 1]),
+    "flipped body bit": lambda b: b[:100] + bytes([b[100] ^ 0x10]) + b[101:],
+    "precision 3": lambda b: patch(b, 0, "<B", 0xD3),
+    "reserved tag bit": lambda b: patch(b, 0, "<B", 0xDA),
+    "box at int8": lambda b: patch(b, 0, "<B", 0xD6),
+    "box length": lambda b: patch(b, 0, "<B", 0xD4),
+    "k above max": lambda b: patch(b, 10, "<I", kfn(4000, 2, 2)),
+    "n above k": lambda b: patch(b, 10, "<I", kfn(4, 3, 2)),
+    "empty of a non-empty message": lambda b: resign(patch(b, 10, "<I", kfn(4, 0, 0))),
+    "length not n items": lambda b: patch(b, 10, "<I", kfn(8, 2, 5)),
+    "resigned shorter": lambda b: resign(b[:-3] + b[-2:]),
+    "NaN scale": lambda b: patch(b, 29, "<f", float("nan")),
+    "negative scale": lambda b: patch(b, 29, "<f", -1.0),
+    "NaN centre": lambda b: patch(b, 37, "<f", float("nan")),
+    "score above 1": lambda b: patch(b, 61, "<f", 1.5),
+}
+
 
 @pytest.mark.parametrize("name", sorted(CORRUPTIONS))
 def test_every_corruption_is_a_packet_error(name):
@@ -201,16 +405,31 @@ def test_every_corruption_is_a_packet_error(name):
         r.add(bad)
     except PacketError:
         return
-    # what passes the header and CRC (a re-typed chunk, re-signed bad values) yields nothing
+    # what passes the header and check value (a re-typed chunk, re-signed bad values)
+    # yields nothing
     got = r.finish()
     assert got and all(m.packet is None for m in got)
     assert name == "chunk type" or (got[0].rejected == 1 and got[0].error)
 
 
+@pytest.mark.parametrize("name", sorted(FRAGMENT_CORRUPTIONS))
+def test_every_fragment_corruption_is_a_packet_error(name):
+    bad = FRAGMENT_CORRUPTIONS[name](valid_fragment())
+    with pytest.raises(PacketError):
+        codec.decode(bad)
+    r = Reassembler()
+    try:
+        r.add(bad)
+    except PacketError:
+        return
+    (got,) = r.finish()            # header and CRC passed: the values fail in finish
+    assert got.packet is None and got.rejected == 1 and got.error
+
+
 def test_bad_values_drop_only_their_fragment():
-    pieces = codec.fragment(make_queries(3, 16), layout="per_fragment", mtu_bytes=200)
+    pieces = codec.fragment(make_queries(3, 16), layout="per_fragment", mtu_bytes=120)
     assert len(pieces) == 3
-    bad = patch(pieces[1], 80, "<f", float("nan"))     # re-signed: passes header and CRC
+    bad = patch(pieces[1], 29, "<f", float("nan"))     # re-signed: passes header and CRC
     (got,), rejected = codec.reassemble([pieces[0], bad, pieces[2]])
     assert rejected == 0 and got.rejected == 1 and list(got.indices) == [0, 2]
 
@@ -231,7 +450,7 @@ def test_non_bytes_input_is_a_packet_error():
 
 def test_a_huge_length_field_allocates_nothing():
     # a chunk claiming 65,535 parts of a message: only what arrived is stored
-    chunk = struct.pack("<BBIHH", codec.MAGIC, 1 << 4 | 3, 1, 0, 0xFFFF) + b"x" * 8
+    chunk = struct.pack("<BBIHH", codec.MAGIC, 2 << 4 | 3, 1, 0, 0xFFFF) + b"x" * 8
     r = Reassembler(max_fragments=0xFFFF)
     r.add(chunk)
     (got,) = r.finish()
@@ -339,13 +558,13 @@ SEEDS += codec.fragment(make_boxes(5), layout="per_fragment", mtu_bytes=150, mes
 @settings(max_examples=400, deadline=None)
 @given(seed=st.sampled_from(SEEDS), edits=st.lists(st.tuples(st.integers(0, 400),
                                                              st.integers(0, 255)), max_size=4),
-       cut=st.integers(0, 500), resign=st.booleans(), noise=st.binary(max_size=64))
-def test_mutated_packets_only_ever_raise_packet_error(seed, edits, cut, resign, noise):
+       cut=st.integers(0, 500), sign=st.booleans(), noise=st.binary(max_size=64))
+def test_mutated_packets_only_ever_raise_packet_error(seed, edits, cut, sign, noise):
     data = bytearray(seed[:cut] + noise if cut < len(seed) else seed)
     for offset, value in edits:
         if offset < len(data):
             data[offset] = value
-    data = with_crc(bytes(data)) if resign and len(data) > 4 else bytes(data)
+    data = resign(bytes(data)) if sign else bytes(data)
     try:
         codec.decode(data)
     except PacketError:
