@@ -130,7 +130,11 @@ def _train(args: argparse.Namespace) -> int:
         if key not in fields or key == "model":
             raise ConfigError(f"--option {key}: unknown training option "
                               f"(accepted: {', '.join(sorted(fields - {'model'}))})")
-        options[key] = value
+        default = getattr(TrainConfig(), key)
+        try:  # YAML reads "3e-4" as a string; the option's type decides
+            options[key] = type(default)(value) if not isinstance(default, bool) else bool(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"--option {key}={value!r}: expected a {type(default).__name__}") from None
     model = dict(parse_override(text) for text in args.model or [])
     cfg = TrainConfig(**options, model=model)
     path = train(cfg, [Path(d) for d in args.data], Path(args.out),
