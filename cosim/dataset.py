@@ -101,10 +101,10 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
                           index=index)
 
 
-def load_frame(path: Path) -> dict[str, np.ndarray]:
-    """One frame's arrays (see the module docstring)."""
+def load_frame(path: Path, keys: list[str] | None = None) -> dict[str, np.ndarray]:
+    """One frame's arrays (see the module docstring), or only ``keys`` of them."""
     with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+        return {k: data[k] for k in (data.files if keys is None else keys)}
 
 
 def _progress(total: int, enabled: bool):

@@ -36,6 +36,14 @@ class FrameStore:
     def frame(self, i: int) -> dict[str, np.ndarray]:
         return load_frame(self.files[i])
 
+    def agent_frame(self, i: int, agent: int | None = None) -> dict[str, np.ndarray]:
+        """Only what one agent's sample needs (a fifth of the decompression); ``agent=None``
+        picks nothing but the agent list, to choose one."""
+        keys = ["poses", "agent_ids", "world_boxes", "world_ids"]
+        if agent is not None:
+            keys += [f"points_{agent}", f"labels_{agent}"]
+        return load_frame(self.files[i], keys)
+
 
 def agent_targets(frame: dict[str, np.ndarray], agent: int, range_m: float,
                   min_points: int = 1) -> np.ndarray:

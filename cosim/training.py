@@ -151,8 +151,9 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     if cfg.stage == 1:
         clouds, targets = [], []
         for index in order:
-            frame = store.frame(int(index))
-            agent = int(rng.integers(len(frame["agent_ids"])))
+            agents = len(store.agent_frame(int(index))["agent_ids"])
+            agent = int(rng.integers(agents))
+            frame = store.agent_frame(int(index), agent)
             points, boxes = stage1_sample(frame, agent, range_m, rng if cfg.augment else None)
             clouds.append(torch.from_numpy(points))
             targets.append(torch.from_numpy(boxes).float())
