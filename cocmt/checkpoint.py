@@ -33,11 +33,19 @@ class Checkpoint:
     metadata: dict[str, Any]
 
 
-def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, Any] | None = None) -> None:
-    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint."""
+def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, Any] | None = None,
+                    *, half: bool = False) -> None:
+    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
+
+    ``half`` stores floating-point weights as float16 (half the size, for shipping);
+    loading always gives float32 weights.
+    """
     path = Path(path)
+    state = model.state_dict()
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     payload = {"format": FORMAT, "version": VERSION, "config": model.config.to_dict(),
-               "state_dict": model.state_dict(), "metadata": dict(metadata or {})}
+               "state_dict": state, "metadata": dict(metadata or {})}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -59,7 +67,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     try:
         config = ModelConfig.from_dict(payload["config"])
         model = build_model(config)
-        model.load_state_dict(payload["state_dict"], strict=True)
+        state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+        model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: inconsistent checkpoint ({exc})") from exc

@@ -62,3 +62,20 @@ def test_wrong_version_and_inconsistent_weights(tmp_path):
 
 def test_checkpoint_error_is_cocmt_own_type():
     assert CheckpointError.__module__ == "cocmt.checkpoint"
+
+
+def test_half_storage_halves_the_file_and_loads_as_float32(tmp_path):
+    from cocmt.checkpoint import load_checkpoint, save_checkpoint
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+
+    model = build_model(ModelConfig.tiny(), 1)
+    save_checkpoint(tmp_path / "full.pt", model)
+    save_checkpoint(tmp_path / "half.pt", model, half=True)
+    full, half = (tmp_path / "full.pt").stat().st_size, (tmp_path / "half.pt").stat().st_size
+    assert half < 0.6 * full
+    loaded = load_checkpoint(tmp_path / "half.pt").model.state_dict()
+    for key, value in model.state_dict().items():
+        assert loaded[key].dtype == value.dtype
+        if value.is_floating_point():
+            assert torch.allclose(loaded[key], value, rtol=1e-3, atol=1e-3)
