@@ -48,7 +48,8 @@ Compact fragment (the ``per_fragment`` layout), 31 bytes of overhead::
      14    9 i24[3]   sensor position x, y, z, millimetres (|x| <= 8,388.607 m)
      23    6 i16[3]   yaw, pitch, roll (Z-Y'-X''), units of 2 pi / 65,536 rad
      29    .          body, n items; the width D follows from its length and n
-    -2     2 u16      CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) of every preceding byte
+    -2     2 u16      CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, = binascii.crc_hqx)
+                      of every preceding byte
 
 Bodies, column blocks (float32 blocks first, so every float32 block starts on a
 4-byte boundary whatever n and D are)::
@@ -96,8 +97,11 @@ sums of the little-endian 32-bit words modulo 2^32 - 1, the last word zero-padde
 misses random corruption with p ~ 2^-64 and detects every change within two adjacent
 words, except a word turning from 0x00000000 into 0xFFFFFFFF or back (an all-ones
 float32 word is a NaN, which the value checks catch). It is used instead of CRC-32
-because zlib's CRC-32 runs at ~3 GB/s here and sat twice on a 52 KB message's
-encode + decode path; the Fletcher sums vectorise (a numba kernel, 2-3x faster).
+because zlib's CRC-32 runs at 2-4 GB/s here and sat twice on a 52 KB message's
+encode + decode path (capping it near 1 GB/s); the Fletcher sums vectorise (a numba
+kernel, 3-4x faster than zlib.crc32 here), and the same pass checks that the record's
+float32 values are finite and its scores probabilities. Both kernels compile once and
+are cached on disk by numba.
 
 Sizes for 50 fp32 queries (416,000 bit of payload, MTU 1,398 B): whole-message
 419,744 bit in 38 packets (+0.90 %); per-fragment 428,400 bit in 50 packets (+2.98 %).
@@ -114,7 +118,6 @@ packets arrive and the values of a message's fragments together in ``finish``.
 
 from __future__ import annotations
 
-import binascii
 import functools
 import math
 import struct
@@ -325,7 +328,7 @@ def _fletcher_kernel(words):                # pragma: no cover - compiled
         for j in range(len(block)):
             w = u(block[j])
             total += w
-            weighted += u(j) * w
+            weighted += u(np.uint32(j)) * w      # j < 2^15: a 32 x 32-bit multiply
         sum2 = (sum2 + size * sum1 + size * total - weighted) % _M32
         sum1 = (sum1 + total) % _M32
     return sum1, sum2
@@ -405,10 +408,56 @@ def _finite(array: np.ndarray) -> bool:
     return bool(np.isfinite(array).all())
 
 
+def _crc16_tables() -> np.ndarray:
+    """(8, 256) CRC-16/CCITT tables: row j is the CRC (init 0) of a byte followed by j
+    zero bytes, so eight bytes fold into the CRC at once (slicing-by-8)."""
+    tables = np.zeros((8, 256), np.uint16)
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = (crc << 1) ^ 0x1021 if crc & 0x8000 else crc << 1
+        tables[0, byte] = crc & 0xFFFF
+    for j in range(1, 8):
+        prev = tables[j - 1].astype(np.uint32)
+        tables[j] = ((prev << 8) & 0xFFFF) ^ tables[0][prev >> 8]
+    return tables
+
+
+_CRC_TABLES = _crc16_tables()
+
+
+@njit(cache=True, nogil=True)
+def _crc16_kernel(data, crc, t):            # pragma: no cover - compiled
+    """Continue CRC-16/CCITT (poly 0x1021, MSB first) over uint8 ``data``."""
+    u = np.uint32
+    c = u(crc)
+    n = len(data)
+    i = 0
+    while i + 8 <= n:
+        c = (u(t[7, (c >> 8) ^ data[i]]) ^ u(t[6, (c & 0xFF) ^ data[i + 1]])
+             ^ u(t[5, data[i + 2]]) ^ u(t[4, data[i + 3]]) ^ u(t[3, data[i + 4]])
+             ^ u(t[2, data[i + 5]]) ^ u(t[1, data[i + 6]]) ^ u(t[0, data[i + 7]]))
+        i += 8
+    while i < n:
+        c = ((c << 8) & u(0xFFFF)) ^ u(t[0, ((c >> 8) ^ data[i]) & 0xFF])
+        i += 1
+    return c
+
+
+@njit(cache=True, nogil=True)
+def _crc16_rows_kernel(rows, length, t):    # pragma: no cover - compiled
+    """CRC-16/CCITT-FALSE of bytes [0, length) of every row of a (M, size) uint8 array."""
+    out = np.empty(rows.shape[0], np.uint16)
+    for r in range(rows.shape[0]):
+        out[r] = _crc16_kernel(rows[r, :length], 0xFFFF, t)
+    return out
+
+
 def _crc16(*parts) -> int:
+    """CRC-16/CCITT-FALSE (init 0xFFFF) of the concatenated bytes-like ``parts``."""
     crc = 0xFFFF
     for part in parts:
-        crc = binascii.crc_hqx(part, crc)
+        crc = int(_crc16_kernel(np.frombuffer(part, np.uint8), crc, _CRC_TABLES))
     return crc
 
 
@@ -641,15 +690,33 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
     if ts_ms > _U32:
         raise PacketError(f"timestamp {ts} s does not fit a compact fragment")
     tag = FRAGMENT_TAG | (4 if rtype == _T_BOX else 0) | _PRECISIONS.index(precision)
+    header = np.frombuffer(_FRAG.pack(tag, message_id & _U16, agent, frame & _U16, ts_ms, 0)
+                           + pose_bytes, np.uint8)
     per = items_per_fragment(kind, precision, width, mtu_bytes)
-    packets = []
-    for first in range(0, max(k, 1), per):
-        n = min(per, k - first)
-        header = _FRAG.pack(tag, message_id & _U16, agent, frame & _U16, ts_ms,
-                            k | first << 12 | n << 24) + pose_bytes
-        parts = [header, *(_bytes_of(b[first:first + n]) for b in blocks if b.nbytes)]
-        parts.append(_CRC16.pack(_crc16(*parts)))
-        packets.append(b"".join(parts))
+    full, last = divmod(k, per)
+    groups = [(0, full, per)] if full else []           # (first item, fragments, n each)
+    if last or not k:
+        groups.append((full * per, 1, last))
+    packets: list[bytes] = []
+    for start, rows, n in groups:       # every fragment of a group at once, as (rows, size)
+        size = FRAGMENT_OVERHEAD_BYTES + n * item_bytes(kind, precision, width)
+        out = np.empty((rows, size), np.uint8)
+        out[:, :FRAGMENT_HEADER_BYTES] = header
+        firsts = start + n * np.arange(rows, dtype=np.uint32)
+        kfn = (k | firsts << 12 | n << 24).astype("<u4")
+        out[:, 10:14] = kfn.view(np.uint8).reshape(rows, 4)
+        at = FRAGMENT_HEADER_BYTES
+        for block in blocks:
+            if not block.nbytes:
+                continue
+            part = n * (block.nbytes // k)              # this block's bytes per fragment
+            out[:, at:at + part] = block[start:start + rows * n].reshape(-1).view(
+                np.uint8).reshape(rows, part)
+            at += part
+        crcs = _crc16_rows_kernel(out, size - FRAGMENT_CHECK_BYTES, _CRC_TABLES)
+        out[:, -FRAGMENT_CHECK_BYTES:] = crcs.astype("<u2").view(np.uint8).reshape(rows, 2)
+        data = out.tobytes()
+        packets += [data[i * size:(i + 1) * size] for i in range(rows)]
     return packets
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import binascii
 import math
 import struct
 
@@ -184,6 +185,10 @@ def test_fletcher64_matches_its_definition(size):
 def test_crc16_is_ccitt_false():
     assert codec._crc16(b"123456789") == 0x29B1          # the catalogue's check value
     assert codec._crc16(b"1234", b"56789") == 0x29B1
+    rng = np.random.default_rng(1)
+    for size in (0, 1, 7, 8, 9, 1069, 4000):                # slicing-by-8 and its tail
+        data = rng.bytes(size)
+        assert codec._crc16(data) == binascii.crc_hqx(data, 0xFFFF)
 
 
 def flip_every_bit(data: bytes):
