@@ -1,6 +1,6 @@
 """Wire format and channel: speed, and the exact bits a CoCMT message costs.
 
-Run: .venv/bin/python benchmarks/bench_codec.py
+Run: .venv/bin/python benchmarks/bench_codec.py [--baseline OLD_CODEC.py]
 Prints three tables:
 1. bits per message for 50 queries (D = 256) at each precision and layout, with the
    fragment count and the overhead over the payload (50 x 1,040 B = 416,000 bit at
@@ -11,13 +11,21 @@ Prints three tables:
    alone: zlib.crc32 (version 1's check, computed on encode and on decode) and
    Fletcher-64 (version 2's), timed in the same run since the machine is shared;
 3. channel decisions (fragment fates) per second for ego + 4 CAVs x 50 fragments.
+
+``--baseline`` times another codec module (e.g. an earlier version, written out with
+``git show REV:cosim/codec.py > /tmp/codec_old.py``) on the same message, interleaved
+with this one, and prints the ratio: on a shared machine only same-run ratios compare.
 """
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
+import sys
 import time
 import zlib
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -74,17 +82,36 @@ def sizes_table() -> None:
                   f"fp32/fp16/int8 -> k = {k:3d} at {precision} ({bits:,} bit)")
 
 
+def baseline_table(path: Path) -> None:
+    """Encode + decode of this codec and of the one at ``path``, alternating rounds."""
+    spec = importlib.util.spec_from_file_location("codec_baseline", path)
+    old = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = old              # its dataclasses look their module up
+    spec.loader.exec_module(old)
+    msg = message()
+    new_blob, old_blob = codec.encode(msg), old.encode(msg)
+    times = {"this": [], "baseline": []}
+    for _ in range(5):
+        times["this"].append(best_s(lambda: codec.decode(codec.encode(msg)), 200, 5))
+        times["baseline"].append(best_s(lambda: old.decode(old.encode(msg)), 200, 5))
+    this, base = min(times["this"]), min(times["baseline"])
+    print(f"\nencode + decode fp32, this codec vs {path} (alternating rounds, best)")
+    print(f"  this:     {this * 1e6:7.1f} us  {len(new_blob) / this / 1e6:6.0f} MB/s")
+    print(f"  baseline: {base * 1e6:7.1f} us  {len(old_blob) / base / 1e6:6.0f} MB/s")
+    print(f"  speed-up: {base / this:.2f}x")
+
+
 def speed_table() -> None:
     msg = message()
     blob = codec.encode(msg)
     mb = len(blob) / 1e6
-    print(f"\ncodec speed, one {len(blob):,} B message (MB/s of encoded bytes, best of 7)")
+    print(f"\ncodec speed, one {len(blob):,} B message (MB/s of encoded bytes, best round)")
     print(f"{'operation':>40} {'us/call':>9} {'MB/s':>8}")
     rows = []
     for precision in ("fp32", "fp16", "int8"):
-        enc = best_s(lambda: codec.encode(msg, precision), 1000)
-        data = codec.encode(msg, precision)
-        dec = best_s(lambda: codec.decode(data), 1000)
+        enc = best_s(lambda: codec.encode(msg, precision), 200, 25)   # short rounds: the
+        data = codec.encode(msg, precision)                           # best dodges others'
+        dec = best_s(lambda: codec.decode(data), 200, 25)             # load
         size = len(data) / 1e6
         rows += [(f"encode {precision}", enc, size), (f"decode {precision}", dec, size),
                  (f"encode + decode {precision}", enc + dec, size)]
@@ -94,8 +121,8 @@ def speed_table() -> None:
         back = best_s(lambda: codec.reassemble(packets), 300)
         rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
                  (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
-    crc = best_s(lambda: zlib.crc32(blob), 1000)
-    fletcher = best_s(lambda: codec.fletcher64(blob), 1000)
+    crc = best_s(lambda: zlib.crc32(blob), 200, 25)
+    fletcher = best_s(lambda: codec.fletcher64(blob), 200, 25)
     rows += [("check: zlib.crc32 (version 1)", crc, mb),
              ("check: Fletcher-64 (version 2)", fletcher, mb)]
     for name, seconds, size in rows:
@@ -131,6 +158,11 @@ def channel_table() -> None:
 
 
 if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", type=Path, help="another codec module to time against")
+    args = parser.parse_args()
     sizes_table()
     speed_table()
+    if args.baseline:
+        baseline_table(args.baseline)
     channel_table()
