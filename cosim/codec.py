@@ -972,8 +972,18 @@ def packet_type(data: bytes | bytearray | memoryview) -> str:
     return "chunk" if vt & 0x0F == _T_CHUNK else "record"
 
 
-from cosim.reassembly import Received, Reassembler, reassemble  # noqa: E402  (re-exported)
+_REASSEMBLY = ("Received", "Reassembler", "reassemble")
 
-__all__ = ["BoxPacket", "QueryPacket", "Received", "Reassembler", "PacketError", "decode",
-           "encode", "encoded_bits", "fit_k", "fragment", "fragment_count", "item_bytes",
-           "items_per_fragment", "reassemble"]
+
+def __getattr__(name: str):
+    """``codec.Reassembler`` and the rest of cosim/reassembly.py, imported on first use
+    (reassembly builds on this module, so it cannot be imported at the top)."""
+    if name in _REASSEMBLY:
+        from cosim import reassembly
+        return getattr(reassembly, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["BoxPacket", "QueryPacket", "PacketError", "decode", "encode", "encoded_bits",
+           "fit_k", "fragment", "fragment_count", "item_bytes", "items_per_fragment",
+           *_REASSEMBLY]
