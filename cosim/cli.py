@@ -70,7 +70,7 @@ def _run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario, _run_overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    result = run(scenario, out=out, seed=args.seed, progress=not args.quiet)
+    result = run(scenario, out=out, seed=args.seed, progress=not args.quiet, agents=args.agents)
     print(format_summary(result.summary))
     print(f"results in {result.directory}")
     return 0
@@ -86,6 +86,32 @@ def format_summary(summary: dict) -> str:
                      f"{m['mb_sent_per_message']:>9.3f}{m['mb_delivered_per_message']:>9.3f}"
                      f"{m['items_per_message']:>7.1f}{m['loss_share']:>7.1%}{m['late_share']:>7.1%}")
     return "\n".join(lines)
+
+
+def _agent(args: argparse.Namespace) -> int:
+    from cosim.agent import serve
+    from cosim.runner import load_model
+    from cosim.transport import Keys, LinkSpec
+
+    overrides = dict(parse_override(t) for t in args.set or [])
+    if args.bw is not None:
+        overrides["run.budget"] = args.bw
+    if args.frames is not None:
+        overrides["run.frames"] = args.frames
+    scenario = load_scenario(args.scenario, overrides)
+    problem = scenario.transport.endpoint_problem(args.connect)
+    if problem:
+        raise ConfigError(f"--connect: {problem}")
+    if not 1 <= args.slot < scenario.agents.max_agents:
+        raise ConfigError(f"--slot {args.slot}: CAV slots are 1..{scenario.agents.max_agents - 1}")
+    model, _ = load_model(scenario)
+    t = scenario.transport
+    spec = LinkSpec((args.connect,), t.mode, Keys(t.key_prefix, args.run_id),
+                    t.connect_timeout_s, max(t.sender_timeout_s, t.connect_timeout_s))
+    sent = serve(scenario, args.slot, spec, seed=scenario.seed if args.seed is None else args.seed,
+                 frames=scenario.run.frames, budget_bits=scenario.run.budget_bits, model=model)
+    print(f"slot {args.slot}: sent {sent} frames")
+    return 0
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -174,8 +200,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
+    p.add_argument("--agents", choices=("inline", "spawn", "external"), default="inline",
+                   help="CAVs in this process, one process each, or `cosim agent` elsewhere")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run)
+
+    p = scenario_command("agent", "serve one CAV slot of a run hosted elsewhere (--agents external)")
+    p.add_argument("--slot", type=int, required=True, help="CAV slot, 1 = nearest CAV")
+    p.add_argument("--connect", required=True, help="the run's hub endpoint (transport.listen)")
+    p.add_argument("--run-id", required=True, help="the run's transport.run_id")
+    p.add_argument("--bw")
+    p.add_argument("--frames", type=int)
+    p.add_argument("--seed", type=int, default=None)
+    p.set_defaults(func=_agent)
 
     p = scenario_command("sweep", "run a grid of budgets x loss rates, resumable")
     p.add_argument("--bw", required=True, help="comma-separated budgets, e.g. 0.05Mb,0.1Mb,0.5Mb")

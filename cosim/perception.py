@@ -67,6 +67,15 @@ class FramePerception:
     timings_s: dict = field(default_factory=dict, compare=False)
 
 
+def _not_computed(view, width: int) -> AgentPerception:
+    """An agent whose stage 1 runs in another process: only its pose is known here."""
+    return AgentPerception(
+        vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
+        queries=np.zeros((0, width), np.float32), centres=np.zeros((0, 3), np.float32),
+        scores=np.zeros(0, np.float32), boxes=np.zeros((0, 7)), box_scores=np.zeros(0),
+        points=len(view.points))
+
+
 def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
     """What stage-1 outputs depend on: scene, agents, sensor, evaluation, seed, weights."""
     content = {k: to_dict(getattr(scenario, k)) for k in
@@ -87,8 +96,13 @@ class Perception:
     """Yields FramePerception per frame, from the cache where it can."""
 
     def __init__(self, scenario: Scenario, model: CoCMT, *, seed: int, checkpoint_hash: str,
-                 use_cache: bool = True):
+                 use_cache: bool = True, stage1_slots: set[int] | None = None):
         self.scenario, self.model, self.seed = scenario, model, seed
+        # Agent slots (0 = ego) whose stage 1 runs here; None: all. A process that hosts
+        # one agent scans every agent (ground truth needs their hits; a scan costs ms)
+        # but runs the detector only for its own.
+        self.stage1_slots = stage1_slots
+        use_cache = use_cache and stage1_slots is None
         self.directory = (cache_root() / "perception"
                           / f"{scenario.name}-{perception_key(scenario, seed, checkpoint_hash)}")
         self.use_cache = use_cache
@@ -133,15 +147,20 @@ class Perception:
     @torch.no_grad()
     def _stage1(self, views) -> list[AgentPerception]:
         model = self.model
-        det = model.detect([torch.from_numpy(v.points) for v in views])  # one batched forward
+        slots = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
+        det = model.detect([torch.from_numpy(views[i].points) for i in slots])  # one batched forward
         agents = []
         for i, view in enumerate(views):
-            order = torch.argsort(det.scores[i], descending=True)
-            boxes, scores = model.single_boxes(det, i)
+            if i not in slots:
+                agents.append(_not_computed(view, model.config.width))
+                continue
+            row = slots.index(i)
+            order = torch.argsort(det.scores[row], descending=True)
+            boxes, scores = model.single_boxes(det, row)
             agents.append(AgentPerception(
                 vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
-                queries=det.queries[i, order].numpy(), centres=det.centres[i, order].numpy(),
-                scores=det.scores[i, order].numpy(), boxes=boxes, box_scores=scores,
+                queries=det.queries[row, order].numpy(), centres=det.centres[row, order].numpy(),
+                scores=det.scores[row, order].numpy(), boxes=boxes, box_scores=scores,
                 points=len(view.points)))
         return agents
 

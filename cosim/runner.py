@@ -35,6 +35,7 @@ from cosim.config import Scenario, to_dict
 from cosim.errors import CheckpointError, PacketError
 from cosim.methods import Fused, Method, build_methods
 from cosim.perception import FramePerception, Perception, file_hash
+from cosim.agent import spawn
 from cosim.transport import build_bus
 
 log = logging.getLogger(__name__)
@@ -80,8 +81,15 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
 def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
         frames: int | None = None, seed: int | None = None, model: CoCMT | None = None,
         checkpoint_hash: str | None = None, progress: bool = False,
-        use_cache: bool = True) -> RunResult:
-    """Simulate, communicate, fuse and score; writes the run directory ``out``."""
+        use_cache: bool = True, agents: str = "inline") -> RunResult:
+    """Simulate, communicate, fuse and score; writes the run directory ``out``.
+
+    ``agents``: ``"inline"`` simulates the CAVs in this process; ``"spawn"`` starts one
+    ``cosim agent`` process per CAV slot; ``"external"`` waits for agents started
+    elsewhere (``cosim agent``) on the scenario's transport endpoints.
+    """
+    if agents not in ("inline", "spawn", "external"):
+        raise ValueError(f"agents must be inline, spawn or external, got {agents!r}")
     seed = scenario.seed if seed is None else seed
     budget = scenario.run.budget_bits if budget_bits is None else budget_bits
     count = scenario.run.frames if frames is None else frames
@@ -91,7 +99,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
                             k_max=scenario.model.k_max, range_m=range_m)
     perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
-                            use_cache=use_cache)
+                            use_cache=use_cache,
+                            stage1_slots=None if agents == "inline" else {0})
     channel = build_channel(scenario.channel, seed)
     thresholds = scenario.evaluation.iou_thresholds
     accumulators = {m.name: APAccumulator(thresholds) for m in methods}
@@ -99,36 +108,49 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     bev: dict = {}
     slots = list(range(1, scenario.agents.max_agents))
     bar = _progress(count, progress)
+    processes = []
     with build_bus(scenario.transport) as bus:
-        senders = {s: bus.publisher(s) for s in slots}
-        for sender in senders.values():
-            sender.wait_for_receiver()
-        for fp in perception.frames(count):
-            timings = {k: 0.0 for k in STAGES}
-            timings.update(fp.timings_s)
-            fused_boxes = {}
-            for mi, method in enumerate(methods):
-                transport_frame = fp.frame * len(methods) + mi
-                fused, rows = _one_method(fp, method, mi, budget, channel, bus, senders, slots,
-                                          transport_frame, timings)
-                t0 = time.perf_counter()
-                match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
-                accumulators[method.name].add_match(match)
-                timings["scoring_s"] += time.perf_counter() - t0
-                frame_rows.append({"frame": fp.frame, "time_s": fp.time_s, "method": method.name,
-                                   "agents": len(fp.agents), "budget_bits": budget,
-                                   **_frame_totals(rows), "queries_fused": fused.items_fused,
-                                   "detections": len(fused.scores), "gt": len(fp.gt_boxes),
-                                   "gt_only_cav": int(fp.gt_only_cav.sum()),
-                                   **{f"tp{int(t * 100)}": int(match.tp[t].sum()) for t in thresholds}})
-                link_rows += rows
-                fused_boxes[method.name] = (fused.boxes, fused.scores)
-            if not bev or int(fp.gt_only_cav.sum()) > bev["gt_only_cav"]:
-                bev = {"frame": fp.frame, "gt_only_cav": int(fp.gt_only_cav.sum()),
-                       "gt_boxes": fp.gt_boxes, "detections": fused_boxes,
-                       "agents": [a.pose for a in fp.agents]}
-            timing_rows.append({"frame": fp.frame, **timings})
-            bar.update(1)
+        if agents == "inline":
+            senders = {s: bus.publisher(s) for s in slots}
+            for sender in senders.values():
+                sender.wait_for_receiver()
+        else:
+            senders = None
+            if agents == "spawn":
+                processes = spawn(scenario, slots, bus.spec, seed=seed, frames=count,
+                                  budget_bits=budget, model=model)
+            alive = bus.receiver.wait_alive(slots, scenario.transport.sender_timeout_s + 60.0)
+            if alive != set(slots):
+                log.warning("agents %s did not join", sorted(set(slots) - alive))
+        try:
+            for fp in perception.frames(count):
+                timings = {k: 0.0 for k in STAGES}
+                timings.update(fp.timings_s)
+                fused_boxes = {}
+                for mi, method in enumerate(methods):
+                    transport_frame = fp.frame * len(methods) + mi
+                    fused, rows = _one_method(fp, method, budget, channel, bus, senders, slots,
+                                              transport_frame, timings)
+                    t0 = time.perf_counter()
+                    match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
+                    accumulators[method.name].add_match(match)
+                    timings["scoring_s"] += time.perf_counter() - t0
+                    frame_rows.append({"frame": fp.frame, "time_s": fp.time_s, "method": method.name,
+                                       "agents": len(fp.agents), "budget_bits": budget,
+                                       **_frame_totals(rows), "queries_fused": fused.items_fused,
+                                       "detections": len(fused.scores), "gt": len(fp.gt_boxes),
+                                       "gt_only_cav": int(fp.gt_only_cav.sum()),
+                                       **{f"tp{int(t * 100)}": int(match.tp[t].sum()) for t in thresholds}})
+                    link_rows += rows
+                    fused_boxes[method.name] = (fused.boxes, fused.scores)
+                if not bev or int(fp.gt_only_cav.sum()) > bev["gt_only_cav"]:
+                    bev = {"frame": fp.frame, "gt_only_cav": int(fp.gt_only_cav.sum()),
+                           "gt_boxes": fp.gt_boxes, "detections": fused_boxes,
+                           "agents": [a.pose for a in fp.agents]}
+                timing_rows.append({"frame": fp.frame, **timings})
+                bar.update(1)
+        finally:
+            _stop(processes)
     bar.close()
     frames_df, links_df = pd.DataFrame(frame_rows), pd.DataFrame(link_rows)
     summary = _summary(scenario, seed, budget, methods, accumulators, frames_df, links_df,
@@ -138,49 +160,51 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     return result
 
 
-def _one_method(fp: FramePerception, method: Method, mi: int, budget: float, channel, bus,
-                senders: dict, slots: list[int], transport_frame: int, timings: dict
+def _one_method(fp: FramePerception, method: Method, budget: float, channel, bus,
+                senders: dict | None, slots: list[int], transport_frame: int, timings: dict
                 ) -> tuple[Fused, list[dict]]:
-    t0 = time.perf_counter()
-    offers = {}
-    for slot, agent in enumerate(fp.agents[1:], start=1):
-        offers[slot] = method.offer(agent, slot, fp.frame, fp.time_s, budget,
-                                    message_id=transport_frame & 0xFFFFFFFF)
-    timings["codec_s"] += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    ego = fp.agents[0]
-    # The channel keys its random streams and shadowing by sender: use the vehicle's
-    # stable number, not the slot, which changes as CAVs come and go.
-    link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offers}
-    channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
-                            fragment_bits=np.array([8 * len(f) for f in o.fragments], float),
-                            vehicle=int(fp.agent_vehicles[slot]))
-                      for slot, o in offers.items()]
-    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
-                                receiver=vehicle_number(ego.vehicle_id),
-                                receiver_position_m=ego.position_m, offers=channel_offers,
-                                scene=Scene(fp.building_boxes, fp.vehicle_boxes),
-                                receiver_vehicle=int(fp.agent_vehicles[0]))
-    by_link = {o.sender: o for o in outcomes}
-    fates = {slot: by_link[link_ids[slot]] for slot in offers}
-    timings["channel_s"] += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    for slot in slots:
-        if slot in offers:
-            o, fate = offers[slot], fates[slot]
-            keep = np.flatnonzero(fate.fate == Fate.DELIVERED)
-            senders[slot].send(transport_frame, [o.fragments[i] for i in keep],
-                               [float(fate.arrival_s[i]) for i in keep])
-        else:
-            senders[slot].send(transport_frame, [])
-    delivery = bus.receiver.collect(transport_frame, slots)
-    timings["zenoh_s"] += time.perf_counter() - t0
+    """One method on one frame. With ``senders`` the CAVs live in this process: the
+    channel decides first and only surviving fragments are published. Without, the
+    CAVs are ``cosim agent`` processes that publish everything they offer; the channel
+    then decides on what crossed Zenoh. Both give the same decisions: the channel is a
+    pure function of the offers, the geometry and the seed."""
+    offered: dict[int, list[bytes]] = {}
+    items: dict[int, tuple[int, str]] = {}
+    if senders is not None:
+        t0 = time.perf_counter()
+        for slot, agent in enumerate(fp.agents[1:], start=1):
+            o = method.offer(agent, slot, fp.frame, fp.time_s, budget,
+                             message_id=transport_frame & 0xFFFFFFFF)
+            offered[slot], items[slot] = o.fragments, (o.items, o.precision)
+        timings["codec_s"] += time.perf_counter() - t0
+        fates = _channel(fp, channel, offered, timings)
+        t0 = time.perf_counter()
+        for slot in slots:
+            keep = np.flatnonzero(fates[slot].fate == Fate.DELIVERED) if slot in offered else []
+            senders[slot].send(transport_frame, [offered[slot][i] for i in keep],
+                               [float(fates[slot].arrival_s[i]) for i in keep])
+        delivery = bus.receiver.collect(transport_frame, slots)
+        timings["zenoh_s"] += time.perf_counter() - t0
+        arrived = {slot: list(delivery.fragments.get(slot, ())) for slot in offered}
+    else:
+        t0 = time.perf_counter()
+        delivery = bus.receiver.collect(transport_frame, slots)
+        timings["zenoh_s"] += time.perf_counter() - t0
+        for slot in range(1, len(fp.agents)):
+            if slot in delivery.missing:
+                continue
+            offered[slot] = list(delivery.fragments.get(slot, ()))
+            held = codec.reassemble(offered[slot], sender=slot)[0]
+            items[slot] = (max([r.k or 0 for r in held], default=0),
+                           next((r.packet.precision for r in held
+                                 if isinstance(r.packet, codec.QueryPacket)), "fp32"))
+        fates = _channel(fp, channel, offered, timings)
+        arrived = {slot: [f for f, fate in zip(offered[slot], fates[slot].fate)
+                          if fate == Fate.DELIVERED] for slot in offered}
 
     t0 = time.perf_counter()
     reassembler, malformed = codec.Reassembler(), defaultdict(int)
-    for slot, fragments in delivery.fragments.items():
+    for slot, fragments in arrived.items():
         for data in fragments:
             try:
                 reassembler.add(data, slot)
@@ -196,28 +220,61 @@ def _one_method(fp: FramePerception, method: Method, mi: int, budget: float, cha
     timings["fusion_s"] += time.perf_counter() - t0
 
     rows = []
-    for slot, o in offers.items():
-        fate = fates[slot]
-        arrived = delivery.fragments.get(slot, ())
-        ok = fate.fate == Fate.DELIVERED
+    for slot in range(1, len(fp.agents)):
+        missing = slot not in offered
+        fate = fates.get(slot)
+        ok = fate.fate == Fate.DELIVERED if fate is not None else np.zeros(0, bool)
         latency = (fate.arrival_s[ok] - fp.time_s) * 1e3 if ok.any() else np.array([np.nan])
         held = sum(len(r.indices) for r in received.get(slot, []) if r.packet is not None)
+        n_items, precision = items.get(slot, (0, "fp32"))
+        fragments = offered.get(slot, [])
         rows.append({"frame": fp.frame, "method": method.name, "slot": slot,
                      "vehicle": fp.agents[slot].vehicle_id,
-                     "distance_m": round(fate.link.distance_m, 6), "condition": fate.link.condition,
-                     "items": o.items, "precision": o.precision, "bits_sent": o.bits,
-                     "fragments": len(o.fragments), "lost": int((fate.fate == Fate.LOST).sum()),
-                     "late": int((fate.fate == Fate.LATE).sum()),
-                     "bits_delivered": 8 * sum(map(len, arrived)),
+                     "distance_m": round(fate.link.distance_m, 6) if fate else np.nan,
+                     "condition": fate.link.condition if fate else "",
+                     "items": n_items, "precision": precision,
+                     "bits_sent": 8 * sum(map(len, fragments)), "fragments": len(fragments),
+                     "lost": int((fate.fate == Fate.LOST).sum()) if fate else 0,
+                     "late": int((fate.fate == Fate.LATE).sum()) if fate else 0,
+                     "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
                      "malformed": malformed.get(slot, 0), "items_held": held,
-                     "latency_ms": float(np.mean(latency)),
-                     "missing": slot in delivery.missing})
+                     "latency_ms": float(np.mean(latency)), "missing": missing})
     return fused, rows
+
+
+def _channel(fp: FramePerception, channel, offered: dict[int, list[bytes]], timings: dict) -> dict:
+    """The channel's decision on every offered fragment, per CAV slot."""
+    t0 = time.perf_counter()
+    ego = fp.agents[0]
+    # The channel keys its random streams and shadowing by sender: use the vehicle's
+    # stable number, not the slot, which changes as CAVs come and go.
+    link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offered}
+    channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
+                            fragment_bits=np.array([8 * len(f) for f in fragments], float),
+                            vehicle=int(fp.agent_vehicles[slot]))
+                      for slot, fragments in offered.items()]
+    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
+                                receiver=vehicle_number(ego.vehicle_id),
+                                receiver_position_m=ego.position_m, offers=channel_offers,
+                                scene=Scene(fp.building_boxes, fp.vehicle_boxes),
+                                receiver_vehicle=int(fp.agent_vehicles[0]))
+    by_link = {o.sender: o for o in outcomes}
+    timings["channel_s"] += time.perf_counter() - t0
+    return {slot: by_link[link_ids[slot]] for slot in offered}
 
 
 def vehicle_number(vehicle_id: str) -> int:
     """A stable 32-bit number for a SUMO vehicle id (the channel's link key)."""
     return int.from_bytes(hashlib.blake2b(vehicle_id.encode(), digest_size=4).digest(), "little")
+
+
+def _stop(processes) -> None:
+    """Agents end after their last frame; one that hangs is ended by its PID."""
+    for p in processes:
+        p.join(timeout=30)
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=5)
 
 
 def _frame_totals(rows: list[dict]) -> dict:

@@ -100,3 +100,58 @@ def test_budget_shapes_what_is_sent(model, cache, tmp_path):
     k_small = small[small.method == "cocmt"]["items"].max()
     k_large = large[large.method == "cocmt"]["items"].max()
     assert 0 < k_small < k_large <= 16
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_path):
+    inline = _run(model, tmp_path / "a", use_cache=False)
+    spawned = _run(model, tmp_path / "b", agents="spawn")
+    columns = ["frame", "method", "slot", "vehicle", "items", "bits_sent", "fragments", "lost",
+               "late", "bits_delivered", "items_held"]
+    pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
+    assert spawned.links.bits_delivered.sum() > 0
+    for name, values in inline.summary["methods"].items():
+        for key in ("ap30", "ap50", "ap70"):
+            assert values[key] == pytest.approx(spawned.summary["methods"][name][key], abs=1e-9,
+                                                nan_ok=True)
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_ego_goes_on_when_an_agent_process_stops(model, cache, tmp_path):
+    import multiprocessing
+
+    from cosim.agent import _entry
+    from cosim.transport import Keys, LinkSpec
+
+    socket = f"unixsock-stream/{tmp_path}/hub.sock"
+    overrides = {"transport.listen": [socket], "transport.run_id": "stoptest",
+                 "transport.sender_timeout": "3s", "transport.connect_timeout": "60s"}
+    scenario = load_scenario(SCENARIO, {**FAST, **overrides})
+    spec = LinkSpec((socket,), "client", Keys("cosim", "stoptest"), 60.0, 60.0)
+    context = multiprocessing.get_context("spawn")
+    # Slot 1 leaves after two frames; slots 2-4 stay for all four.
+    agents = [context.Process(target=_entry, args=(scenario, slot, spec, 0, 2 if slot == 1 else 4,
+                                                   0.15e6, model), daemon=True)
+              for slot in (1, 2, 3, 4)]
+    for p in agents:
+        p.start()
+    try:
+        result = run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=4,
+                     budget_bits=0.15e6, agents="external")
+    finally:
+        for p in agents:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    links = result.links
+    gone = links[(links.slot == 1) & (links.frame >= 2)]
+    assert len(gone) > 0 and gone.missing.all() and (gone.bits_sent == 0).all()
+    stayed = links[(links.slot != 1) | (links.frame < 2)]
+    assert not stayed.missing.any()
+    assert result.summary["frames"] == 4
