@@ -11,6 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Box motion and angle wrapping are the model library's geometry; the simulator uses it.
+from cocmt.boxes import transform_boxes, wrap_angle  # noqa: F401
+
 BOX_DIM = 7  # x, y, z, l, w, h, yaw
 
 
@@ -82,16 +85,3 @@ def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     out = np.array(points, dtype=np.float64, copy=True)
     out[:, :3] = points[:, :3] @ transform[:3, :3].T + transform[:3, 3]
     return out
-
-
-def transform_boxes(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """Move (N, 7) boxes by a 4x4 transform whose rotation is about +z only."""
-    out = transform_points(boxes, transform)
-    yaw_offset = np.arctan2(transform[1, 0], transform[0, 0])
-    out[:, 6] = wrap_angle(boxes[:, 6] + yaw_offset)
-    return out
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wrap radians to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
