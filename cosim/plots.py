@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from cocmt.boxes import corners_bev  # noqa: E402
+from cocmt.boxes import corners_bev, transform_boxes  # noqa: E402
 
 STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", "late fusion"),
          "cocmt": ("tab:red", "o", "CoCMT (per-fragment)"),
@@ -84,14 +84,18 @@ def bits_per_frame(links: pd.DataFrame, budget_bits: float, path: Path) -> None:
 
 def bird_eye(bev: dict, comm_range_m: float, eval_range_m: float, path: Path,
              method: str = "cocmt") -> None:
-    """One frame from above, ego frame: ground truth green, CoCMT red, CAVs and 70 m circle."""
+    """One frame from above, ego frame: ground truth green, CoCMT red, CAVs, the comm-range
+    circle and the buildings."""
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    ego_inv = np.linalg.inv(bev["agents"][0])
+    buildings = bev.get("buildings", np.zeros((0, 7)))
+    for corners in corners_bev(transform_boxes(buildings, ego_inv)) if len(buildings) else []:
+        ax.fill(*corners.T, color="0.85", ec="0.6", lw=0.8)
     for corners in corners_bev(bev["gt_boxes"]):
         ax.fill(*corners.T, fill=False, ec="tab:green", lw=1.6)
     boxes, _ = bev["detections"].get(method, next(iter(bev["detections"].values())))
     for corners in corners_bev(boxes):
         ax.fill(*corners.T, fill=False, ec="tab:red", lw=1.0)
-    ego_inv = np.linalg.inv(bev["agents"][0])
     for i, pose in enumerate(bev["agents"]):
         x, y = (ego_inv @ pose)[:2, 3]
         ax.plot(x, y, marker="*" if i == 0 else "P", ms=14, color="black" if i == 0 else "tab:purple")
@@ -103,7 +107,8 @@ def bird_eye(bev: dict, comm_range_m: float, eval_range_m: float, path: Path,
                plt.Line2D([], [], marker="*", ls="", color="black", ms=12, label="ego"),
                plt.Line2D([], [], marker="P", ls="", color="tab:purple", ms=10, label="CAV"),
                plt.Line2D([], [], ls="--", color="tab:purple", label=f"{comm_range_m:g} m comm range"),
-               plt.Line2D([], [], ls=":", color="gray", label="evaluation range")]
+               plt.Line2D([], [], ls=":", color="gray", label="evaluation range"),
+               plt.Rectangle((0, 0), 1, 1, color="0.85", label="building")]
     ax.legend(handles=handles, loc="upper right", fontsize=8)
     lim = max(comm_range_m, eval_range_m) * 1.05
     ax.set_xlim(-lim, lim)

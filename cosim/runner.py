@@ -146,7 +146,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                 if not bev or int(fp.gt_only_cav.sum()) > bev["gt_only_cav"]:
                     bev = {"frame": fp.frame, "gt_only_cav": int(fp.gt_only_cav.sum()),
                            "gt_boxes": fp.gt_boxes, "detections": fused_boxes,
-                           "agents": [a.pose for a in fp.agents]}
+                           "agents": [a.pose for a in fp.agents],
+                           "buildings": fp.building_boxes}
                 timing_rows.append({"frame": fp.frame, **timings})
                 bar.update(1)
         finally:
