@@ -47,6 +47,13 @@ class ModelConfig:
     # fewer than 100 vehicles within 51.2 m, messages carry k <= 64 of them, and the
     # decoder's self-attention, cross-attention and FFN costs grow with the query count.
     num_queries: int = 150
+    # Where the queries start: "learned" reference points shared by every cloud (CMT, the
+    # paper preset), or "heatmap": each cloud's top centre-heatmap cells with their token
+    # features as content (TransFusion-L). Measured here: after 1,600 clouds of training
+    # learned references gave validation AP@0.3 = 0.001; heatmap queries start on the
+    # vehicles, which a CPU training budget needs.
+    query_init: Literal["learned", "heatmap"] = "heatmap"
+    heatmap_weight: float = 1.0      # loss weight of the centre heatmap (heatmap init only)
     # 3 (paper 6): each layer re-projects all 1024 BEV tokens to keys and values, the
     # largest single cost of the decoder; deep supervision still gives 3 single-agent losses.
     decoder_layers: int = 3
@@ -85,6 +92,10 @@ class ModelConfig:
             problems.append("z_max_m must exceed z_min_m")
         if self.width % self.heads:
             problems.append("width must be divisible by heads")
+        if self.query_init not in ("learned", "heatmap"):
+            problems.append("query_init must be 'learned' or 'heatmap'")
+        if self.query_init == "heatmap" and self.num_queries > (self.grid_size // 4) ** 2:
+            problems.append("heatmap query init needs num_queries <= the BEV token count")
         if self.classification not in ("softmax", "focal"):
             problems.append("classification must be 'softmax' or 'focal'")
         for name in ("num_queries", "decoder_layers", "eqformer_layers", "max_agents",
@@ -128,7 +139,8 @@ class ModelConfig:
     def paper(cls, **overrides: Any) -> "ModelConfig":
         sizes = dict(range_xy_m=102.4, pillar_m=0.4, pillar_channels=64, backbone_layers=(3, 5, 8),
                      backbone_channels=(64, 128, 256), upsample_channels=128,
-                     num_queries=900, decoder_layers=6, fusion_queries=120, attention_dropout=0.1)
+                     num_queries=900, decoder_layers=6, fusion_queries=120, attention_dropout=0.1,
+                     query_init="learned")
         sizes.update(overrides)
         return cls(**sizes)
 

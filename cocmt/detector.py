@@ -13,12 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cocmt.backbone import BEVBackbone
 from cocmt.config import ModelConfig
 from cocmt.decoder import TransformerDecoder
-from cocmt.heads import build_heads, foreground_scores
+from cocmt.heads import CLASS_BIAS_INIT, build_heads, foreground_scores
 from cocmt.init import seeded_build
 from cocmt.pillars import PillarEncoder, collate_points
 from cocmt.position import PositionEmbedding, bev_cell_centres
@@ -38,6 +39,7 @@ class DetectorOutput:
     queries: Tensor
     centres: Tensor
     scores: Tensor
+    heatmap: Tensor | None = None   # (B, h, w) token-cell centre logits (heatmap query init)
 
     @property
     def batch_size(self) -> int:
@@ -50,9 +52,11 @@ class CMTDetector(nn.Module):
                  backbone_channels: tuple[int, int, int], upsample_channels: int, width: int,
                  num_queries: int, decoder_layers: int, heads: int, ffn_dim: int, dropout: float,
                  attention_dropout: float,
-                 head_hidden: int, num_logits: int, classification: str):
+                 head_hidden: int, num_logits: int, classification: str,
+                 query_init: str = "learned"):
         super().__init__()
         self.classification = classification
+        self.query_init = query_init
         self.pillars = PillarEncoder(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m,
                                      pillar_m=pillar_m, channels=pillar_channels)
         self.backbone = BEVBackbone(in_channels=pillar_channels, layers=backbone_layers,
@@ -62,6 +66,13 @@ class CMTDetector(nn.Module):
         tokens = self.pillars.grid // 4
         self.register_buffer("token_xy", bev_cell_centres(tokens, tokens), persistent=False)  # (T, 2)
         self.reference = nn.Parameter(torch.empty(num_queries, 3))  # (Q, 3) in [0, 1]
+        self.tokens_per_side = tokens
+        if query_init == "heatmap":
+            # A centre heatmap over the BEV tokens picks each cloud's Q reference points
+            # (the top cells after a 3x3 peak filter) and their token features as query
+            # content, as TransFusion-L does; learned references (CMT) converge far slower.
+            self.heatmap = nn.Sequential(nn.Linear(width, head_hidden), nn.ReLU(inplace=True),
+                                         nn.Linear(head_hidden, 1))
         self.decoder = TransformerDecoder(width=width, heads=heads, ffn_dim=ffn_dim, dropout=dropout,
                                           attention_dropout=attention_dropout,
                                           layers=decoder_layers)
@@ -72,6 +83,8 @@ class CMTDetector(nn.Module):
     def reset_extra_parameters(self, generator: torch.Generator) -> None:
         with torch.no_grad():
             self.reference.uniform_(0.0, 1.0, generator=generator)
+            if self.query_init == "heatmap":
+                self.heatmap[-1].bias.fill_(CLASS_BIAS_INIT)
 
     def forward(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
         """B point clouds, each (P_i, 4) x, y, z, intensity in its own sensor frame."""
@@ -85,15 +98,30 @@ class CMTDetector(nn.Module):
         memory = tokens.flatten(2).transpose(1, 2)  # (B, T, D), row-major (y, x)
         memory_pos = self.position(self.token_xy).expand(b, -1, -1)  # (B, T, D)
         q = self.reference.shape[0]
-        query_pos = self.position(self.reference[:, :2]).expand(b, -1, -1)  # (B, Q, D)
-        content = memory.new_zeros(b, q, d)  # query content starts at zero
+        heat = None
+        if self.query_init == "heatmap":
+            side = self.tokens_per_side
+            heat = self.heatmap(memory).squeeze(-1).view(b, side, side)  # (B, h, w) logits
+            with torch.no_grad():
+                p = heat.sigmoid()[:, None]  # (B, 1, h, w)
+                peaks = (p == F.max_pool2d(p, 3, stride=1, padding=1)).float() * p
+                top = peaks.flatten(1).topk(q, dim=1).indices  # (B, Q) token indices
+            xy = self.token_xy[top]  # (B, Q, 2)
+            z = self.reference[:, 2:].expand(b, -1, -1)  # (B, Q, 1) learned heights
+            reference = torch.cat([xy, z], dim=-1)  # (B, Q, 3)
+            content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))  # (B, Q, D)
+            query_pos = self.position(xy)  # (B, Q, D)
+        else:
+            query_pos = self.position(self.reference[:, :2]).expand(b, -1, -1)  # (B, Q, D)
+            content = memory.new_zeros(b, q, d)  # query content starts at zero
+            reference = self.reference.expand(b, -1, -1)  # references stay fixed across layers
         layers = self.decoder(content, query_pos, memory, memory_pos)
-        reference = self.reference.expand(b, -1, -1)  # references stay fixed across layers
         codes, logits = zip(*(head(x, reference) for head, x in zip(self.heads, layers)))
         layer_codes, layer_logits = torch.stack(codes), torch.stack(logits)  # (layers, B, Q, 8 / C)
         return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
                               centres=layer_codes[-1, ..., :3],
-                              scores=foreground_scores(layer_logits[-1], self.classification))
+                              scores=foreground_scores(layer_logits[-1], self.classification),
+                              heatmap=heat)
 
 
 def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTDetector:
@@ -104,4 +132,5 @@ def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = N
         width=cfg.width, num_queries=cfg.num_queries, decoder_layers=cfg.decoder_layers,
         heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout,
         attention_dropout=cfg.attention_dropout, head_hidden=cfg.head_hidden,
-        num_logits=cfg.num_logits, classification=cfg.classification), generator)
+        num_logits=cfg.num_logits, classification=cfg.classification,
+        query_init=cfg.query_init), generator)

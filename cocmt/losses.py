@@ -116,3 +116,39 @@ def deep_supervision_loss(loss: SetLoss, ego_codes: Tensor, ego_logits: Tensor, 
     cooperative = loss(fused_codes, fused_logits, targets, valid=fused_valid)
     return CoCMTLossTerms(total=single_weight * single.total + cooperative_weight * cooperative.total,
                           single=single, cooperative=cooperative)
+
+
+def heatmap_targets(targets: Sequence[Tensor], side: int, range_xy_m: float,
+                    sigma_cells: float = 1.0) -> Tensor:
+    """(B, side, side) Gaussian centre heat of each frame's (M, 7) boxes; 1 at each centre's cell.
+
+    Rows are y cells and columns x cells, as in the BEV token order.
+    """
+    cell = 2.0 * range_xy_m / side
+    centres = (torch.arange(side, dtype=torch.float32) + 0.5) * cell - range_xy_m  # (side,)
+    out = torch.zeros(len(targets), side, side)
+    for b, boxes in enumerate(targets):
+        if len(boxes) == 0:
+            continue
+        x, y = boxes[:, 0].float(), boxes[:, 1].float()
+        dx = centres[None, None, :] - x[:, None, None]  # (M, 1, side)
+        dy = centres[None, :, None] - y[:, None, None]  # (M, side, 1)
+        heat = torch.exp(-(dx ** 2 + dy ** 2) / (2.0 * (sigma_cells * cell) ** 2))  # (M, side, side)
+        out[b] = heat.amax(0)
+        ix = ((x + range_xy_m) / cell).long()
+        iy = ((y + range_xy_m) / cell).long()
+        inside = (ix >= 0) & (ix < side) & (iy >= 0) & (iy < side)
+        out[b, iy[inside], ix[inside]] = 1.0
+    return out
+
+
+def heatmap_loss(logits: Tensor, targets: Sequence[Tensor], *, range_xy_m: float,
+                 alpha: float = 2.0, beta: float = 4.0) -> Tensor:
+    """CenterNet's penalty-reduced focal loss on (B, side, side) centre logits."""
+    b, side, _ = logits.shape
+    heat = heatmap_targets(targets, side, range_xy_m).to(logits.device)
+    p = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
+    peak = heat == 1.0
+    pos = -((1 - p) ** alpha * p.log())[peak].sum()
+    neg = -((1 - heat) ** beta * p ** alpha * (1 - p).log())[~peak].sum()
+    return (pos + neg) / max(int(peak.sum()), 1)

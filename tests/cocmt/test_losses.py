@@ -87,3 +87,29 @@ def test_deep_supervision_sums_both_stages():
     assert float(terms.total.detach()) == pytest.approx(float((terms.single.total + terms.cooperative.total).detach()))
     terms.total.backward()
     assert ego_codes.grad.abs().sum() > 0 and fused_codes.grad.abs().sum() > 0
+
+
+def test_heatmap_targets_peak_at_centres_and_loss_prefers_right_cells():
+    from cocmt.losses import heatmap_loss, heatmap_targets
+
+    boxes = torch.tensor([[0.5, 0.5, -1.0, 4.0, 2.0, 1.5, 0.0], [-7.0, 5.0, -1.0, 4.0, 2.0, 1.5, 0.0]])
+    heat = heatmap_targets([boxes, boxes[:0]], side=8, range_xy_m=12.8)  # 3.2 m cells
+    assert heat.shape == (2, 8, 8) and heat[1].max() == 0
+    assert heat[0, 4, 4] == 1.0          # (0.5, 0.5) lies in row 4 (y), column 4 (x)
+    assert heat[0, 5, 1] == 1.0          # (-7, 5): x cell 1, y cell 5
+    assert int((heat[0] == 1.0).sum()) == 2 and 0 < heat[0, 4, 5] < 1
+    right = torch.full((1, 8, 8), -6.0)
+    right[0, 4, 4] = right[0, 5, 1] = 6.0
+    wrong = torch.full((1, 8, 8), -6.0)
+    wrong[0, 0, 0] = wrong[0, 7, 7] = 6.0
+    assert heatmap_loss(right, [boxes], range_xy_m=12.8) < 0.1 * heatmap_loss(wrong, [boxes], range_xy_m=12.8)
+
+
+def test_heatmap_queries_start_on_the_hottest_cells():
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+
+    model = build_model(ModelConfig.tiny(num_queries=4), 0).eval()
+    cloud = torch.zeros(0, 4)
+    out = model.detect([cloud])
+    assert out.heatmap.shape == (1, 8, 8) and out.queries.shape[:2] == (1, 4)
