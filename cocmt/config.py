@@ -67,8 +67,12 @@ class ModelConfig:
 
     # ---- classes and classification loss ----
     num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
-    # "softmax": 2-way CE as in the CoCMT code (default); "focal": sigmoid focal as in CMT.
-    classification: Literal["softmax", "focal"] = "softmax"
+    # "softmax": 2-way CE as in the CoCMT code (background weight 0.1, tuned for 900
+    # queries; the paper preset); "focal": sigmoid focal as in CMT (the cpu default). With
+    # 150 queries the 0.1 weight balances ~14 vehicles against ~14 effective background
+    # queries: measured here, every query scored 0.70 after 1,300 training clouds, so the
+    # detections had no ranking. Focal loss is indifferent to the query count.
+    classification: Literal["softmax", "focal"] = "focal"
 
     # ---- stage 2: fusion ----
     max_agents: int = 5              # L: ego + 4 CAVs, as on OPV2V
@@ -140,7 +144,7 @@ class ModelConfig:
         sizes = dict(range_xy_m=102.4, pillar_m=0.4, pillar_channels=64, backbone_layers=(3, 5, 8),
                      backbone_channels=(64, 128, 256), upsample_channels=128,
                      num_queries=900, decoder_layers=6, fusion_queries=120, attention_dropout=0.1,
-                     query_init="learned")
+                     query_init="learned", classification="softmax")
         sizes.update(overrides)
         return cls(**sizes)
 
