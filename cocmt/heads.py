@@ -67,9 +67,16 @@ class DetectionHead(nn.Module):
                              persistent=False)
 
     def reset_extra_parameters(self, generator: torch.Generator) -> None:
-        """Foreground logits start at -2.19 (p = 0.1 for sigmoid, and for softmax against a 0 background)."""
+        """Centre offsets start at 0; foreground logits start at -2.19 (p = 0.1 for sigmoid, and for softmax against a 0 background)."""
         bias = self.cls[-1].bias
         with torch.no_grad():
+            # Centre offsets start at zero, so every query's box starts on its reference
+            # point: the matcher then pairs each object with the queries around it instead
+            # of with whichever prediction a random offset threw nearby (measured: random
+            # offsets averaged 7 m in x and 14 m in y and training never recovered).
+            for layer in (self.center[-1], self.height[-1]):
+                layer.weight.zero_()
+                layer.bias.zero_()
             bias.fill_(CLASS_BIAS_INIT)
             if self.softmax:
                 bias[-1] = 0.0

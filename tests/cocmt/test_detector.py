@@ -17,7 +17,7 @@ def test_output_shapes_and_last_layer_fields():
     det = build_detector(CFG, 0).eval()
     out = det(clouds(3))
     L, Q = CFG.decoder_layers, CFG.num_queries
-    assert out.layer_codes.shape == (L, 3, Q, 8) and out.layer_logits.shape == (L, 3, Q, 2)
+    assert out.layer_codes.shape == (L, 3, Q, 8) and out.layer_logits.shape == (L, 3, Q, CFG.num_logits)
     assert out.queries.shape == (3, Q, CFG.width) and out.centres.shape == (3, Q, 3)
     assert out.scores.shape == (3, Q) and out.batch_size == 3
     torch.testing.assert_close(out.centres, out.layer_codes[-1, ..., :3])

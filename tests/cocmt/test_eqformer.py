@@ -31,7 +31,7 @@ def test_shapes_every_layer_has_a_co_head_and_backward():
     out = net(x, ref, valid, centres, scores)
     layers = CFG.eqformer_layers
     assert out.layer_features.shape == (layers, 1, L * N, D)
-    assert out.layer_codes.shape == (layers, 1, L * N, 8) and out.layer_logits.shape == (layers, 1, L * N, 2)
+    assert out.layer_codes.shape == (layers, 1, L * N, 8) and out.layer_logits.shape == (layers, 1, L * N, CFG.num_logits)
     assert out.blocked.shape == (1, L * N, L * N)
     (out.layer_codes.sum() + out.layer_logits.sum()).backward()
     assert x.grad.abs().sum() > 0
