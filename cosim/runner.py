@@ -40,6 +40,8 @@ from cosim.transport import build_bus
 
 log = logging.getLogger(__name__)
 
+AGENT_WAIT_S = 120.0  # longest wait for an agent process's frame before it counts as missing
+
 STAGES = ("sumo_s", "lidar_s", "stage1_s", "cache_s", "codec_s", "channel_s", "zenoh_s",
           "fusion_s", "scoring_s")
 
@@ -189,7 +191,10 @@ def _one_method(fp: FramePerception, method: Method, budget: float, channel, bus
         arrived = {slot: list(delivery.fragments.get(slot, ())) for slot in offered}
     else:
         t0 = time.perf_counter()
-        delivery = bus.receiver.collect(transport_frame, slots)
+        # Agent processes compute their own frame (SUMO, LiDAR, stage 1) before sending,
+        # and their first frame waits on start-up; a crashed agent is noticed through its
+        # liveliness token at once, so a long wait costs nothing in a healthy run.
+        delivery = bus.receiver.collect(transport_frame, slots, timeout_s=AGENT_WAIT_S)
         timings["zenoh_s"] += time.perf_counter() - t0
         for slot in range(1, len(fp.agents)):
             if slot in delivery.missing:
