@@ -25,10 +25,12 @@ class FrameStore:
 
     def __init__(self, directories: list[Path]):
         self.files: list[Path] = []
+        self.agents: list[int] = []   # agents per frame, from the index: no archive opened
         for directory in directories:
             directory = Path(directory)
             index = pd.read_csv(directory / "index.csv")
             self.files += [directory / name for name in index["file"]]
+            self.agents += [int(a) for a in index["agents"]]
 
     def __len__(self) -> int:
         return len(self.files)
@@ -36,12 +38,10 @@ class FrameStore:
     def frame(self, i: int) -> dict[str, np.ndarray]:
         return load_frame(self.files[i])
 
-    def agent_frame(self, i: int, agent: int | None = None) -> dict[str, np.ndarray]:
-        """Only what one agent's sample needs (a fifth of the decompression); ``agent=None``
-        picks nothing but the agent list, to choose one."""
-        keys = ["poses", "agent_ids", "world_boxes", "world_ids"]
-        if agent is not None:
-            keys += [f"points_{agent}", f"labels_{agent}"]
+    def agent_frame(self, i: int, agent: int) -> dict[str, np.ndarray]:
+        """Only what one agent's sample needs (a fifth of the decompression)."""
+        keys = ["poses", "agent_ids", "world_boxes", "world_ids", f"points_{agent}",
+                f"labels_{agent}"]
         return load_frame(self.files[i], keys)
 
 

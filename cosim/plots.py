@@ -120,19 +120,26 @@ def bird_eye(bev: dict, comm_range_m: float, eval_range_m: float, path: Path,
     _save(fig, path)
 
 
+def _families(ax, points: pd.DataFrame, *, x: str, shade: str, key: str, x_scale: float,
+              alpha: tuple[float, float], label) -> None:
+    """One curve per (method, value of ``shade``), ``key`` against ``x``; shade by value."""
+    values = sorted(points[shade].unique())
+    lo, hi = alpha
+    for method, rows in points.groupby("method", sort=False):
+        colour, marker, name = _style(method)
+        for j, value in enumerate(values):
+            r = rows[rows[shade] == value].sort_values(x)
+            ax.plot(r[x] / x_scale, r[key], color=colour, marker=marker,
+                    alpha=lo + (hi - lo) * j / max(1, len(values) - 1), label=label(name, value))
+
+
 def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
     """AP-vs-bandwidth (one curve per method and loss) and AP-vs-loss (per method and budget)."""
     paths = []
     for key in ("ap50", "ap70"):
         fig, ax = plt.subplots(figsize=(8, 5))
-        losses = sorted(points["loss"].unique())
-        for method, rows in points.groupby("method", sort=False):
-            colour, marker, label = _style(method)
-            for j, loss in enumerate(losses):
-                r = rows[rows["loss"] == loss].sort_values("budget_bits")
-                ax.plot(r["budget_bits"] / 1e6, r[key], color=colour, marker=marker,
-                        alpha=1.0 - 0.6 * j / max(1, len(losses) - 1),
-                        label=f"{label}, loss {loss:g}")
+        _families(ax, points, x="budget_bits", shade="loss", key=key, x_scale=1e6,
+                  alpha=(1.0, 0.4), label=lambda name, loss: f"{name}, loss {loss:g}")
         ax.set_xscale("log")
         ax.set_xlabel("bandwidth budget per CAV message [Mb] (log)")
         ax.set_ylabel(f"AP@{int(key[2:]) / 100:.1f}")
@@ -144,14 +151,8 @@ def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
         _save(fig, path)
         paths.append(path)
     fig, ax = plt.subplots(figsize=(8, 5))
-    budgets = sorted(points["budget_bits"].unique())
-    for method, rows in points.groupby("method", sort=False):
-        colour, marker, label = _style(method)
-        for j, budget in enumerate(budgets):
-            r = rows[rows["budget_bits"] == budget].sort_values("loss")
-            ax.plot(r["loss"], r["ap50"], color=colour, marker=marker,
-                    alpha=0.4 + 0.6 * j / max(1, len(budgets) - 1),
-                    label=f"{label}, {budget / 1e6:g} Mb")
+    _families(ax, points, x="loss", shade="budget_bits", key="ap50", x_scale=1.0,
+              alpha=(0.4, 1.0), label=lambda name, budget: f"{name}, {budget / 1e6:g} Mb")
     ax.set_xlabel("fragment loss probability (Bernoulli)")
     ax.set_ylabel("AP@0.5")
     ax.set_ylim(0, 1)

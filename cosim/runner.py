@@ -284,14 +284,11 @@ def _stop(processes) -> None:
 
 
 def _frame_totals(rows: list[dict]) -> dict:
-    if not rows:
-        return {"cavs": 0, "bits_sent": 0, "bits_delivered": 0, "fragments": 0, "lost": 0,
-                "late": 0, "latency_ms": np.nan}
-    df = pd.DataFrame(rows)
-    return {"cavs": len(rows), "bits_sent": int(df.bits_sent.sum()),
-            "bits_delivered": int(df.bits_delivered.sum()), "fragments": int(df.fragments.sum()),
-            "lost": int(df.lost.sum()), "late": int(df.late.sum()),
-            "latency_ms": float(df.latency_ms.mean()) if df.latency_ms.notna().any() else np.nan}
+    latencies = [r["latency_ms"] for r in rows if not np.isnan(r["latency_ms"])]
+    totals = {k: int(sum(r[k] for r in rows))
+              for k in ("bits_sent", "bits_delivered", "fragments", "lost", "late")}
+    return {"cavs": len(rows), **totals,
+            "latency_ms": float(np.mean(latencies)) if latencies else np.nan}
 
 
 def _summary(scenario: Scenario, seed: int, budget: float, methods: list[Method],

@@ -151,8 +151,7 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     if cfg.stage == 1:
         clouds, targets = [], []
         for index in order:
-            agents = len(store.agent_frame(int(index))["agent_ids"])
-            agent = int(rng.integers(agents))
+            agent = int(rng.integers(store.agents[int(index)]))
             frame = store.agent_frame(int(index), agent)
             points, boxes = stage1_sample(frame, agent, range_m, rng if cfg.augment else None)
             clouds.append(torch.from_numpy(points))
