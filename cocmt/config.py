@@ -54,6 +54,10 @@ class ModelConfig:
     # vehicles, which a CPU training budget needs.
     query_init: Literal["learned", "heatmap"] = "heatmap"
     heatmap_weight: float = 1.0      # loss weight of the centre heatmap (heatmap init only)
+    # Heatmap init also starts each query's reference point on its token's own regressed
+    # centre (CenterPoint's dense box), trained densely: measured here, after 8,000 clouds
+    # queries started on 3.2 m cell centres still predicted boxes a median 2.0 m from their
+    # vehicles (training frames), because one matched query per vehicle learns offsets slowly.
     # 3 (paper 6): each layer re-projects all 1024 BEV tokens to keys and values, the
     # largest single cost of the decoder; deep supervision still gives 3 single-agent losses.
     decoder_layers: int = 3

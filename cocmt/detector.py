@@ -19,7 +19,8 @@ from torch import Tensor, nn
 from cocmt.backbone import BEVBackbone
 from cocmt.config import ModelConfig
 from cocmt.decoder import TransformerDecoder
-from cocmt.heads import CLASS_BIAS_INIT, build_heads, foreground_scores
+from cocmt.dense import CentreHead
+from cocmt.heads import build_heads, foreground_scores, normalise_centres
 from cocmt.init import seeded_build
 from cocmt.pillars import PillarEncoder, collate_points
 from cocmt.position import PositionEmbedding, bev_cell_centres
@@ -40,6 +41,7 @@ class DetectorOutput:
     centres: Tensor
     scores: Tensor
     heatmap: Tensor | None = None   # (B, h, w) token-cell centre logits (heatmap query init)
+    dense_codes: Tensor | None = None  # (B, h, w, 8) each token's own box code (heatmap query init)
 
     @property
     def batch_size(self) -> int:
@@ -65,14 +67,17 @@ class CMTDetector(nn.Module):
         self.position = PositionEmbedding(width)
         tokens = self.pillars.grid // 4
         self.register_buffer("token_xy", bev_cell_centres(tokens, tokens), persistent=False)  # (T, 2)
-        self.reference = nn.Parameter(torch.empty(num_queries, 3))  # (Q, 3) in [0, 1]
+        self.num_queries = num_queries
+        if query_init == "learned":
+            self.reference = nn.Parameter(torch.empty(num_queries, 3))  # (Q, 3) in [0, 1]
         self.tokens_per_side = tokens
+        self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         if query_init == "heatmap":
-            # A centre heatmap over the BEV tokens picks each cloud's Q reference points
-            # (the top cells after a 3x3 peak filter) and their token features as query
-            # content, as TransFusion-L does; learned references (CMT) converge far slower.
-            self.heatmap = nn.Sequential(nn.Linear(width, head_hidden), nn.ReLU(inplace=True),
-                                         nn.Linear(head_hidden, 1))
+            # A centre heatmap over the BEV tokens picks each cloud's Q queries (the top
+            # cells after a 3x3 peak filter) with their token features as content, as
+            # TransFusion-L does, and each token's regressed box centre as the reference;
+            # learned references (CMT) converge far slower.
+            self.centre = CentreHead(width=width, hidden=head_hidden, side=tokens, range_xy_m=range_xy_m)
         self.decoder = TransformerDecoder(width=width, heads=heads, ffn_dim=ffn_dim, dropout=dropout,
                                           attention_dropout=attention_dropout,
                                           layers=decoder_layers)
@@ -81,10 +86,9 @@ class CMTDetector(nn.Module):
                                  softmax=classification == "softmax")
 
     def reset_extra_parameters(self, generator: torch.Generator) -> None:
-        with torch.no_grad():
-            self.reference.uniform_(0.0, 1.0, generator=generator)
-            if self.query_init == "heatmap":
-                self.heatmap[-1].bias.fill_(CLASS_BIAS_INIT)
+        if self.query_init == "learned":
+            with torch.no_grad():
+                self.reference.uniform_(0.0, 1.0, generator=generator)
 
     def forward(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
         """B point clouds, each (P_i, 4) x, y, z, intensity in its own sensor frame."""
@@ -97,20 +101,18 @@ class CMTDetector(nn.Module):
         b, d, _, _ = tokens.shape
         memory = tokens.flatten(2).transpose(1, 2)  # (B, T, D), row-major (y, x)
         memory_pos = self.position(self.token_xy).expand(b, -1, -1)  # (B, T, D)
-        q = self.reference.shape[0]
-        heat = None
+        q = self.num_queries
+        heat = dense = None
         if self.query_init == "heatmap":
-            side = self.tokens_per_side
-            heat = self.heatmap(memory).squeeze(-1).view(b, side, side)  # (B, h, w) logits
+            heat, dense = self.centre(memory)  # (B, h, w) logits, (B, h, w, 8) codes
             with torch.no_grad():
                 p = heat.sigmoid()[:, None]  # (B, 1, h, w)
                 peaks = (p == F.max_pool2d(p, 3, stride=1, padding=1)).float() * p
                 top = peaks.flatten(1).topk(q, dim=1).indices  # (B, Q) token indices
-            xy = self.token_xy[top]  # (B, Q, 2)
-            z = self.reference[:, 2:].expand(b, -1, -1)  # (B, Q, 1) learned heights
-            reference = torch.cat([xy, z], dim=-1)  # (B, Q, 3)
+                centres = torch.gather(dense.flatten(1, 2)[..., :3], 1, top[..., None].expand(-1, -1, 3))
+                reference = normalise_centres(centres, **self.range_kwargs)  # (B, Q, 3) in [0, 1]
             content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))  # (B, Q, D)
-            query_pos = self.position(xy)  # (B, Q, D)
+            query_pos = self.position(reference[..., :2])  # (B, Q, D)
         else:
             query_pos = self.position(self.reference[:, :2]).expand(b, -1, -1)  # (B, Q, D)
             content = memory.new_zeros(b, q, d)  # query content starts at zero
@@ -121,7 +123,7 @@ class CMTDetector(nn.Module):
         return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
                               centres=layer_codes[-1, ..., :3],
                               scores=foreground_scores(layer_logits[-1], self.classification),
-                              heatmap=heat)
+                              heatmap=heat, dense_codes=dense)
 
 
 def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTDetector:

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cocmt.dense import centre_cells
 from cocmt.heads import boxes_to_codes
 from cocmt.matcher import CODE_WEIGHTS, HungarianMatcher
 
@@ -135,9 +136,7 @@ def heatmap_targets(targets: Sequence[Tensor], side: int, range_xy_m: float,
         dy = centres[None, :, None] - y[:, None, None]  # (M, side, 1)
         heat = torch.exp(-(dx ** 2 + dy ** 2) / (2.0 * (sigma_cells * cell) ** 2))  # (M, side, side)
         out[b] = heat.amax(0)
-        ix = ((x + range_xy_m) / cell).long()
-        iy = ((y + range_xy_m) / cell).long()
-        inside = (ix >= 0) & (ix < side) & (iy >= 0) & (iy < side)
+        iy, ix, inside = centre_cells(boxes.float(), side, range_xy_m)
         out[b, iy[inside], ix[inside]] = 1.0
     return out
 
@@ -152,3 +151,26 @@ def heatmap_loss(logits: Tensor, targets: Sequence[Tensor], *, range_xy_m: float
     pos = -((1 - p) ** alpha * p.log())[peak].sum()
     neg = -((1 - heat) ** beta * p ** alpha * (1 - p).log())[~peak].sum()
     return (pos + neg) / max(int(peak.sum()), 1)
+
+
+def dense_box_loss(codes: Tensor, targets: Sequence[Tensor], *, range_xy_m: float,
+                   code_weights: Sequence[float] = CODE_WEIGHTS) -> Tensor:
+    """Code-weighted L1 of each target's box against the box of the token its centre lies in.
+
+    ``codes`` (B, side, side, 8) from :class:`cocmt.dense.CentreHead`; normalised by the
+    number of targets on the grid, as CenterPoint's regression loss.
+    """
+    b, side = codes.shape[:2]
+    weights = codes.new_tensor(code_weights)
+    total, count = codes.new_zeros(()), 0
+    for i, boxes in enumerate(targets):
+        if len(boxes) == 0:
+            continue
+        boxes = boxes.to(codes.dtype)
+        iy, ix, inside = centre_cells(boxes, side, range_xy_m)
+        if not inside.any():
+            continue
+        predicted = codes[i, iy[inside], ix[inside]]  # (M, 8)
+        total = total + ((predicted - boxes_to_codes(boxes[inside])).abs() * weights).sum()
+        count += int(inside.sum())
+    return total / max(count, 1)

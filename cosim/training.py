@@ -34,7 +34,7 @@ from cocmt.checkpoint import CheckpointError as ModelCheckpointError
 from cocmt.checkpoint import load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
-from cocmt.losses import SetLoss, deep_supervision_loss, heatmap_loss
+from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
 from cocmt.model import CoCMT, build_model
 from cosim.errors import CheckpointError, ConfigError
 from cosim.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
@@ -161,8 +161,10 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
         total, parts = terms.total, {"cls": terms.cls[-1], "reg": terms.reg[-1]}
         if out.heatmap is not None:
             heat = heatmap_loss(out.heatmap, targets, range_xy_m=range_m)
-            total = total + model.config.heatmap_weight * heat
+            dense = dense_box_loss(out.dense_codes, targets, range_xy_m=range_m)
+            total = total + model.config.heatmap_weight * heat + loss_fn.reg_weight * dense
             parts["heatmap"] = float(heat.detach())
+            parts["dense"] = float(dense.detach())
         return total, parts, len(clouds)
     frames, targets, clouds = [], [], []
     for index in order:

@@ -22,7 +22,7 @@ def test_round_trip_restores_config_weights_and_metadata(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(ck.model.detect(cloud()).layer_codes, model.detect(cloud()).layer_codes)
     other = build_model(cfg, 4)
-    assert not torch.equal(other.detector.reference, ck.model.detector.reference)
+    assert not torch.equal(other.detector.pillars.linear.weight, ck.model.detector.pillars.linear.weight)
 
 
 def test_missing_truncated_and_foreign_files(tmp_path):
@@ -50,7 +50,7 @@ def test_wrong_version_and_inconsistent_weights(tmp_path):
     with pytest.raises(CheckpointError, match="version"):
         load_checkpoint(tmp_path / "v99.pt")
     payload["version"] = 1
-    payload["config"] = ModelConfig.tiny(num_queries=5).to_dict()  # weights of another size
+    payload["config"] = ModelConfig.tiny(head_hidden=16).to_dict()  # weights of another size
     torch.save(payload, tmp_path / "mismatch.pt")
     with pytest.raises(CheckpointError, match="inconsistent"):
         load_checkpoint(tmp_path / "mismatch.pt")

@@ -28,8 +28,9 @@ def test_same_seed_same_model_other_seed_other_model():
     a, b, c = build_detector(CFG, 7), build_detector(CFG, 7), build_detector(CFG, 8)
     for (na, pa), (_, pb), (_, pc) in zip(a.named_parameters(), b.named_parameters(), c.named_parameters()):
         assert torch.equal(pa, pb), na
-    assert not torch.equal(a.reference, c.reference)
-    assert (a.reference >= 0).all() and (a.reference <= 1).all()
+    assert not torch.equal(a.pillars.linear.weight, c.pillars.linear.weight)
+    learned = build_detector(ModelConfig.tiny(query_init="learned"), 7)
+    assert (learned.reference >= 0).all() and (learned.reference <= 1).all()
 
 
 def test_batched_equals_one_by_one_in_eval_mode_including_empty_cloud():
@@ -46,7 +47,31 @@ def test_batched_equals_one_by_one_in_eval_mode_including_empty_cloud():
 def test_forward_backward_reaches_every_stage():
     det = build_detector(CFG, 0).train()
     out = det(clouds(2))
-    (out.layer_codes.sum() + out.layer_logits.sum()).backward()
-    for name in ("reference", "pillars.linear.weight", "backbone.neck.0.weight"):
+    (out.layer_codes.sum() + out.layer_logits.sum() + out.heatmap.sum() + out.dense_codes.sum()).backward()
+    for name in ("centre.heat.0.weight", "pillars.linear.weight", "backbone.neck.0.weight"):
         p = dict(det.named_parameters())[name]
         assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_queries_start_on_the_dense_boxes_of_heatmap_peaks():
+    """At initialisation the decoder heads add no offset, so every query's centre is the
+    regressed centre of the token it was picked from, and those tokens are heat peaks."""
+    det = build_detector(CFG, 0).eval()
+    with torch.no_grad():
+        det.centre.box[-1].bias[:2] = torch.tensor([0.3, -0.2])  # offsets of 0.3 / -0.2 cells
+        out = det(clouds(1))
+    dense = out.dense_codes[0].reshape(-1, 8)
+    centres = out.layer_codes[0, 0, :, :2]
+    distance = torch.cdist(centres, dense[:, :2])  # (Q, T)
+    token = distance.argmin(1)
+    assert distance.min(1).values.max() < 0.01  # sigmoid round trip in float32; cells are 3.2 m
+    assert token.unique().numel() == CFG.num_queries
+    heat = out.heatmap[0].sigmoid()
+    peak = heat == torch.nn.functional.max_pool2d(heat[None], 3, stride=1, padding=1)[0]  # local maxima
+    peaks = torch.nonzero(peak.reshape(-1)).squeeze(1)
+    best = peaks[heat.reshape(-1)[peaks].argsort(descending=True)][:CFG.num_queries]
+    assert set(best.tolist()) <= set(token.tolist())
+    cell = 2 * CFG.range_xy_m / CFG.token_grid_size
+    offset = (dense[:, :2] - det.centre.cell_xy.reshape(-1, 2)) / cell
+    torch.testing.assert_close(offset, torch.tensor([0.3, -0.2]).expand_as(offset))
+

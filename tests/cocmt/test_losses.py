@@ -113,3 +113,19 @@ def test_heatmap_queries_start_on_the_hottest_cells():
     cloud = torch.zeros(0, 4)
     out = model.detect([cloud])
     assert out.heatmap.shape == (1, 8, 8) and out.queries.shape[:2] == (1, 4)
+
+
+def test_dense_box_loss_reads_the_cell_of_each_centre():
+    from cocmt.losses import dense_box_loss
+
+    boxes = torch.tensor([[0.5, 0.5, -1.0, 4.0, 2.0, 1.5, 0.3], [-7.0, 5.0, -1.0, 4.0, 2.0, 1.5, -1.0]])
+    codes = torch.zeros(1, 8, 8, 8)
+    codes[0, 4, 4] = boxes_to_codes(boxes[0])
+    codes[0, 5, 1] = boxes_to_codes(boxes[1])
+    assert float(dense_box_loss(codes, [boxes], range_xy_m=12.8)) == pytest.approx(0.0, abs=1e-6)
+    moved = codes.clone()
+    moved[0, 5, 1, 0] += 1.0  # 1 m off in x: code weight 2, averaged over 2 boxes
+    assert float(dense_box_loss(moved, [boxes], range_xy_m=12.8)) == pytest.approx(1.0, rel=1e-5)
+    elsewhere = codes.clone()
+    elsewhere[0, 0, 0] += 5.0  # no box's centre lies in that cell
+    assert float(dense_box_loss(elsewhere, [boxes], range_xy_m=12.8)) == pytest.approx(0.0, abs=1e-6)
