@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import codec
+from cosim import checksums, codec
 from cosim.channel import (Bernoulli, Channel, GilbertElliott, Medium, NoLoss, Offer, Physical,
                            Scene)
 from cosim.codec import QueryPacket
@@ -122,7 +122,7 @@ def speed_table() -> None:
         rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
                  (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
     crc = best_s(lambda: zlib.crc32(blob), 200, 25)
-    fletcher = best_s(lambda: codec.fletcher64(blob), 200, 25)
+    fletcher = best_s(lambda: checksums.fletcher64(blob), 200, 25)
     rows += [("check: zlib.crc32 (version 1)", crc, mb),
              ("check: Fletcher-64 (version 2)", fletcher, mb)]
     for name, seconds, size in rows:

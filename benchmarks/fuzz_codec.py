@@ -24,7 +24,7 @@ import warnings
 
 import numpy as np
 
-from cosim import codec
+from cosim import checksums, codec
 from cosim.codec import BoxPacket, QueryPacket, Reassembler
 from cosim.errors import PacketError
 from cosim.world import pose_matrix
@@ -70,9 +70,9 @@ def is_fragment(data: bytes | bytearray) -> bool:
 
 def resign(data: bytearray) -> bytes:
     if is_fragment(data) and len(data) >= 2:
-        struct.pack_into("<H", data, len(data) - 2, codec._crc16(bytes(data[:-2])))
+        struct.pack_into("<H", data, len(data) - 2, checksums.crc16(bytes(data[:-2])))
     elif len(data) >= 8:
-        struct.pack_into("<II", data, len(data) - 8, *codec.fletcher64(bytes(data[:-8])))
+        struct.pack_into("<II", data, len(data) - 8, *checksums.fletcher64(bytes(data[:-8])))
     return bytes(data)
 
 

@@ -127,8 +127,8 @@ from typing import Literal, NamedTuple, Union
 
 import numpy as np
 
-from numba import njit
-
+from cosim.checksums import (CRC_TABLES, crc16, crc16_rows_kernel, finite_words,
+                             fletcher_tail, probability_words, scan_words)
 from cosim.errors import PacketError
 
 Precision = Literal["fp32", "fp16", "int8"]
@@ -307,86 +307,16 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
 
 # ---------------------------------------------------------------- check values
 
-_M32 = np.uint64(0xFFFFFFFF)
-_BLOCK_WORDS = 1 << 15       # per block the u64 sums stay below 2^63
-
-
-@njit(cache=True, nogil=True)
-def _fletcher_kernel(words):                # pragma: no cover - compiled
-    """Fletcher-64 sums (mod 2^32 - 1) of uint32 words, blockwise.
-
-    Over a block of L words, sum2 gains L x sum1 (before the block) plus
-    sum_j (L - j) w_j = L x sum_j w_j - sum_j j w_j: two plain reductions, which the
-    compiler vectorises, rather than the serial running sum of the definition.
-    """
-    u = np.uint64
-    sum1, sum2 = u(0), u(0)
-    for i in range(0, len(words), _BLOCK_WORDS):
-        block = words[i:i + _BLOCK_WORDS]
-        size = u(len(block))
-        total, weighted = u(0), u(0)
-        for j in range(len(block)):
-            w = u(block[j])
-            total += w
-            weighted += u(np.uint32(j)) * w      # j < 2^15: a 32 x 32-bit multiply
-        sum2 = (sum2 + size * sum1 + size * total - weighted) % _M32
-        sum1 = (sum1 + total) % _M32
-    return sum1, sum2
-
-
-@njit(cache=True, nogil=True)
-def _finite_kernel(words):                  # pragma: no cover - compiled
-    """True when no float32 bit pattern among ``words`` is NaN or infinite: adding
-    2^23 to the exponent bits carries into bit 31 exactly when they are all set."""
-    flags = np.uint32(0)
-    for j in range(len(words)):
-        flags |= (words[j] & np.uint32(0x7F800000)) + np.uint32(0x00800000)
-    return (flags & np.uint32(0x80000000)) == 0
-
-
-@njit(cache=True, nogil=True)
-def _probability_kernel(words):             # pragma: no cover - compiled
-    """True when every float32 bit pattern is a number in [0, 1] (-0.0 included)."""
-    ok = True
-    for j in range(len(words)):
-        ok &= (words[j] <= np.uint32(0x3F800000)) | (words[j] == np.uint32(0x80000000))
-    return ok
-
-
-@njit(cache=True, nogil=True)
-def _scan_kernel(words, float_lo, float_hi, score_lo, score_hi):   # pragma: no cover
-    """One call per full record: Fletcher-64 of every word, whether the float32 words
-    [float_lo, float_hi) are finite and the scores [score_lo, score_hi) probabilities."""
-    sum1, sum2 = _fletcher_kernel(words)
-    return (sum1, sum2, _finite_kernel(words[float_lo:float_hi]),
-            _probability_kernel(words[score_lo:score_hi]))
-
-
-def _tail(sums: tuple[int, int], view: memoryview) -> tuple[int, int]:
-    """Fold the zero-padded last partial word of ``view`` into Fletcher sums."""
-    sum1, sum2 = int(sums[0]), int(sums[1])
-    if len(view) % 4:
-        sum1 = (sum1 + int.from_bytes(view[len(view) // 4 * 4:], "little")) % 0xFFFFFFFF
-        sum2 = (sum2 + sum1) % 0xFFFFFFFF
-    return sum1, sum2
-
-
-def fletcher64(data: bytes | bytearray | memoryview) -> tuple[int, int]:
-    """(sum1, sum2) of Fletcher-64 over ``data`` as little-endian 32-bit words, the last
-    partial word zero-padded."""
-    view = memoryview(data).cast("B")
-    return _tail(_fletcher_kernel(np.frombuffer(view, _U4, len(view) // 4)), view)
-
 
 def _scan(view: memoryview, floats: tuple[int, int], scores: tuple[int, int]
           ) -> tuple[tuple[int, int], str]:
     """(Fletcher sums, "" or what is wrong with the values) of a full record's bytes
     before its check value; ``floats`` and ``scores`` are word ranges."""
-    s1, s2, finite, probabilities = _scan_kernel(np.frombuffer(view, _U4, len(view) // 4),
+    s1, s2, finite, probabilities = scan_words(np.frombuffer(view, _U4, len(view) // 4),
                                                  *floats, *scores)
     problem = ("" if finite else "a float value is not finite") or \
         ("" if probabilities else "scores are not probabilities in [0, 1]")
-    return _tail((s1, s2), view), problem
+    return fletcher_tail((s1, s2), view), problem
 
 
 def _value_words(rtype: int, precision: Precision, n: int, width: int
@@ -404,61 +334,8 @@ def _value_words(rtype: int, precision: Precision, n: int, width: int
 def _finite(array: np.ndarray) -> bool:
     """Exact: every element of a float array is finite."""
     if array.dtype == _F4 and array.flags.c_contiguous:
-        return bool(_finite_kernel(array.reshape(-1).view(_U4)))
+        return bool(finite_words(array.reshape(-1).view(_U4)))
     return bool(np.isfinite(array).all())
-
-
-def _crc16_tables() -> np.ndarray:
-    """(8, 256) CRC-16/CCITT tables: row j is the CRC (init 0) of a byte followed by j
-    zero bytes, so eight bytes fold into the CRC at once (slicing-by-8)."""
-    tables = np.zeros((8, 256), np.uint16)
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = (crc << 1) ^ 0x1021 if crc & 0x8000 else crc << 1
-        tables[0, byte] = crc & 0xFFFF
-    for j in range(1, 8):
-        prev = tables[j - 1].astype(np.uint32)
-        tables[j] = ((prev << 8) & 0xFFFF) ^ tables[0][prev >> 8]
-    return tables
-
-
-_CRC_TABLES = _crc16_tables()
-
-
-@njit(cache=True, nogil=True)
-def _crc16_kernel(data, crc, t):            # pragma: no cover - compiled
-    """Continue CRC-16/CCITT (poly 0x1021, MSB first) over uint8 ``data``."""
-    u = np.uint32
-    c = u(crc)
-    n = len(data)
-    i = 0
-    while i + 8 <= n:
-        c = (u(t[7, (c >> 8) ^ data[i]]) ^ u(t[6, (c & 0xFF) ^ data[i + 1]])
-             ^ u(t[5, data[i + 2]]) ^ u(t[4, data[i + 3]]) ^ u(t[3, data[i + 4]])
-             ^ u(t[2, data[i + 5]]) ^ u(t[1, data[i + 6]]) ^ u(t[0, data[i + 7]]))
-        i += 8
-    while i < n:
-        c = ((c << 8) & u(0xFFFF)) ^ u(t[0, ((c >> 8) ^ data[i]) & 0xFF])
-        i += 1
-    return c
-
-
-@njit(cache=True, nogil=True)
-def _crc16_rows_kernel(rows, length, t):    # pragma: no cover - compiled
-    """CRC-16/CCITT-FALSE of bytes [0, length) of every row of a (M, size) uint8 array."""
-    out = np.empty(rows.shape[0], np.uint16)
-    for r in range(rows.shape[0]):
-        out[r] = _crc16_kernel(rows[r, :length], 0xFFFF, t)
-    return out
-
-
-def _crc16(*parts) -> int:
-    """CRC-16/CCITT-FALSE (init 0xFFFF) of the concatenated bytes-like ``parts``."""
-    crc = 0xFFFF
-    for part in parts:
-        crc = int(_crc16_kernel(np.frombuffer(part, np.uint8), crc, _CRC_TABLES))
-    return crc
 
 
 # ---------------------------------------------------------------- poses
@@ -608,7 +485,7 @@ def _blocks(msg: Packet, precision: Precision, scanned: bool = False
 
 def _check_scores(scores: np.ndarray) -> None:
     if scores.dtype == _F4 and scores.flags.c_contiguous:
-        ok = _probability_kernel(scores.view(_U4))
+        ok = probability_words(scores.view(_U4))
     else:          # min/max are NaN when any score is, and NaN fails both comparisons
         ok = not scores.size or (scores.min() >= 0.0 and scores.max() <= 1.0)
     if not ok:
@@ -713,7 +590,7 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
             out[:, at:at + part] = block[start:start + rows * n].reshape(-1).view(
                 np.uint8).reshape(rows, part)
             at += part
-        crcs = _crc16_rows_kernel(out, size - FRAGMENT_CHECK_BYTES, _CRC_TABLES)
+        crcs = crc16_rows_kernel(out, size - FRAGMENT_CHECK_BYTES, CRC_TABLES)
         out[:, -FRAGMENT_CHECK_BYTES:] = crcs.astype("<u2").view(np.uint8).reshape(rows, 2)
         data = out.tobytes()
         packets += [data[i * size:(i + 1) * size] for i in range(rows)]
@@ -839,7 +716,7 @@ def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> H
         if body % n or per_item < fixed or (per_item - fixed) % step or width > max_width:
             raise PacketError(f"length {size} B is not {n} queries of a width <= {max_width}")
     (crc,) = _CRC16.unpack_from(view, size - FRAGMENT_CHECK_BYTES)
-    if _crc16(view[:size - FRAGMENT_CHECK_BYTES]) != crc:
+    if crc16(view[:size - FRAGMENT_CHECK_BYTES]) != crc:
         raise PacketError("checksum mismatch")
     pose_bytes = bytes(view[14:FRAGMENT_HEADER_BYTES])
     context = bytes(view[:10]) + struct.pack("<HH", k, width) + pose_bytes

@@ -11,7 +11,7 @@ import pytest
 
 from hypothesis import given, settings, strategies as st
 
-from cosim import codec
+from cosim import checksums, codec
 from cosim.codec import BoxPacket, QueryPacket, Reassembler
 from cosim.errors import PacketError
 from cosim.world import pose_matrix
@@ -177,18 +177,18 @@ def fletcher64_reference(data: bytes) -> tuple[int, int]:
 @pytest.mark.parametrize("size", [0, 1, 3, 4, 5, 1071, 52_088, 4 * 32768 - 1, 4 * 32768 + 6])
 def test_fletcher64_matches_its_definition(size):
     data = np.random.default_rng(size).bytes(size)
-    assert codec.fletcher64(data) == fletcher64_reference(data)
+    assert checksums.fletcher64(data) == fletcher64_reference(data)
     ones = b"\xff" * size                  # the largest sums: no overflow in the kernel
-    assert codec.fletcher64(ones) == fletcher64_reference(ones)
+    assert checksums.fletcher64(ones) == fletcher64_reference(ones)
 
 
 def test_crc16_is_ccitt_false():
-    assert codec._crc16(b"123456789") == 0x29B1          # the catalogue's check value
-    assert codec._crc16(b"1234", b"56789") == 0x29B1
+    assert checksums.crc16(b"123456789") == 0x29B1          # the catalogue's check value
+    assert checksums.crc16(b"1234", b"56789") == 0x29B1
     rng = np.random.default_rng(1)
     for size in (0, 1, 7, 8, 9, 1069, 4000):                # slicing-by-8 and its tail
         data = rng.bytes(size)
-        assert codec._crc16(data) == binascii.crc_hqx(data, 0xFFFF)
+        assert checksums.crc16(data) == binascii.crc_hqx(data, 0xFFFF)
 
 
 def flip_every_bit(data: bytes):
@@ -326,8 +326,8 @@ def test_what_a_compact_fragment_cannot_carry_is_refused(change):
 def resign(data: bytes) -> bytes:
     """Re-sign a tampered record so that only the checks behind the check value see it."""
     if data and data[0] >> 4 == codec.FRAGMENT_TAG >> 4:
-        return data[:-2] + struct.pack("<H", codec._crc16(data[:-2])) if len(data) > 2 else data
-    return data[:-8] + struct.pack("<II", *codec.fletcher64(data[:-8])) if len(data) > 8 else data
+        return data[:-2] + struct.pack("<H", checksums.crc16(data[:-2])) if len(data) > 2 else data
+    return data[:-8] + struct.pack("<II", *checksums.fletcher64(data[:-8])) if len(data) > 8 else data
 
 
 def patch(data: bytes, offset: int, fmt: str, value) -> bytes:
