@@ -62,5 +62,8 @@ def spawn(scenario: Scenario, slots: list[int], spec: LinkSpec, *, seed: int, fr
 def _entry(scenario, slot, spec, seed, frames, budget_bits, model) -> None:
     import torch
 
+    from cosim.runtime import flush_denormals
+
+    flush_denormals()
     torch.set_num_threads(1)  # L-1 of these share the machine with the ego
     serve(scenario, slot, spec, seed=seed, frames=frames, budget_bits=budget_bits, model=model)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from cosim.config import Scenario, load_scenario, parse_override
 from cosim.errors import ConfigError, CosimError
+from cosim.runtime import flush_denormals
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -245,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    flush_denormals()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
