@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cocmt.backbone import BEVBackbone
@@ -74,7 +73,7 @@ class CMTDetector(nn.Module):
         self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         if query_init == "heatmap":
             # A centre heatmap over the BEV tokens picks each cloud's Q queries (the top
-            # cells after a 3x3 peak filter) with their token features as content, as
+            # cells) with their token features as content, as
             # TransFusion-L does, and each token's regressed box centre as the reference;
             # learned references (CMT) converge far slower.
             self.centre = CentreHead(width=width, hidden=head_hidden, side=tokens, range_xy_m=range_xy_m)
@@ -106,9 +105,11 @@ class CMTDetector(nn.Module):
         if self.query_init == "heatmap":
             heat, dense = self.centre(memory)  # (B, h, w) logits, (B, h, w, 8) codes
             with torch.no_grad():
-                p = heat.sigmoid()[:, None]  # (B, 1, h, w)
-                peaks = (p == F.max_pool2d(p, 3, stride=1, padding=1)).float() * p
-                top = peaks.flatten(1).topk(q, dim=1).indices  # (B, Q) token indices
+                # The Q hottest tokens, without TransFusion's 3x3 peak filter: on 3.2 m
+                # tokens cars in adjacent lanes or one queue sit in neighbouring cells
+                # (43 % of training vehicles), and measured at step 2,300 the filter left
+                # 68 % of the vehicles' cells without a query (top-150 alone: 2 %).
+                top = heat.flatten(1).topk(q, dim=1).indices  # (B, Q) token indices
                 centres = torch.gather(dense.flatten(1, 2)[..., :3], 1, top[..., None].expand(-1, -1, 3))
                 reference = normalise_centres(centres, **self.range_kwargs)  # (B, Q, 3) in [0, 1]
             content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))  # (B, Q, D)

@@ -53,9 +53,9 @@ def test_forward_backward_reaches_every_stage():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
-def test_queries_start_on_the_dense_boxes_of_heatmap_peaks():
+def test_queries_start_on_the_dense_boxes_of_the_hottest_tokens():
     """At initialisation the decoder heads add no offset, so every query's centre is the
-    regressed centre of the token it was picked from, and those tokens are heat peaks."""
+    regressed centre of the token it was picked from, and those are the Q hottest tokens."""
     det = build_detector(CFG, 0).eval()
     with torch.no_grad():
         det.centre.box[-1].bias[:2] = torch.tensor([0.3, -0.2])  # offsets of 0.3 / -0.2 cells
@@ -66,11 +66,8 @@ def test_queries_start_on_the_dense_boxes_of_heatmap_peaks():
     token = distance.argmin(1)
     assert distance.min(1).values.max() < 0.01  # sigmoid round trip in float32; cells are 3.2 m
     assert token.unique().numel() == CFG.num_queries
-    heat = out.heatmap[0].sigmoid()
-    peak = heat == torch.nn.functional.max_pool2d(heat[None], 3, stride=1, padding=1)[0]  # local maxima
-    peaks = torch.nonzero(peak.reshape(-1)).squeeze(1)
-    best = peaks[heat.reshape(-1)[peaks].argsort(descending=True)][:CFG.num_queries]
-    assert set(best.tolist()) <= set(token.tolist())
+    heat = out.heatmap[0].reshape(-1)
+    assert set(token.tolist()) == set(heat.argsort(descending=True)[:CFG.num_queries].tolist())
     cell = 2 * CFG.range_xy_m / CFG.token_grid_size
     offset = (dense[:, :2] - det.centre.cell_xy.reshape(-1, 2)) / cell
     torch.testing.assert_close(offset, torch.tensor([0.3, -0.2]).expand_as(offset))
