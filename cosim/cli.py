@@ -257,6 +257,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cosim: interrupted", file=sys.stderr)
         return 130
+    finally:
+        flush_denormals(False)  # a caller in the same process gets IEEE arithmetic back
 
 
 if __name__ == "__main__":

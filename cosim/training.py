@@ -75,7 +75,6 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
           init: Path | None = None, resume: bool = False, progress: bool = False,
           stop_after_s: float | None = None) -> Path:
     """Train (or continue) one stage; returns the path of ``model.pt``."""
-    torch.set_flush_denormal(True)  # this thread; `cosim train` covers the worker threads too
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(out)

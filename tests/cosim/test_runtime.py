@@ -24,3 +24,12 @@ def test_without_the_setting_denormals_survive():
                          timeout=120)
     product, scaled = map(float, out.stdout.split())
     assert scaled > 0.0 and product > 0.0
+
+
+def test_the_cli_hands_ieee_arithmetic_back_to_an_in_process_caller(tmp_path):
+    import torch
+
+    from cosim.cli import main
+
+    assert main(["validate", str(tmp_path / "missing.yaml")]) == 2
+    assert float(torch.tensor([1e-39]) * 1.0) > 0.0    # denormals exist again in this thread
