@@ -2,7 +2,8 @@
 
 One batched forward for all agents of a frame (or all frames of a training batch):
 pillars -> BEV backbone -> tokens (B, T, D) with position codes -> decoder over Q
-learnable reference points -> one head per decoder layer. The last layer's query
+queries (learned reference points, or the centre head's Q hottest tokens with their
+regressed centres) -> one head per decoder layer. The last layer's query
 features, predicted centres and foreground scores are what an agent shares.
 """
 
@@ -69,13 +70,12 @@ class CMTDetector(nn.Module):
         self.num_queries = num_queries
         if query_init == "learned":
             self.reference = nn.Parameter(torch.empty(num_queries, 3))  # (Q, 3) in [0, 1]
-        self.tokens_per_side = tokens
         self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         if query_init == "heatmap":
             # A centre heatmap over the BEV tokens picks each cloud's Q queries (the top
-            # cells) with their token features as content, as
-            # TransFusion-L does, and each token's regressed box centre as the reference;
-            # learned references (CMT) converge far slower.
+            # cells) with their token features as content, as TransFusion-L does, and each
+            # token's regressed box centre as the reference; learned references (CMT)
+            # converge far slower.
             self.centre = CentreHead(width=width, hidden=head_hidden, side=tokens, range_xy_m=range_xy_m)
         self.decoder = TransformerDecoder(width=width, heads=heads, ffn_dim=ffn_dim, dropout=dropout,
                                           attention_dropout=attention_dropout,
