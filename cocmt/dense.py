@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from cocmt.heads import CLASS_BIAS_INIT, CODE_DIM
+from cocmt.position import bev_cell_centres
 
 # Where a token's box starts: on its cell centre, 1 m below the sensor (car centres lie
 # ~1.05 m below a roof LiDAR), the size of a car, facing +x. A prior, like the class bias.
@@ -33,9 +34,8 @@ class CentreHead(nn.Module):
         self.cell_m = 2.0 * range_xy_m / side
         self.heat = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
         self.box = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, CODE_DIM))
-        c = (torch.arange(side, dtype=torch.float32) + 0.5) * self.cell_m - range_xy_m
-        cy, cx = torch.meshgrid(c, c, indexing="ij")
-        self.register_buffer("cell_xy", torch.stack([cx, cy], dim=-1), persistent=False)  # (side, side, 2)
+        xy = bev_cell_centres(side, side) * (2.0 * range_xy_m) - range_xy_m  # metres, token order
+        self.register_buffer("cell_xy", xy.view(side, side, 2), persistent=False)  # (side, side, 2)
 
     def reset_extra_parameters(self, generator: torch.Generator) -> None:
         """Heat starts at p = 0.1 everywhere, every token's box at the prior."""

@@ -160,17 +160,13 @@ def dense_box_loss(codes: Tensor, targets: Sequence[Tensor], *, range_xy_m: floa
     ``codes`` (B, side, side, 8) from :class:`cocmt.dense.CentreHead`; normalised by the
     number of targets on the grid, as CenterPoint's regression loss.
     """
-    b, side = codes.shape[:2]
+    side = codes.shape[1]
     weights = codes.new_tensor(code_weights)
     total, count = codes.new_zeros(()), 0
     for i, boxes in enumerate(targets):
-        if len(boxes) == 0:
-            continue
         boxes = boxes.to(codes.dtype)
         iy, ix, inside = centre_cells(boxes, side, range_xy_m)
-        if not inside.any():
-            continue
-        predicted = codes[i, iy[inside], ix[inside]]  # (M, 8)
+        predicted = codes[i, iy[inside], ix[inside]]  # (M, 8); M may be 0
         total = total + ((predicted - boxes_to_codes(boxes[inside])).abs() * weights).sum()
         count += int(inside.sum())
     return total / max(count, 1)
