@@ -52,7 +52,7 @@ def main() -> None:
             if out.dense_codes is not None:
                 own = codes_to_boxes(out.dense_codes[0].reshape(-1, 8)).double().numpy()
                 heat = out.heatmap[0].reshape(-1).sigmoid().double().numpy()
-                dense.add(*postprocess(own, heat, score_threshold=cfg.score_threshold, nms_iou=0.15,
+                dense.add(*postprocess(own, heat, score_threshold=cfg.detection_threshold, nms_iou=0.15,
                                        top=300, range_m=cfg.range_xy_m), boxes)
                 picked = set(out.heatmap[0].reshape(-1).topk(cfg.num_queries).indices.tolist())
                 iy, ix, inside = centre_cells(torch.from_numpy(boxes).float(), side, cfg.range_xy_m)

@@ -85,7 +85,13 @@ class ModelConfig:
     fusion_queries: int = 120
     eqformer_layers: int = 3
     proximity_m: float = 10.0        # tau of the proximity mask (paper ablation best)
-    score_threshold: float = 0.2     # theta of the score mask (= post-processing threshold)
+    score_threshold: float = 0.2     # theta of the score mask (the reference's)
+    # Post-processing keeps scores above this. The reference uses theta (0.2) for both;
+    # with focal classification the fused scores run lower, and on the validation frames
+    # (seed 100, 60 frames, k = 50) CoCMT's AP@0.3/0.5/0.7 went from 0.520/0.313/0.081 at
+    # 0.2 to 0.611/0.350/0.089 at 0.05, flat below that; no fusion and late fusion gained
+    # less (0.343 -> 0.371 and 0.647 -> 0.651 at AP@0.3).
+    detection_threshold: float = 0.05
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
     use_score_mask: bool = True
@@ -148,7 +154,7 @@ class ModelConfig:
         sizes = dict(range_xy_m=102.4, pillar_m=0.4, pillar_channels=64, backbone_layers=(3, 5, 8),
                      backbone_channels=(64, 128, 256), upsample_channels=128,
                      num_queries=900, decoder_layers=6, fusion_queries=120, attention_dropout=0.1,
-                     query_init="learned", classification="softmax")
+                     query_init="learned", classification="softmax", detection_threshold=0.2)
         sizes.update(overrides)
         return cls(**sizes)
 

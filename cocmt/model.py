@@ -60,7 +60,7 @@ class CoCMT(nn.Module):
         valid = fused.valid[index]
         boxes = codes_to_boxes(fused.layer_codes[-1, index][valid]).double().cpu().numpy()
         scores = fused.scores[index][valid].double().cpu().numpy()
-        threshold = self.config.score_threshold if score_threshold is None else score_threshold
+        threshold = self.config.detection_threshold if score_threshold is None else score_threshold
         return postprocess(boxes, scores, score_threshold=threshold, nms_iou=nms_iou, top=top,
                            range_m=self.config.range_xy_m)
 
@@ -70,7 +70,7 @@ class CoCMT(nn.Module):
         """Stage-1 detections of cloud ``index`` in its own sensor frame (no fusion)."""
         boxes = codes_to_boxes(output.layer_codes[-1, index]).double().cpu().numpy()
         scores = output.scores[index].double().cpu().numpy()
-        threshold = self.config.score_threshold if score_threshold is None else score_threshold
+        threshold = self.config.detection_threshold if score_threshold is None else score_threshold
         return postprocess(boxes, scores, score_threshold=threshold, nms_iou=nms_iou, top=top,
                            range_m=self.config.range_xy_m)
 

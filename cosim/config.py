@@ -259,7 +259,7 @@ class ModelConfig:
 
     ``checkpoint`` is relative to the scenario file. The mask switches, ``proximity``
     (tau) and ``score_threshold`` (theta) rebuild the fusion with the same weights, so
-    ablations need no retraining.
+    ablations need no retraining; ``detection_threshold`` is the post-processing score cut.
     """
 
     checkpoint: str = "../checkpoints/cocmt-cpu.pt"
@@ -269,6 +269,7 @@ class ModelConfig:
     use_score_mask: bool = True
     proximity_m: float | None = quantity("distance", None, lo=0.0, hi=1e4)  # None: the checkpoint's
     score_threshold: float | None = bounded(None, lo=0.0, hi=1.0)           # None: the checkpoint's
+    detection_threshold: float | None = bounded(None, lo=0.0, hi=1.0)       # None: the checkpoint's
 
 
 METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")

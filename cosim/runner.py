@@ -72,6 +72,8 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
         changes["proximity_m"] = m.proximity_m
     if m.score_threshold is not None:
         changes["score_threshold"] = m.score_threshold
+    if m.detection_threshold is not None:
+        changes["detection_threshold"] = m.detection_threshold
     config = dataclasses.replace(checkpoint.config, **changes)
     model = build_model(config)
     model.load_state_dict(checkpoint.model.state_dict())  # masks hold no weights

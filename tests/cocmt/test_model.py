@@ -37,3 +37,21 @@ def test_build_model_is_a_pure_function_of_config_and_seed():
     state = torch.random.get_rng_state()
     build_model(ModelConfig.tiny(), 6)
     assert torch.equal(state, torch.random.get_rng_state())  # global RNG untouched
+
+
+def test_post_processing_cut_is_its_own_setting_not_the_score_mask_theta():
+    rng = np.random.default_rng(1)
+    clouds = [(rng.random((300, 4)) * [24, 24, 3, 1] - [12, 12, 2.5, 0]).astype(np.float32) for _ in range(2)]
+    base = build_model(ModelConfig.tiny(score_threshold=0.0, detection_threshold=0.0), 0).eval()
+    with torch.no_grad():
+        det = base.detect(clouds)
+        msgs = [base.message(det, i, k=5, pose=pose(3.0 * i, 0, 0), agent_id=i, frame=0) for i in range(2)]
+        fused = base.fuse(msgs[0], msgs[1:])
+    _, every = base.boxes(fused)
+    cut = float(np.median(every))
+    strict = build_model(ModelConfig.tiny(score_threshold=0.0, detection_threshold=cut), 0).eval()
+    _, kept = strict.boxes(fused)
+    assert len(kept) == int((every > cut).sum()) and 0 < len(kept) < len(every)
+    _, single = strict.single_boxes(det, 0)
+    assert (single > cut).all()
+    assert ModelConfig.paper().detection_threshold == ModelConfig.paper().score_threshold == 0.2

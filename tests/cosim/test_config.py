@@ -48,6 +48,7 @@ def test_intersection_matches_the_design():
     ({"traffic": {"mix": {"car": 0.0}}}, "traffic.mix", "add up"),
     ({"traffic": {"cav_share": 1.5}}, "traffic.cav_share", "maximum"),
     ({"frame_rate": "10"}, "frame_rate", "no unit"),
+    ({"model": {"detection_threshold": 1.5}}, "model.detection_threshold", "maximum"),
     ({"evaluation": {"iou_thresholds": [0.5, 1.2]}}, "evaluation.iou_thresholds", "between"),
 ])
 def test_bad_values_name_file_and_key(tmp_path, patch, path, fragment):

@@ -10,7 +10,7 @@ import torch
 from cocmt.config import ModelConfig
 from cocmt.model import build_model
 from cosim.config import load_scenario
-from cosim.runner import run
+from cosim.runner import load_model, run
 
 SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "intersection.yaml"
 FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m",
@@ -21,7 +21,8 @@ FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m",
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
-    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0), 0).eval()
+    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
+                                   detection_threshold=0.0), 0).eval()
 
 
 @pytest.fixture
@@ -155,3 +156,14 @@ def test_ego_goes_on_when_an_agent_process_stops(model, cache, tmp_path):
     stayed = links[(links.slot != 1) | (links.frame < 2)]
     assert not stayed.missing.any()
     assert result.summary["frames"] == 4
+
+
+def test_scenario_switches_rebuild_the_shipped_model_with_its_weights():
+    plain, _ = load_model(load_scenario(SCENARIO))
+    switched, _ = load_model(load_scenario(SCENARIO, {"model.detection_threshold": 0.3,
+                                                      "model.score_threshold": 0.4,
+                                                      "model.proximity": "20m"}))
+    assert (switched.config.detection_threshold, switched.config.score_threshold) == (0.3, 0.4)
+    assert switched.config.proximity_m == 20.0 and plain.config.proximity_m == 10.0
+    a, b = plain.state_dict(), switched.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
