@@ -56,11 +56,19 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     freeze_detector: bool = True    # stage 2 only
+    # Stage 2: "detector" starts every co-head as a copy of the detector's last head with
+    # zero centre offsets (a box on its aligned stage-1 centre, the stage-1 size, yaw and
+    # score); "random" keeps the fusion's seeded initialisation.
+    cohead_init: Literal["random", "detector"] = "random"
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
     threads: int = 0                # torch intra-op threads; 0 keeps torch's default
     model: dict = field(default_factory=dict)  # ModelConfig overrides (stage 1 only)
+
+    def __post_init__(self) -> None:
+        if self.cohead_init not in ("random", "detector"):
+            raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -230,9 +238,23 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if init is None:
         raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
     try:
-        return load_checkpoint(init).model
+        model = load_checkpoint(init).model
     except ModelCheckpointError as exc:
         raise CheckpointError(str(exc)) from None
+    if cfg.cohead_init == "detector":
+        copy_detector_head(model)
+    return model
+
+
+def copy_detector_head(model: CoCMT) -> None:
+    """Every co-head <- the detector's last head, centre offsets zeroed (see ``cohead_init``)."""
+    source = model.detector.heads[-1].state_dict()
+    with torch.no_grad():
+        for head in model.fusion.eqformer.heads:
+            head.load_state_dict(source)
+            for layer in (head.center[-1], head.height[-1]):
+                layer.weight.zero_()
+                layer.bias.zero_()
 
 
 def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:

@@ -72,3 +72,39 @@ def test_bad_state_and_missing_init_are_clear_errors(data, tmp_path):
         train(_cfg(), [data], tmp_path, resume=True)
     with pytest.raises(Exception, match="--init"):
         train(_cfg(stage=2), [data], tmp_path / "x")
+
+
+def test_detector_head_warm_start_puts_fused_boxes_on_the_stage1_centres():
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.training import copy_detector_head
+
+    model = build_model(ModelConfig.tiny(), 4).eval()
+    with torch.no_grad():  # a trained-looking head: non-zero centre offsets to be dropped
+        for p in model.detector.heads[-1].parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+    copy_detector_head(model)
+    source = model.detector.heads[-1].state_dict()
+    for head in model.fusion.eqformer.heads:
+        for key, value in head.state_dict().items():
+            if key.startswith(("center.2", "height.2")):
+                assert not value.any(), key
+            else:
+                assert torch.equal(value, source[key]), key
+    rng = np.random.default_rng(0)
+    cloud = (rng.random((400, 4)) * [20, 20, 3, 1] - [10, 10, 2.5, 0]).astype(np.float32)
+    with torch.no_grad():
+        det = model.detect([cloud])
+        msg = model.message(det, 0, pose=np.eye(4), agent_id=0, frame=0, k=6)
+        fused = model.fuse(msg)
+    got = fused.layer_codes[:, 0, fused.valid[0], :3]           # (layers, 6, 3)
+    assert torch.allclose(got, msg.centres.expand_as(got), atol=1e-3)
+
+
+def test_unknown_cohead_init_is_a_clear_error():
+    from cosim.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cohead_init"):
+        TrainConfig(cohead_init="ego")
