@@ -18,6 +18,7 @@ exactly where ``last.pt`` stopped.
 
 from __future__ import annotations
 
+import csv
 import logging
 import math
 import os
@@ -58,8 +59,10 @@ class TrainConfig:
     freeze_detector: bool = True    # stage 2 only
     # Stage 2: "detector" starts every co-head as a copy of the detector's last head with
     # zero centre offsets (a box on its aligned stage-1 centre, the stage-1 size, yaw and
-    # score); "random" keeps the fusion's seeded initialisation.
-    cohead_init: Literal["random", "detector"] = "random"
+    # score); "random" keeps the fusion's seeded initialisation. Measured from one stage-1
+    # model, 250 steps x 2 frames each: matched L1 of steps 176-250 2.07 vs 2.36, and
+    # validation AP@0.3/0.5/0.7 (20 frames) 0.561/0.323/0.067 vs 0.553/0.274/0.043.
+    cohead_init: Literal["random", "detector"] = "detector"
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -105,6 +108,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     last_save = time.monotonic()
     started = time.monotonic()
     bar = _progress(cfg.steps, step, progress)
+    val_columns = tuple(f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds) \
+        if val_store is not None and cfg.val_every else ()
     while step < cfg.steps:
         t0 = time.perf_counter()
         order = _order(len(store), cfg, step, gen)
@@ -132,13 +137,13 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         out_of_time = stop_after_s is not None and time.monotonic() - started > stop_after_s
         if time.monotonic() - last_save > cfg.checkpoint_every_s or step == cfg.steps or out_of_time:
             _save_state(state_path, model, opt, sched, step, gen, cfg, summary)
-            _append_log(out / "log.csv", log_rows)
+            _append_log(out / "log.csv", log_rows, val_columns)
             log_rows = []
             last_save = time.monotonic()
         if out_of_time:
             break
     bar.close()
-    _append_log(out / "log.csv", log_rows)
+    _append_log(out / "log.csv", log_rows, val_columns)
     final = out / "model.pt"
     if step >= cfg.steps:
         save_checkpoint(final, model, metadata={"stage": cfg.stage, "steps": step,
@@ -311,9 +316,30 @@ def _restore(path: Path, cfg: TrainConfig):
     return model, opt, sched, int(payload["step"]), gen, payload["summary"]
 
 
-def _append_log(path: Path, rows: list[dict]) -> None:
-    if rows:
-        pd.DataFrame(rows).to_csv(path, mode="a", header=not path.exists(), index=False)
+def _append_log(path: Path, rows: list[dict], columns: tuple[str, ...] = ()) -> None:
+    """Append rows under the file's header; ``columns`` (the validation APs) are in the
+    header from the first write, since the rows that carry them come later.
+
+    A column the header lacks rewrites the file with a wider header; earlier rows keep
+    their values by position (rows are always written in header order).
+    """
+    if not rows:
+        return
+    frame = pd.DataFrame(rows)
+    if not path.exists():
+        header = list(frame.columns) + [c for c in columns if c not in frame.columns]
+        frame.reindex(columns=header).to_csv(path, index=False)
+        return
+    with path.open(newline="") as f:
+        old = list(csv.reader(f))
+    header = old[0]
+    wider = header + [c for c in frame.columns if c not in header]
+    if len(wider) > len(header):
+        tmp = path.with_name(f".{path.name}.tmp")
+        with tmp.open("w", newline="") as f:
+            csv.writer(f).writerows([wider] + [r + [""] * (len(wider) - len(r)) for r in old[1:]])
+        os.replace(tmp, path)
+    frame.reindex(columns=wider).to_csv(path, mode="a", header=False, index=False)
 
 
 def _progress(total: int, start: int, enabled: bool):

@@ -108,3 +108,15 @@ def test_unknown_cohead_init_is_a_clear_error():
 
     with pytest.raises(ConfigError, match="cohead_init"):
         TrainConfig(cohead_init="ego")
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_log_keeps_one_header_when_validation_rows_come_later(data, tmp_path):
+    cfg = _cfg(steps=3, val_every=3, val_frames=1)
+    train(cfg, [data], tmp_path, val=[data], stop_after_s=0.0)      # step 1: no validation yet
+    train(cfg, [data], tmp_path, val=[data], resume=True)           # steps 2-3, validation at 3
+    log = pd.read_csv(tmp_path / "log.csv")
+    assert list(log.step) == [1, 2, 3]
+    assert log.val_ap30.isna().tolist() == [True, True, False]
+    assert log.loss.notna().all()
