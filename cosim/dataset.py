@@ -31,7 +31,6 @@ arrays.
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +39,7 @@ import pandas as pd
 import yaml
 
 from cosim.config import Scenario, to_dict
+from cosim.files import replacing, write_bytes
 from cosim.sensing import sense
 from cosim.traffic import Traffic
 from cosim.truth import ground_truth
@@ -64,7 +64,7 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
     seed = scenario.seed if seed is None else seed
     out = Path(out)
     (out / "frames").mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / "scenario.yaml", yaml.safe_dump(
+    write_bytes(out / "scenario.yaml", yaml.safe_dump(
         {"format": FORMAT_VERSION, "seed": seed, "scenario": to_dict(scenario)}).encode())
     rows = []
     bar = _progress(frames, progress)
@@ -94,7 +94,7 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
             bar.update(1)
     bar.close()
     index = pd.DataFrame(rows)
-    _atomic_write(out / "index.csv", index.to_csv(index=False).encode())
+    write_bytes(out / "index.csv", index.to_csv(index=False).encode())
     return DatasetSummary(directory=out, frames=len(index),
                           multi_agent_frames=int((index["agents"] >= 3).sum()) if rows else 0,
                           only_cav_objects=int(index["gt_only_cav"].sum()) if rows else 0,
@@ -113,13 +113,6 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, unit="frame", disable=not enabled, desc="dataset")
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        np.savez_compressed(tmp, **arrays)

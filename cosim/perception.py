@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ import torch
 
 from cocmt.model import CoCMT
 from cosim.config import Scenario, to_dict
+from cosim.files import replacing
 from cosim.network import cache_root
 from cosim.sensing import sense
 from cosim.traffic import Traffic
@@ -188,9 +188,8 @@ class Perception:
                 arrays[f"{name}_{i}"] = getattr(a, name)
             arrays[f"points_{i}"] = np.array(a.points)
         path = self._path(frame.frame)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        with replacing(path) as tmp:
+            np.savez(tmp, **arrays)
 
     def _load(self, i: int) -> FramePerception:
         with np.load(self._path(i), allow_pickle=False) as d:

@@ -15,7 +15,6 @@ import dataclasses
 import hashlib
 import json
 import logging
-import os
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from cosim import codec
 from cosim.channel import Fate, Offer, Scene, build_channel
 from cosim.config import Scenario, to_dict
 from cosim.errors import CheckpointError, PacketError
+from cosim.files import write_text
 from cosim.methods import Fused, Method, build_methods
 from cosim.perception import FramePerception, Perception, file_hash
 from cosim.agent import spawn
@@ -324,18 +324,12 @@ def write_run(result: RunResult, scenario: Scenario) -> None:
 
     out = result.directory
     out.mkdir(parents=True, exist_ok=True)
-    _atomic(out / "config.yaml", yaml.safe_dump(to_dict(scenario), sort_keys=False))
-    _atomic(out / "frames.csv", result.frames.to_csv(index=False))
-    _atomic(out / "links.csv", result.links.to_csv(index=False))
-    _atomic(out / "timings.csv", result.timings.to_csv(index=False))
-    _atomic(out / "summary.json", json.dumps(result.summary, indent=2, allow_nan=True))
+    write_text(out / "config.yaml", yaml.safe_dump(to_dict(scenario), sort_keys=False))
+    write_text(out / "frames.csv", result.frames.to_csv(index=False))
+    write_text(out / "links.csv", result.links.to_csv(index=False))
+    write_text(out / "timings.csv", result.timings.to_csv(index=False))
+    write_text(out / "summary.json", json.dumps(result.summary, indent=2, allow_nan=True))
     plot_run(result, scenario)
-
-
-def _atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _progress(total: int, enabled: bool):

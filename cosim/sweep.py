@@ -27,6 +27,7 @@ from pathlib import Path
 import pandas as pd
 
 from cosim.errors import CosimError
+from cosim.files import write_text
 
 log = logging.getLogger(__name__)
 
@@ -106,9 +107,7 @@ def _record(out: Path, point: Point, summary: dict) -> None:
         path = out / "results.csv"
         old = pd.read_csv(path) if path.exists() else pd.DataFrame()
         new = pd.concat([old, pd.DataFrame(rows)], ignore_index=True)
-        tmp = path.with_name(f".results.{os.getpid()}.tmp")
-        new.to_csv(tmp, index=False)
-        os.replace(tmp, path)
+        write_text(path, new.to_csv(index=False))
 
 
 @contextmanager

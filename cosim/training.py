@@ -21,7 +21,6 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,6 +37,7 @@ from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
 from cocmt.model import CoCMT, build_model
 from cosim.errors import CheckpointError, ConfigError
+from cosim.files import replacing
 from cosim.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
 
 log = logging.getLogger(__name__)
@@ -291,9 +291,8 @@ def _save_state(path: Path, model: CoCMT, opt, sched, step: int, gen: torch.Gene
     payload = {"format": STATE_FORMAT, "model_config": model.config.to_dict(),
                "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                "step": step, "gen": gen.get_state(), "train": asdict(cfg), "summary": summary}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def _restore(path: Path, cfg: TrainConfig):
@@ -335,10 +334,8 @@ def _append_log(path: Path, rows: list[dict], columns: tuple[str, ...] = ()) -> 
     header = old[0]
     wider = header + [c for c in frame.columns if c not in header]
     if len(wider) > len(header):
-        tmp = path.with_name(f".{path.name}.tmp")
-        with tmp.open("w", newline="") as f:
+        with replacing(path) as tmp, tmp.open("w", newline="") as f:
             csv.writer(f).writerows([wider] + [r + [""] * (len(wider) - len(r)) for r in old[1:]])
-        os.replace(tmp, path)
     frame.reindex(columns=wider).to_csv(path, mode="a", header=False, index=False)
 
 
