@@ -6,7 +6,8 @@ augmentation. Stage 2 starts from stage-1 weights and trains the fusion (MLN,
 EQFormer, co-heads) on whole frames with synergistic deep supervision against the
 union of every agent's objects in the ego frame; the detector is frozen by default
 (the reference allows it, and on a CPU it makes stage 2 cheap), ``freeze_detector =
-False`` trains both. AdamW with linear warm-up and cosine decay, gradient clipping,
+False`` trains both; with it frozen, each (frame, flip)'s stage-1 messages are kept in
+memory after their first use, so later passes cost only the fusion. AdamW with linear warm-up and cosine decay, gradient clipping,
 one seeded generator for data order and augmentation.
 
 A run directory holds ``last.pt`` (model, optimiser, scheduler, step, generator
@@ -63,6 +64,9 @@ class TrainConfig:
     # model, 250 steps x 2 frames each: matched L1 of steps 176-250 2.07 vs 2.36, and
     # validation AP@0.3/0.5/0.7 (20 frames) 0.561/0.323/0.067 vs 0.553/0.274/0.043.
     cohead_init: Literal["random", "detector"] = "detector"
+    # Stage 2 with a frozen detector: keep each (frame, flip)'s stage-1 messages in memory
+    # (about 0.6 MB per frame of 5 agents at N = 120), so later passes run only the fusion.
+    cache_detector: bool = True
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -108,6 +112,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     last_save = time.monotonic()
     started = time.monotonic()
     bar = _progress(cfg.steps, step, progress)
+    cache = {} if cfg.stage == 2 and cfg.freeze_detector and cfg.cache_detector else None
     val_columns = tuple(f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds) \
         if val_store is not None and cfg.val_every else ()
     while step < cfg.steps:
@@ -116,7 +121,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         model.train()
         if cfg.stage == 2 and cfg.freeze_detector:
             model.detector.eval()  # frozen: no dropout noise in the shared queries
-        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen)
+        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
@@ -155,7 +160,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
 
 
 def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, cfg: TrainConfig,
-          gen: torch.Generator) -> tuple[torch.Tensor, dict, int]:
+          gen: torch.Generator, cache: dict | None = None) -> tuple[torch.Tensor, dict, int]:
     rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
     # Dropout draws from torch's global generator: seed it from ours every step, so a
     # resumed run repeats the uninterrupted one exactly.
@@ -179,30 +184,51 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
             parts["heatmap"] = float(heat.detach())
             parts["dense"] = float(dense.detach())
         return total, parts, len(clouds)
-    frames, targets, clouds = [], [], []
+    samples = []
     for index in order:
-        frame = store.frame(int(index))
-        if cfg.augment and rng.random() < 0.5:
-            frame = flip_frame(frame)
-        sample = stage2_sample(frame, range_m, model.config.max_agents)
-        frames.append(sample)
-        targets.append(torch.from_numpy(sample.targets).float())
-        clouds += [torch.from_numpy(p) for p in sample.clouds]
-    with torch.set_grad_enabled(not cfg.freeze_detector):
-        det = model.detect(clouds)
-    messages, first = [], 0
-    for sample in frames:
-        messages.append([model.message(det, first + a, k=model.config.fusion_queries,
-                                       pose=sample.poses[a], agent_id=a, frame=0)
-                         for a in range(len(sample.clouds))])
-        first += len(sample.clouds)
-    fused = model.fuse_batch(messages)
-    ego_rows = torch.tensor(np.cumsum([0] + [len(s.clouds) for s in frames[:-1]]))
-    terms = deep_supervision_loss(loss_fn, det.layer_codes[:, ego_rows], det.layer_logits[:, ego_rows],
-                                  fused.layer_codes, fused.layer_logits, fused.valid, targets)
+        flipped = bool(cfg.augment and rng.random() < 0.5)
+        key = (int(index), flipped)
+        sample = cache.get(key) if cache is not None else None
+        if sample is None:
+            sample = _stage2_detections(model, store, key, cfg)
+            if cache is not None:
+                cache[key] = sample
+        samples.append(sample)
+    targets = [s.targets for s in samples]
+    fused = model.fuse_batch([s.messages for s in samples])
+    ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
+    ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
+    terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused.layer_codes,
+                                  fused.layer_logits, fused.valid, targets)
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
-    return terms.total, parts, len(frames)
+    return terms.total, parts, len(samples)
+
+
+@dataclass(frozen=True)
+class _Detections:
+    """Stage 1's share of one stage-2 sample: every agent's message and the ego's layers."""
+
+    messages: list
+    ego_codes: torch.Tensor     # (decoder layers, Q, 8)
+    ego_logits: torch.Tensor    # (decoder layers, Q, C)
+    targets: torch.Tensor       # (G, 7) ego frame
+
+
+def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
+                       cfg: TrainConfig) -> _Detections:
+    """One frame (mirrored when ``key[1]``) through stage 1, batched over its agents only,
+    so a cached sample and a recomputed one are the same numbers."""
+    frame = store.frame(key[0])
+    if key[1]:
+        frame = flip_frame(frame)
+    sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
+    with torch.set_grad_enabled(not cfg.freeze_detector):
+        det = model.detect([torch.from_numpy(p) for p in sample.clouds])
+    messages = [model.message(det, a, k=model.config.fusion_queries, pose=sample.poses[a],
+                              agent_id=a, frame=0) for a in range(len(sample.clouds))]
+    return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
+                       torch.from_numpy(sample.targets).float())
 
 
 @torch.no_grad()

@@ -120,3 +120,15 @@ def test_log_keeps_one_header_when_validation_rows_come_later(data, tmp_path):
     assert list(log.step) == [1, 2, 3]
     assert log.val_ap30.isna().tolist() == [True, True, False]
     assert log.loss.notna().all()
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_detector_cache_changes_nothing_but_time(data, tmp_path):
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    runs = {flag: train(_cfg(stage=2, steps=9, cache_detector=flag), [data], tmp_path / f"s2-{flag}",
+                        init=stage1) for flag in (True, False)}   # 3 passes over 6 frames
+    a, b = (load_checkpoint(runs[f]).model.state_dict() for f in (True, False))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    logs = [pd.read_csv(tmp_path / f"s2-{f}" / "log.csv") for f in (True, False)]
+    assert logs[0].loss.tolist() == logs[1].loss.tolist()
