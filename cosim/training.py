@@ -7,8 +7,9 @@ EQFormer, co-heads) on whole frames with synergistic deep supervision against th
 union of every agent's objects in the ego frame; the detector is frozen by default
 (the reference allows it, and on a CPU it makes stage 2 cheap), ``freeze_detector =
 False`` trains both; with it frozen, each (frame, flip)'s stage-1 messages are kept in
-memory after their first use, so later passes cost only the fusion. AdamW with linear warm-up and cosine decay, gradient clipping,
-one seeded generator for data order and augmentation.
+memory after their first use, so later passes cost only the fusion. AdamW with linear
+warm-up and cosine decay, gradient clipping, one seeded generator for data order and
+augmentation.
 
 A run directory holds ``last.pt`` (model, optimiser, scheduler, step, generator
 state), rewritten atomically every ``checkpoint_every_s`` seconds and at the end,
