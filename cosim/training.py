@@ -68,6 +68,10 @@ class TrainConfig:
     # Stage 2 with a frozen detector: keep each (frame, flip)'s stage-1 messages in memory
     # (about 0.6 MB per frame of 5 agents at N = 120), so later passes run only the fusion.
     cache_detector: bool = True
+    # Stage 2: queries per CAV message (0: the fusion's N slots, as the paper trains); the
+    # ego keeps N of its own. Training at the k a table is measured at also halves the
+    # fused sequence (EQFormer cost grows with its square and with its length).
+    cav_k: int = 0
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -136,7 +140,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
                "lr": sched.get_last_lr()[0]}
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
             row.update({f"val_ap{int(t * 100)}": v
-                        for t, v in validate(model, val_store, cfg.stage, cfg.val_frames).items()})
+                        for t, v in validate(model, val_store, cfg.stage, cfg.val_frames,
+                                                       cfg.cav_k).items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
         bar.update(1)
@@ -226,15 +231,19 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
     with torch.set_grad_enabled(not cfg.freeze_detector):
         det = model.detect([torch.from_numpy(p) for p in sample.clouds])
-    messages = [model.message(det, a, k=model.config.fusion_queries, pose=sample.poses[a],
-                              agent_id=a, frame=0) for a in range(len(sample.clouds))]
+    n = model.config.fusion_queries
+    messages = [model.message(det, a, k=n if a == 0 or not cfg.cav_k else min(cfg.cav_k, n),
+                              pose=sample.poses[a], agent_id=a, frame=0)
+                for a in range(len(sample.clouds))]
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float())
 
 
 @torch.no_grad()
-def validate(model: CoCMT, store: FrameStore, stage: int, frames: int) -> dict[float, float]:
-    """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV)."""
+def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
+             cav_k: int = 0) -> dict[float, float]:
+    """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV, sending
+    ``cav_k`` queries each, 0 for the fusion's N)."""
     model.eval()
     acc = APAccumulator()
     count = min(frames, len(store))
@@ -246,8 +255,10 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int) -> dict[f
         if stage == 1:
             boxes, scores = model.single_boxes(det, 0)
         else:
-            messages = [model.message(det, a, k=model.config.fusion_queries, pose=sample.poses[a],
-                                      agent_id=a, frame=0) for a in range(len(clouds))]
+            n = model.config.fusion_queries
+            messages = [model.message(det, a, k=n if a == 0 or not cav_k else min(cav_k, n),
+                                      pose=sample.poses[a], agent_id=a, frame=0)
+                        for a in range(len(clouds))]
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
         acc.add(boxes, scores, sample.targets)
     return acc.ap()

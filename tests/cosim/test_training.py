@@ -132,3 +132,17 @@ def test_stage2_detector_cache_changes_nothing_but_time(data, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     logs = [pd.read_csv(tmp_path / f"s2-{f}" / "log.csv") for f in (True, False)]
     assert logs[0].loss.tolist() == logs[1].loss.tolist()
+
+
+def test_cav_messages_carry_cav_k_queries_and_the_ego_keeps_all_its_slots(data):
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.frames import FrameStore
+    from cosim.training import _stage2_detections
+
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store = FrameStore([data])
+    for cav_k, want in ((0, 12), (5, 5), (40, 12)):
+        sample = _stage2_detections(model, store, (0, False), _cfg(stage=2, cav_k=cav_k))
+        assert len(sample.messages) >= 2
+        assert [m.k for m in sample.messages] == [12] + [want] * (len(sample.messages) - 1)
