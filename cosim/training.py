@@ -139,9 +139,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         row = {"step": step, "loss": float(loss.detach()), **parts, "samples_per_s": samples / dt,
                "lr": sched.get_last_lr()[0]}
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
-            row.update({f"val_ap{int(t * 100)}": v
-                        for t, v in validate(model, val_store, cfg.stage, cfg.val_frames,
-                                                       cfg.cav_k).items()})
+            aps = validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k)
+            row.update({f"val_ap{int(t * 100)}": v for t, v in aps.items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
         bar.update(1)
