@@ -74,12 +74,17 @@ class DetectionHead(nn.Module):
             # point: the matcher then pairs each object with the queries around it instead
             # of with whichever prediction a random offset threw nearby (measured: random
             # offsets averaged 7 m in x and 14 m in y and training never recovered).
-            for layer in (self.center[-1], self.height[-1]):
-                layer.weight.zero_()
-                layer.bias.zero_()
+            self.zero_centre_offsets()
             bias.fill_(CLASS_BIAS_INIT)
             if self.softmax:
                 bias[-1] = 0.0
+
+    @torch.no_grad()
+    def zero_centre_offsets(self) -> None:
+        """Centre and height offsets 0: every box sits on its reference point."""
+        for layer in (self.center[-1], self.height[-1]):
+            layer.weight.zero_()
+            layer.bias.zero_()
 
     def forward(self, x: Tensor, reference: Tensor) -> tuple[Tensor, Tensor]:
         assert x.shape[:-1] == reference.shape[:-1] and reference.shape[-1] == 3, (x.shape, reference.shape)

@@ -230,12 +230,16 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
     with torch.set_grad_enabled(not cfg.freeze_detector):
         det = model.detect([torch.from_numpy(p) for p in sample.clouds])
-    n = model.config.fusion_queries
-    messages = [model.message(det, a, k=n if a == 0 or not cfg.cav_k else min(cfg.cav_k, n),
-                              pose=sample.poses[a], agent_id=a, frame=0)
-                for a in range(len(sample.clouds))]
+    messages = [model.message(det, a, k=_message_k(model, a, cfg.cav_k), pose=sample.poses[a],
+                              agent_id=a, frame=0) for a in range(len(sample.clouds))]
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float())
+
+
+def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
+    """Queries agent ``agent`` shares: the ego (0) all N slots, a CAV ``cav_k`` (0: N)."""
+    n = model.config.fusion_queries
+    return n if agent == 0 or not cav_k else min(cav_k, n)
 
 
 @torch.no_grad()
@@ -254,10 +258,8 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
         if stage == 1:
             boxes, scores = model.single_boxes(det, 0)
         else:
-            n = model.config.fusion_queries
-            messages = [model.message(det, a, k=n if a == 0 or not cav_k else min(cav_k, n),
-                                      pose=sample.poses[a], agent_id=a, frame=0)
-                        for a in range(len(clouds))]
+            messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=sample.poses[a],
+                                      agent_id=a, frame=0) for a in range(len(clouds))]
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
         acc.add(boxes, scores, sample.targets)
     return acc.ap()
@@ -291,12 +293,9 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
 def copy_detector_head(model: CoCMT) -> None:
     """Every co-head <- the detector's last head, centre offsets zeroed (see ``cohead_init``)."""
     source = model.detector.heads[-1].state_dict()
-    with torch.no_grad():
-        for head in model.fusion.eqformer.heads:
-            head.load_state_dict(source)
-            for layer in (head.center[-1], head.height[-1]):
-                layer.weight.zero_()
-                layer.bias.zero_()
+    for head in model.fusion.eqformer.heads:
+        head.load_state_dict(source)
+        head.zero_centre_offsets()
 
 
 def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
