@@ -118,8 +118,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     started = time.monotonic()
     bar = _progress(cfg.steps, step, progress)
     cache = {} if cfg.stage == 2 and cfg.freeze_detector and cfg.cache_detector else None
-    val_columns = tuple(f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds) \
-        if val_store is not None and cfg.val_every else ()
+    val_names = {t: f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds}
+    val_columns = tuple(val_names.values()) if val_store is not None and cfg.val_every else ()
     while step < cfg.steps:
         t0 = time.perf_counter()
         order = _order(len(store), cfg, step, gen)
@@ -140,7 +140,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
                "lr": sched.get_last_lr()[0]}
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
             aps = validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k)
-            row.update({f"val_ap{int(t * 100)}": v for t, v in aps.items()})
+            row.update({val_names[t]: v for t, v in aps.items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
         bar.update(1)
