@@ -4,7 +4,8 @@ For a checkpoint and a dataset directory (``cosim dataset`` output), every agent
 of every ``--every``-th frame, against the vehicles that agent's LiDAR hit (the stage-1
 training target): AP of the queries, AP of the centre head's own dense boxes, how many
 vehicles' centre cells received a query, and the errors of the query nearest each
-vehicle (centre, yaw, length, width, IoU; median and 80th percentile).
+vehicle (centre, yaw, length, width, IoU; median and 80th percentile), and the same
+nearest-query IoU and centre error by the vehicle's distance from the sensor.
 
     .venv/bin/python benchmarks/bench_stage1.py DATASET_DIR [--checkpoint PATH] [--every 10]
 """
@@ -28,6 +29,8 @@ from cocmt.postprocess import postprocess
 from cosim.frames import FrameStore, stage1_sample
 from cosim.runtime import flush_denormals
 
+BANDS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 75.0))  # 75 > the corner of the 51.2 m square
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -42,6 +45,7 @@ def main() -> None:
     store = FrameStore([args.data])
     queries, dense = APAccumulator(), APAccumulator()
     errors: dict[str, list[float]] = {k: [] for k in ("centre m", "yaw rad", "length m", "width m", "IoU")}
+    distances: list[float] = []
     cells = covered = 0
     for i in range(0, len(store), args.every):
         for agent in range(store.agents[i]):
@@ -64,6 +68,7 @@ def main() -> None:
             predicted = codes_to_boxes(out.layer_codes[-1, 0]).double().numpy()
             distance = np.linalg.norm(predicted[None, :, :2] - boxes[:, None, :2], axis=-1)
             nearest = predicted[distance.argmin(1)]
+            distances += list(np.hypot(boxes[:, 0], boxes[:, 1]))
             errors["centre m"] += list(distance.min(1))
             errors["yaw rad"] += list(np.abs(np.angle(np.exp(1j * (boxes[:, 6] - nearest[:, 6])))))
             errors["length m"] += list(np.abs(boxes[:, 3] - nearest[:, 3]))
@@ -78,6 +83,13 @@ def main() -> None:
     print("nearest query to each vehicle (median / p80):")
     for name, values in errors.items():
         print(f"  {name:<9} {np.median(values):.2f} / {np.percentile(values, 80):.2f}")
+    print("by distance from the sensor: vehicles, median IoU, share with IoU >= 0.7, median centre error")
+    far, iou, centre = np.array(distances), np.array(errors["IoU"]), np.array(errors["centre m"])
+    for low, high in BANDS_M:
+        band = (far >= low) & (far < high)
+        if band.any():
+            print(f"  {low:>2.0f}-{high:<4.0f} m  {band.sum():>5}  {np.median(iou[band]):.2f}  "
+                  f"{(iou[band] >= 0.7).mean():.2f}  {np.median(centre[band]):.2f} m")
 
 
 if __name__ == "__main__":
