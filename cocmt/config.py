@@ -88,8 +88,8 @@ class ModelConfig:
     score_threshold: float = 0.2     # theta of the score mask (the reference's)
     # Post-processing keeps scores above this. The reference uses theta (0.2) for both;
     # with focal classification the fused scores run lower: on the validation frames
-    # (seed 100, 60 frames, k = 50) the shipped weights' CoCMT AP@0.3/0.5/0.7 goes from
-    # 0.796/0.601/0.321 at 0.2 to 0.874/0.647/0.338 at 0.05, flat below that (earlier
+    # (seed 100, 60 frames, k = 50), with stage 1 at step 18,000, CoCMT AP@0.3/0.5/0.7 went
+    # from 0.796/0.601/0.321 at 0.2 to 0.874/0.647/0.338 at 0.05, flat below that (earlier
     # weights: 0.520/0.313/0.081 -> 0.611/0.350/0.089); no fusion and late fusion gain
     # less (AP@0.3 0.553 -> 0.575 and 0.887 -> 0.891).
     detection_threshold: float = 0.05
