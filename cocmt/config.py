@@ -68,6 +68,9 @@ class ModelConfig:
     # and its Bernoulli draws over (B, heads, Q, T) took 30 % of a training step.
     attention_dropout: float = 0.0
     head_hidden: int = 64
+    # Points per query of the point refinement (cocmt/refine.py), 0 for none (the paper's
+    # CMT-L has none). Off by default, so configs stored before it existed load as they were.
+    refine_points: int = 0
 
     # ---- classes and classification loss ----
     num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
@@ -117,6 +120,8 @@ class ModelConfig:
                      "fusion_queries", "num_classes"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be >= 1")
+        if self.refine_points < 0:
+            problems.append("refine_points must be >= 0")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:
             problems.append("backbone_layers and backbone_channels hold three blocks")
         if not (0.0 <= self.dropout < 1.0 and 0.0 <= self.attention_dropout < 1.0):

@@ -3,8 +3,9 @@
 One batched forward for all agents of a frame (or all frames of a training batch):
 pillars -> BEV backbone -> tokens (B, T, D) with position codes -> decoder over Q
 queries (learned reference points, or the centre head's Q hottest tokens with their
-regressed centres) -> one head per decoder layer. The last layer's query
-features, predicted centres and foreground scores are what an agent shares.
+regressed centres) -> one head per decoder layer -> optionally a point refinement
+(:mod:`cocmt.refine`) as the last layer. The last layer's query features, predicted
+centres and foreground scores are what an agent shares.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from cocmt.heads import build_heads, foreground_scores, normalise_centres
 from cocmt.init import seeded_build
 from cocmt.pillars import PillarEncoder, collate_points
 from cocmt.position import PositionEmbedding, bev_cell_centres
+from cocmt.refine import PointRefiner, build_refiner
 
 
 @dataclass(frozen=True)
@@ -55,8 +57,11 @@ class CMTDetector(nn.Module):
                  num_queries: int, decoder_layers: int, heads: int, ffn_dim: int, dropout: float,
                  attention_dropout: float,
                  head_hidden: int, num_logits: int, classification: str,
-                 query_init: str = "learned"):
+                 query_init: str = "learned", refine_points: int = 0):
         super().__init__()
+        # Set by training that fits only the refiner: everything before it runs without
+        # gradients (and costs only a forward pass).
+        self.frozen_base = False
         self.classification = classification
         self.query_init = query_init
         self.pillars = PillarEncoder(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m,
@@ -83,6 +88,16 @@ class CMTDetector(nn.Module):
         self.heads = build_heads(decoder_layers, width=width, hidden=head_hidden, num_logits=num_logits,
                                  range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m,
                                  softmax=classification == "softmax")
+        self.refiner: PointRefiner | None = None
+        if refine_points:
+            self.refiner = build_refiner(width=width, points=refine_points, hidden=head_hidden,
+                                         num_logits=num_logits, softmax=classification == "softmax",
+                                         **self.range_kwargs)
+
+    @property
+    def last_head(self):
+        """The head that reads boxes from the shared query features (stage 2's warm start)."""
+        return self.heads[-1] if self.refiner is None else self.refiner.head
 
     def reset_extra_parameters(self, generator: torch.Generator) -> None:
         if self.query_init == "learned":
@@ -95,6 +110,20 @@ class CMTDetector(nn.Module):
         return self.forward_packed(points, batch_index, batch_size)
 
     def forward_packed(self, points: Tensor, batch_index: Tensor, batch_size: int) -> DetectorOutput:
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_base):
+            out = self._forward_base(points, batch_index, batch_size)
+        if self.refiner is None:
+            return out
+        queries, message_codes, message_logits, codes, logits = self.refiner(
+            out.queries, out.layer_codes[-1], out.layer_logits[-1], points, batch_index)
+        # Two more supervised layers: the message head on x', then the refined boxes (last).
+        layer_codes = torch.cat([out.layer_codes, message_codes[None], codes[None]])  # (layers + 2, B, Q, 8)
+        layer_logits = torch.cat([out.layer_logits, message_logits[None], logits[None]])  # (layers + 2, B, Q, C)
+        return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=queries,
+                              centres=codes[..., :3], scores=foreground_scores(logits, self.classification),
+                              heatmap=out.heatmap, dense_codes=out.dense_codes)
+
+    def _forward_base(self, points: Tensor, batch_index: Tensor, batch_size: int) -> DetectorOutput:
         bev = self.pillars(points, batch_index, batch_size)  # (B, C, H, W)
         tokens = self.backbone(bev)  # (B, D, H/4, W/4)
         b, d, _, _ = tokens.shape
@@ -136,4 +165,4 @@ def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = N
         heads=cfg.heads, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout,
         attention_dropout=cfg.attention_dropout, head_hidden=cfg.head_hidden,
         num_logits=cfg.num_logits, classification=cfg.classification,
-        query_init=cfg.query_init), generator)
+        query_init=cfg.query_init, refine_points=cfg.refine_points), generator)

@@ -230,7 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val", nargs="*", help="validation dataset directories")
     p.add_argument("--stage", type=int, choices=(1, 2), required=True)
     p.add_argument("--out", required=True, help="training directory (last.pt, log.csv, model.pt)")
-    p.add_argument("--init", help="stage 2: the stage-1 model.pt")
+    p.add_argument("--init", help="stage 2: the stage-1 model.pt; stage 1: a model to extend "
+                   "(with --model refine_points=N)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--option", action="append", metavar="KEY=VALUE",
                    help="training option (steps, batch, lr, warmup_steps, ...)")

@@ -24,7 +24,7 @@ import csv
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -59,6 +59,10 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     freeze_detector: bool = True    # stage 2 only
+    # Stage 1 from --init: fit only the point refiner (cocmt/refine.py), everything before
+    # it frozen and run without gradients. ``model`` then holds the sizes the refiner adds
+    # to the --init detector's (refine_points).
+    refine_only: bool = False
     # Stage 2: "detector" starts every co-head as a copy of the detector's last head with
     # zero centre offsets (a box on its aligned stage-1 centre, the stage-1 size, yaw and
     # score); "random" keeps the fusion's seeded initialisation. Measured from one stage-1
@@ -126,6 +130,9 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         model.train()
         if cfg.stage == 2 and cfg.freeze_detector:
             model.detector.eval()  # frozen: no dropout noise in the shared queries
+        if cfg.stage == 1 and cfg.refine_only:
+            model.detector.eval()  # frozen up to the refiner: batch norms keep their statistics
+            model.detector.refiner.train()
         loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -269,6 +276,8 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
 
 
 def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
+    if cfg.stage == 1 and init is not None:
+        return _extended_detector(cfg, init)
     if cfg.stage == 1:
         sizes = dict(cfg.model)
         preset = sizes.pop("preset", "cpu")
@@ -290,9 +299,33 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     return model
 
 
+def _extended_detector(cfg: TrainConfig, init: Path) -> CoCMT:
+    """Stage 1 from a trained model: its weights, with the ``cfg.model`` sizes changed (the
+    point refiner added); only parameters those sizes add start fresh (seeded)."""
+    try:
+        trained = load_checkpoint(init)
+    except ModelCheckpointError as exc:
+        raise CheckpointError(str(exc)) from None
+    try:
+        model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"model settings: {exc}") from None
+    try:
+        missing, unexpected = model.load_state_dict(trained.model.state_dict(), strict=False)
+    except RuntimeError as exc:  # a changed shape
+        first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
+        raise ConfigError(f"--init {init}: the model settings change trained weights ({first})") from None
+    changed = sorted(set(unexpected) | {k for k in missing if not k.startswith("detector.refiner.")})
+    if changed:
+        raise ConfigError(f"--init {init}: the model settings change trained weights ({', '.join(changed[:3])})")
+    if model.detector.refiner is not None and missing:
+        model.detector.refiner.start_from(model.detector.heads[-1])
+    return model
+
+
 def copy_detector_head(model: CoCMT) -> None:
     """Every co-head <- the detector's last head, centre offsets zeroed (see ``cohead_init``)."""
-    source = model.detector.heads[-1].state_dict()
+    source = model.detector.last_head.state_dict()
     for head in model.fusion.eqformer.heads:
         head.load_state_dict(source)
         head.zero_centre_offsets()
@@ -300,15 +333,27 @@ def copy_detector_head(model: CoCMT) -> None:
 
 def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
     frozen = cfg.stage == 2 and cfg.freeze_detector
+    refine_only = cfg.stage == 1 and cfg.refine_only
     for p in model.detector.parameters():
-        p.requires_grad_(not frozen)
+        p.requires_grad_(not frozen and not refine_only)
+    if refine_only:
+        for p in model.detector.refiner.parameters():
+            p.requires_grad_(True)
+    model.detector.frozen_base = refine_only
     for p in model.fusion.parameters():
         p.requires_grad_(cfg.stage == 2)
 
 
 def _optimiser(model: CoCMT, cfg: TrainConfig):
-    params = model.fusion.parameters() if cfg.stage == 2 and cfg.freeze_detector else \
-        (model.detector.parameters() if cfg.stage == 1 else model.parameters())
+    if cfg.stage == 1 and cfg.refine_only:
+        if model.detector.refiner is None:
+            raise ConfigError("--option refine_only needs a model with a point refiner "
+                              "(--model refine_points=N with --init)")
+        params = model.detector.refiner.parameters()
+    elif cfg.stage == 2 and cfg.freeze_detector:
+        params = model.fusion.parameters()
+    else:
+        params = model.detector.parameters() if cfg.stage == 1 else model.parameters()
     opt = torch.optim.AdamW(list(params), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
     return opt, sched

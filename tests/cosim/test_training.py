@@ -146,3 +146,28 @@ def test_cav_messages_carry_cav_k_queries_and_the_ego_keeps_all_its_slots(data):
         sample = _stage2_detections(model, store, (0, False), _cfg(stage=2, cav_k=cav_k))
         assert len(sample.messages) >= 2
         assert [m.k for m in sample.messages] == [12] + [want] * (len(sample.messages) - 1)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_refine_only_extends_a_trained_detector_and_trains_the_refiner_alone(data, tmp_path):
+    from cosim.errors import ConfigError
+
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    refined = train(_cfg(refine_only=True, steps=3, model={"refine_points": 8}), [data], tmp_path / "r",
+                    init=stage1)
+    before, after = load_checkpoint(stage1).model, load_checkpoint(refined).model
+    assert before.detector.refiner is None and after.config.refine_points == 8
+    old, new = before.state_dict(), after.state_dict()
+    assert all(torch.equal(old[k], new[k]) for k in old)                 # every trained weight kept
+    added = {k: v for k, v in new.items() if k not in old}
+    assert added and all(k.startswith("detector.refiner.") for k in added)
+    start = train(_cfg(refine_only=True, steps=1, lr=0.0, model={"refine_points": 8}), [data],
+                  tmp_path / "r0", init=stage1)                         # lr 0: the starting weights
+    start_state = load_checkpoint(start).model.state_dict()
+    assert any(not torch.equal(start_state[k], added[k]) for k in added)  # the refiner learned
+    with pytest.raises(ConfigError, match="change trained weights"):
+        train(_cfg(refine_only=True, model={"refine_points": 8, "head_hidden": 8}), [data],
+              tmp_path / "bad", init=stage1)
+    with pytest.raises(ConfigError, match="point refiner"):
+        train(_cfg(refine_only=True), [data], tmp_path / "none")
