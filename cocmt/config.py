@@ -69,7 +69,11 @@ class ModelConfig:
     attention_dropout: float = 0.0
     head_hidden: int = 64
     # Points per query of the point refinement (cocmt/refine.py), 0 for none (the paper's
-    # CMT-L has none). Off by default, so configs stored before it existed load as they were.
+    # CMT-L has none). The 3.2 m tokens place boxes loosely: measured on the step-25,500
+    # detector's matched queries (6,550 training, 1,255 validation), a residual from 48
+    # points per box, fitted offline, raised the validation median IoU from 0.67 to 0.89.
+    # The shipped weights add it after stage 1 (48); off by default, so configs stored
+    # before it existed load as they were.
     refine_points: int = 0
 
     # ---- classes and classification loss ----
