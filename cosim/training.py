@@ -2,8 +2,9 @@
 
 Stage 1 trains the single-agent detector on every agent's own point cloud (targets:
 the vehicles that agent's LiDAR hit, in its frame) with flip / rotate / scale
-augmentation. Stage 2 starts from stage-1 weights and trains the fusion (MLN,
-EQFormer, co-heads) on whole frames with synergistic deep supervision against the
+augmentation; from ``--init`` with ``refine_only`` it fits only the point refinement
+(:mod:`cocmt.refine`) added to a trained detector. Stage 2 starts from stage-1 weights
+and trains the fusion (MLN, EQFormer, co-heads) on whole frames with synergistic deep supervision against the
 union of every agent's objects in the ego frame; the detector is frozen by default
 (the reference allows it, and on a CPU it makes stage 2 cheap), ``freeze_detector =
 False`` trains both; with it frozen, each (frame, flip)'s stage-1 messages are kept in
@@ -324,7 +325,8 @@ def _extended_detector(cfg: TrainConfig, init: Path) -> CoCMT:
 
 
 def copy_detector_head(model: CoCMT) -> None:
-    """Every co-head <- the detector's last head, centre offsets zeroed (see ``cohead_init``)."""
+    """Every co-head <- the detector's head on the shared queries (its last decoder head, or
+    the point refiner's message head), centre offsets zeroed (see ``cohead_init``)."""
     source = model.detector.last_head.state_dict()
     for head in model.fusion.eqformer.heads:
         head.load_state_dict(source)
