@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from cocmt.config import ModelConfig
@@ -33,8 +34,19 @@ def test_same_seed_same_model_other_seed_other_model():
     assert (learned.reference >= 0).all() and (learned.reference <= 1).all()
 
 
-def test_batched_equals_one_by_one_in_eval_mode_including_empty_cloud():
-    det = build_detector(CFG, 0).eval()
+def _refined_detector():
+    """A detector with the point refinement, its residuals non-zero so the points act."""
+    det = build_detector(ModelConfig.tiny(refine_points=16), 0).eval()
+    with torch.no_grad():
+        for p in [*det.refiner.update[-1].parameters(), *det.refiner.residual[-1].parameters()]:
+            p.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(2))
+    return det
+
+
+@pytest.mark.parametrize("make", [lambda: build_detector(CFG, 0).eval(), _refined_detector],
+                         ids=["decoder", "refined"])
+def test_batched_equals_one_by_one_in_eval_mode_including_empty_cloud(make):
+    det = make()
     cs = clouds(2) + [np.zeros((0, 4), np.float32)]
     with torch.no_grad():
         batched = det(cs)
@@ -42,6 +54,9 @@ def test_batched_equals_one_by_one_in_eval_mode_including_empty_cloud():
             single = det([c])
             torch.testing.assert_close(batched.layer_codes[:, i], single.layer_codes[:, 0], atol=1e-4, rtol=1e-4)
             torch.testing.assert_close(batched.scores[i], single.scores[0], atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(batched.queries[i], single.queries[0], atol=1e-4, rtol=1e-4)
+    if det.refiner is not None:  # the residual acts
+        assert not torch.allclose(batched.layer_codes[-1], batched.layer_codes[-2])
 
 
 def test_forward_backward_reaches_every_stage():

@@ -96,21 +96,6 @@ def test_refinement_learns_from_points_and_leaves_the_base_untouched_when_frozen
     assert grads["pillars.linear.weight"] is None and grads["heads.1.size.0.weight"] is None
 
 
-def test_batched_equals_one_by_one_with_an_empty_cloud():
-    det = build_detector(CFG, 0).eval()
-    with torch.no_grad():
-        for p in [*det.refiner.update[-1].parameters(), *det.refiner.residual[-1].parameters()]:  # non-zero residuals
-            p.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(2))
-    cs = clouds(2) + [np.zeros((0, 4), np.float32)]
-    with torch.no_grad():
-        batched = det(cs)
-        for i, c in enumerate(cs):
-            single = det([c])
-            torch.testing.assert_close(batched.layer_codes[:, i], single.layer_codes[:, 0], atol=1e-4, rtol=1e-4)
-            torch.testing.assert_close(batched.queries[i], single.queries[0], atol=1e-4, rtol=1e-4)
-    assert not torch.allclose(batched.layer_codes[-1], batched.layer_codes[-2])  # the residual acts
-
-
 def test_configs_stored_before_the_refiner_load_without_one():
     stored = ModelConfig.tiny().to_dict()
     del stored["refine_points"]
