@@ -117,10 +117,10 @@ class PointRefiner(nn.Module):
             if len(cloud_index) == 0:
                 continue
             box = boxes[i]  # (Q, 7)
-            candidate, in_window = _candidates(points[cloud_index, :2], box, self.margin_m)  # (Q, L)
+            cloud = points[cloud_index]  # (P, 4)
+            candidate, in_window = _candidates(cloud[:, :2], box, self.margin_m)  # (Q, L)
             if candidate.shape[1] == 0:
                 continue
-            cloud = points[cloud_index]
             near = cloud[candidate]  # (Q, L, 4)
             offset = near[..., :3] - box[:, None, :3]  # (Q, L, 3) sensor axes
             cos, sin = box[:, 6:7].cos(), box[:, 6:7].sin()  # (Q, 1)

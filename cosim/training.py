@@ -4,8 +4,9 @@ Stage 1 trains the single-agent detector on every agent's own point cloud (targe
 the vehicles that agent's LiDAR hit, in its frame) with flip / rotate / scale
 augmentation; from ``--init`` with ``refine_only`` it fits only the point refinement
 (:mod:`cocmt.refine`) added to a trained detector. Stage 2 starts from stage-1 weights
-and trains the fusion (MLN, EQFormer, co-heads) on whole frames with synergistic deep supervision against the
-union of every agent's objects in the ego frame; the detector is frozen by default
+and trains the fusion (MLN, EQFormer, co-heads) on whole frames with synergistic deep
+supervision against the union of every agent's objects in the ego frame; the detector
+is frozen by default
 (the reference allows it, and on a CPU it makes stage 2 cheap), ``freeze_detector =
 False`` trains both; with it frozen, each (frame, flip)'s stage-1 messages are kept in
 memory after their first use, so later passes cost only the fusion. AdamW with linear
@@ -291,22 +292,24 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
         return build_model(model_cfg, generator=cfg.seed)
     if init is None:
         raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
-    try:
-        model = load_checkpoint(init).model
-    except ModelCheckpointError as exc:
-        raise CheckpointError(str(exc)) from None
+    model = _load_init(init).model
     if cfg.cohead_init == "detector":
         copy_detector_head(model)
     return model
 
 
+def _load_init(init: Path):
+    """The ``--init`` checkpoint; an unreadable one is the simulator's CheckpointError."""
+    try:
+        return load_checkpoint(init)
+    except ModelCheckpointError as exc:
+        raise CheckpointError(str(exc)) from None
+
+
 def _extended_detector(cfg: TrainConfig, init: Path) -> CoCMT:
     """Stage 1 from a trained model: its weights, with the ``cfg.model`` sizes changed (the
     point refiner added); only parameters those sizes add start fresh (seeded)."""
-    try:
-        trained = load_checkpoint(init)
-    except ModelCheckpointError as exc:
-        raise CheckpointError(str(exc)) from None
+    trained = _load_init(init)
     try:
         model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
     except (TypeError, ValueError) as exc:
