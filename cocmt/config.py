@@ -100,6 +100,12 @@ class ModelConfig:
     # weights: 0.520/0.313/0.081 -> 0.611/0.350/0.089); no fusion and late fusion gain
     # less (AP@0.3 0.553 -> 0.575 and 0.887 -> 0.891).
     detection_threshold: float = 0.05
+    # Co-heads predict residuals on each query's reported box and score (cocmt/fusion.py)
+    # instead of fresh ones. Measured on the validation frames (seed 100, 100 frames, k = 50)
+    # with weights trained without it: the senders' refined boxes under the fused scores
+    # reached AP@0.7 0.836 against the co-heads' own 0.792; yaw was the largest share.
+    # Off by default, so configs stored before it existed load as they were.
+    cohead_residual: bool = False
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
     use_score_mask: bool = True
@@ -126,6 +132,8 @@ class ModelConfig:
                 problems.append(f"{name} must be >= 1")
         if self.refine_points < 0:
             problems.append("refine_points must be >= 0")
+        if self.cohead_residual and self.classification != "focal":
+            problems.append("cohead_residual needs classification 'focal' (a logit per class)")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:
             problems.append("backbone_layers and backbone_channels hold three blocks")
         if not (0.0 <= self.dropout < 1.0 and 0.0 <= self.attention_dropout < 1.0):

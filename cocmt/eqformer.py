@@ -56,9 +56,12 @@ class EQFormer(nn.Module):
         self.tau_m, self.theta, self.use_validity = tau_m, theta, use_validity
 
     def forward(self, queries: Tensor, reference: Tensor, valid: Tensor, centres: Tensor,
-                scores: Tensor) -> EQFormerOutput:
+                scores: Tensor, prior_codes: Tensor | None = None,
+                prior_logits: Tensor | None = None) -> EQFormerOutput:
         """queries (B, S, D); reference (B, S, 3) in [0, 1]; valid (B, S); centres (B, S, 3) metres;
-        scores (B, S): the aligned stage-1 predictions the masks are built from."""
+        scores (B, S): the aligned stage-1 predictions the masks are built from. With
+        ``prior_codes`` (B, S, 8) and ``prior_logits`` (B, S, C), every co-head predicts
+        residuals on them (see :class:`cocmt.heads.DetectionHead`)."""
         b, s, _ = queries.shape
         assert reference.shape == (b, s, 3) and centres.shape == (b, s, 3), (reference.shape, centres.shape)
         assert valid.shape == (b, s) and scores.shape == (b, s), (valid.shape, scores.shape)
@@ -68,7 +71,7 @@ class EQFormer(nn.Module):
         features, codes, logits = [], [], []
         for layer, head in zip(self.layers, self.heads):
             x = layer(x, blocked)
-            c, l = head(x, reference)
+            c, l = head(x, reference, prior_codes, prior_logits)
             features.append(x)
             codes.append(c)
             logits.append(l)

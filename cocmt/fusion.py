@@ -11,6 +11,13 @@ is trimmed to what the batch needs (the most agents and the largest message in i
 real slots' outputs are the same, and a frame with two CAVs at k = 10 costs a fraction
 of the full 5 x 64. With the validity mask off (the paper's no-mask ablation) padding
 takes part in attention, so the sequence is always padded to the full L x N.
+
+With ``cohead_residual`` the co-heads refine each query's own box and score instead of
+predicting them afresh. The prior of a slot is what its sender reported: the centre and
+score it sent, and the size and yaw that the sender's head (``prior``, a copy of the
+detector's head on the shared queries) reads from the query, or the ego's own box codes
+for its own queries (never sent). Zero residuals return the senders' boxes, which late
+fusion merges by NMS; the co-heads learn where the fused evidence moves them.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ from torch import Tensor, nn
 
 from cocmt.config import ModelConfig
 from cocmt.eqformer import EQFormer, EQFormerOutput
-from cocmt.heads import foreground_scores, normalise_centres
+from cocmt.heads import DetectionHead, foreground_scores, inverse_sigmoid, normalise_centres
 from cocmt.init import seeded_build
 from cocmt.message import QueryMessage
 from cocmt.mln import MotionLayerNorm
@@ -34,13 +41,17 @@ from cocmt.mln import MotionLayerNorm
 @dataclass(frozen=True)
 class FusedBatch:
     """B frames packed (L agents, N slots each): ``queries`` (B, L, N, D) as received, ``centres`` (B, L, N, 3, ego frame),
-    ``scores`` (B, L, N), ``valid`` (B, L, N), ``transforms`` (B, L, 4, 4) agent -> ego."""
+    ``scores`` (B, L, N), ``valid`` (B, L, N), ``transforms`` (B, L, 4, 4) agent -> ego; with
+    residual co-heads the priors ``prior_codes`` (B, L, N, 8, ego frame) and ``prior_logits``
+    (B, L, N, C), detached."""
 
     queries: Tensor
     centres: Tensor
     scores: Tensor
     valid: Tensor
     transforms: Tensor
+    prior_codes: Tensor | None = None
+    prior_logits: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -49,7 +60,8 @@ class FusionOutput:
 
     ``layer_codes`` (layers, B, S, 8) and ``layer_logits`` (layers, B, S, C) feed the
     losses; ``valid`` (B, S) marks real slots; ``scores`` (B, S) are the last layer's
-    foreground probabilities (0 on padding); ``blocked`` (B, S, S) is the mask used.
+    foreground probabilities (0 on padding and on slots sent from outside the range);
+    ``blocked`` (B, S, S) is the mask used.
     """
 
     layer_codes: Tensor
@@ -67,7 +79,7 @@ def relative_transform(sender_to_world: np.ndarray, ego_to_world: np.ndarray) ->
 class CooperativeFusion(nn.Module):
     def __init__(self, *, width: int, max_agents: int, slots: int, range_xy_m: float, z_min_m: float,
                  z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str,
-                 trim_padding: bool = True):
+                 trim_padding: bool = True, prior: DetectionHead | None = None):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
         self.trim_padding = trim_padding
@@ -75,6 +87,20 @@ class CooperativeFusion(nn.Module):
         self.mln = MotionLayerNorm(width, mln_frequencies)
         self.eqformer = eqformer
         self.classification = classification
+        self.prior = prior  # registered last: a model without one draws the same weights
+
+    @torch.no_grad()
+    def _prior(self, m: QueryMessage, transform: Tensor, centres: Tensor) -> tuple[Tensor, Tensor]:
+        """Message ``m``'s boxes and logits as its sender reported them -> (k, 8) codes in the
+        ego frame (``centres`` already moved there) and (k, C) logits whose best class is
+        the sent score."""
+        codes, logits = self.prior(m.queries[None], torch.full_like(centres, 0.5)[None])
+        codes = codes[0] if m.codes is None else m.codes.detach()
+        sin, cos = codes[:, 6], codes[:, 7]
+        h_sin, h_cos = transform[1, 0], transform[0, 0]  # the heading T adds (rotation about z)
+        rotated = torch.stack([sin * h_cos + cos * h_sin, cos * h_cos - sin * h_sin], dim=-1)
+        logits = logits[0] + (inverse_sigmoid(m.scores.detach()) - logits[0].amax(-1))[:, None]
+        return torch.cat([centres, codes[:, 3:6], rotated], dim=-1), logits
 
     def pack(self, frames: Sequence[Sequence[QueryMessage]]) -> FusedBatch:
         """Frames of messages (ego's own first) -> padded tensors in the ego frame."""
@@ -91,6 +117,8 @@ class CooperativeFusion(nn.Module):
             l = max(len(frame) for frame in frames)
             n = max(1, max(m.k for frame in frames for m in frame))
         queries, centres, scores, valid, transforms = [], [], [], [], []
+        priors, prior_logits = [], []  # with residual co-heads
+        logits = self.eqformer.heads[0].cls[-1].out_features
         for frame in frames:
             ego_pose = frame[0].pose_matrix()
             for slot in range(l):
@@ -104,6 +132,10 @@ class CooperativeFusion(nn.Module):
                     centres.append(F.pad(c, (0, 0, 0, pad)))
                     scores.append(F.pad(m.scores, (0, pad)))
                     valid.append(torch.arange(n, device=m.queries.device) < m.k)
+                    if self.prior is not None:
+                        codes, prior = self._prior(m, t, c.detach())
+                        priors.append(F.pad(codes, (0, 0, 0, pad)))
+                        prior_logits.append(F.pad(prior, (0, 0, 0, pad)))
                 else:
                     device = frame[0].queries.device
                     t = torch.eye(4, device=device)
@@ -111,13 +143,18 @@ class CooperativeFusion(nn.Module):
                     centres.append(torch.zeros(n, 3, device=device))
                     scores.append(torch.zeros(n, device=device))
                     valid.append(torch.zeros(n, dtype=torch.bool, device=device))
+                    priors.append(torch.zeros(n, 8, device=device))
+                    prior_logits.append(torch.zeros(n, logits, device=device))
                 transforms.append(t)
         b = len(frames)
+        residual = self.prior is not None
         return FusedBatch(queries=torch.stack(queries).view(b, l, n, self.width),  # (B, L, N, D)
                           centres=torch.stack(centres).view(b, l, n, 3),
                           scores=torch.stack(scores).view(b, l, n),
                           valid=torch.stack(valid).view(b, l, n),
-                          transforms=torch.stack(transforms).view(b, l, 4, 4))
+                          transforms=torch.stack(transforms).view(b, l, 4, 4),
+                          prior_codes=torch.stack(priors).view(b, l, n, 8) if residual else None,
+                          prior_logits=torch.stack(prior_logits).view(b, l, n, logits) if residual else None)
 
     def forward(self, frames: Sequence[Sequence[QueryMessage]]) -> FusionOutput:
         """B frames, each a list of 1..L messages with the ego's own first."""
@@ -129,11 +166,21 @@ class CooperativeFusion(nn.Module):
         x = torch.cat([batch.queries[:, :1], aligned], dim=1)  # (B, L, N, D), ego untouched
         x = x * batch.valid[..., None]  # padding stays zero after MLN's shift
         reference = normalise_centres(batch.centres, **self.range_kwargs)  # (B, L, N, 3) in [0, 1]
+        prior = {}
+        if batch.prior_codes is not None:
+            prior = dict(prior_codes=batch.prior_codes.reshape(b, l * n, -1),
+                         prior_logits=batch.prior_logits.reshape(b, l * n, -1))
         out: EQFormerOutput = self.eqformer(
             x.reshape(b, l * n, d), reference.reshape(b, l * n, 3), batch.valid.reshape(b, l * n),
-            batch.centres.reshape(b, l * n, 3), batch.scores.reshape(b, l * n))  # S = L * N
+            batch.centres.reshape(b, l * n, 3), batch.scores.reshape(b, l * n), **prior)  # S = L * N
         valid = batch.valid.reshape(b, l * n)
+        # A slot whose sent centre lies outside the ego's range has its reference clamped
+        # to the range's edge, where its box would land: it takes part in attention but
+        # scores 0. Measured on validation (100 frames, k = 50, the weights before residual
+        # co-heads), keeping those edge boxes held CoCMT AP@0.3 at 0.897 against 0.923.
+        inside = (batch.centres[..., :2].abs() <= self.range_kwargs["range_xy_m"]).all(-1)
         scores = foreground_scores(out.layer_logits[-1], self.classification) * valid
+        scores = scores * inside.reshape(b, l * n)
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
                             scores=scores, blocked=out.blocked)
 
@@ -150,8 +197,19 @@ def build_eqformer(cfg: ModelConfig) -> EQFormer:
 
 
 def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CooperativeFusion:
-    return seeded_build(lambda: CooperativeFusion(
+    def prior() -> DetectionHead | None:
+        if not cfg.cohead_residual:
+            return None
+        return DetectionHead(width=cfg.width, hidden=cfg.head_hidden, num_logits=cfg.num_logits,
+                             range_xy_m=cfg.range_xy_m, z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m,
+                             softmax=cfg.classification == "softmax")
+
+    fusion = seeded_build(lambda: CooperativeFusion(
         width=cfg.width, max_agents=cfg.max_agents, slots=cfg.fusion_queries, range_xy_m=cfg.range_xy_m,
         z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
         eqformer=build_eqformer(cfg), classification=cfg.classification,
-        trim_padding=cfg.use_validity_mask), generator)
+        trim_padding=cfg.use_validity_mask, prior=prior()), generator)
+    if cfg.cohead_residual:
+        for head in fusion.eqformer.heads:
+            head.zero_residuals()  # at the start the co-heads return the senders' boxes
+    return fusion

@@ -5,6 +5,10 @@ centres in metres of the predicting agent's (or the ego's, after fusion) frame. 
 centre is predicted relative to the query's reference point r in [0, 1]^3 as
 sigmoid(delta + inverse_sigmoid(r)) scaled to the range, so a head's output can never
 leave the range and zero deltas put the box on its reference point.
+
+A head may also be given a prior per query, a box code and logits (the box and score its
+sender reported, see :mod:`cocmt.fusion`): its size, rotation and class outputs are then
+residuals added to the prior's, and zero residuals return the prior unchanged.
 """
 
 from __future__ import annotations
@@ -86,12 +90,27 @@ class DetectionHead(nn.Module):
             layer.weight.zero_()
             layer.bias.zero_()
 
-    def forward(self, x: Tensor, reference: Tensor) -> tuple[Tensor, Tensor]:
+    @torch.no_grad()
+    def zero_residuals(self) -> None:
+        """Every output 0 (centre offsets, sizes, rotation, logits): with a prior, the head
+        returns the prior's box on its reference point and the prior's logits."""
+        self.zero_centre_offsets()
+        for layer in (self.size[-1], self.rotation[-1], self.cls[-1]):
+            layer.weight.zero_()
+            layer.bias.zero_()
+
+    def forward(self, x: Tensor, reference: Tensor, prior_codes: Tensor | None = None,
+                prior_logits: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``prior_codes`` (B, Q, 8) (its centre unused: the reference places the box) and
+        ``prior_logits`` (B, Q, C), given together or not at all."""
         assert x.shape[:-1] == reference.shape[:-1] and reference.shape[-1] == 3, (x.shape, reference.shape)
+        assert (prior_codes is None) == (prior_logits is None), "a prior needs codes and logits"
         delta = torch.cat([self.center(x), self.height(x)], dim=-1)  # (B, Q, 3)
         centre = torch.sigmoid(delta + inverse_sigmoid(reference)) * self.span + self.low  # metres
-        codes = torch.cat([centre, self.size(x), self.rotation(x)], dim=-1)  # (B, Q, 8)
-        return codes, self.cls(x)
+        shape, logits = torch.cat([self.size(x), self.rotation(x)], dim=-1), self.cls(x)
+        if prior_codes is not None:
+            shape, logits = shape + prior_codes[..., 3:], logits + prior_logits
+        return torch.cat([centre, shape], dim=-1), logits  # (B, Q, 8), (B, Q, C)
 
 
 def build_heads(count: int, *, width: int, hidden: int, num_logits: int, range_xy_m: float,

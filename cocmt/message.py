@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from cocmt.detector import DetectorOutput
+from cocmt.heads import CODE_DIM
 
 
 @dataclass(frozen=True)
@@ -18,7 +19,8 @@ class QueryMessage:
     ``queries`` (k, D), ``centres`` (k, 3, metres, the sender's sensor frame),
     ``scores`` (k,) foreground probabilities; ``pose`` (4, 4) sender sensor frame ->
     world, float64 (numpy or tensor). k may be 0 (nothing worth sending or nothing
-    arrived).
+    arrived). ``codes`` (k, 8), optional, are the queries' full box codes in the sender's
+    frame: the ego knows its own, a received message has none (they are not sent).
     """
 
     queries: Tensor
@@ -27,12 +29,16 @@ class QueryMessage:
     pose: np.ndarray | Tensor
     agent_id: str | int
     frame: int
+    codes: Tensor | None = None
 
     def __post_init__(self) -> None:
         k = self.queries.shape[0]
-        if self.queries.ndim != 2 or self.centres.shape != (k, 3) or self.scores.shape != (k,):
+        if (self.queries.ndim != 2 or self.centres.shape != (k, 3) or self.scores.shape != (k,)
+                or (self.codes is not None and self.codes.shape != (k, CODE_DIM))):
+            codes = None if self.codes is None else tuple(self.codes.shape)
             raise ValueError(f"inconsistent message shapes: queries {tuple(self.queries.shape)}, "
-                             f"centres {tuple(self.centres.shape)}, scores {tuple(self.scores.shape)}")
+                             f"centres {tuple(self.centres.shape)}, scores {tuple(self.scores.shape)}, "
+                             f"codes {codes}")
         if tuple(self.pose.shape) != (4, 4):
             raise ValueError(f"pose must be 4x4, got {tuple(self.pose.shape)}")
 
@@ -48,8 +54,9 @@ class QueryMessage:
 
 
 def select_top_k(output: DetectorOutput, index: int, k: int, *, pose: np.ndarray | Tensor,
-                 agent_id: str | int, frame: int) -> QueryMessage:
-    """The ``k`` highest-scoring queries of cloud ``index`` of a detector batch.
+                 agent_id: str | int, frame: int, own: bool = False) -> QueryMessage:
+    """The ``k`` highest-scoring queries of cloud ``index`` of a detector batch; ``own``:
+    the ego's own message, which keeps the queries' box codes (the last layer's).
 
     Gradients flow through the selected tensors, so the same message serves training.
     """
@@ -59,4 +66,5 @@ def select_top_k(output: DetectorOutput, index: int, k: int, *, pose: np.ndarray
     k = min(k, scores.shape[0])
     top = torch.topk(scores, k, sorted=True).indices  # (k,)
     return QueryMessage(queries=output.queries[index, top], centres=output.centres[index, top],
-                        scores=scores[top], pose=pose, agent_id=agent_id, frame=frame)
+                        scores=scores[top], pose=pose, agent_id=agent_id, frame=frame,
+                        codes=output.layer_codes[-1, index, top] if own else None)

@@ -231,12 +231,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", type=int, choices=(1, 2), required=True)
     p.add_argument("--out", required=True, help="training directory (last.pt, log.csv, model.pt)")
     p.add_argument("--init", help="stage 2: the stage-1 model.pt; stage 1: a model to extend "
-                   "(with --model refine_points=N)")
+                   "(with --model refine_points=N; in stage 2 --model cohead_residual=true)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--option", action="append", metavar="KEY=VALUE",
                    help="training option (steps, batch, lr, warmup_steps, ...)")
     p.add_argument("--model", action="append", metavar="KEY=VALUE",
-                   help="stage 1: ModelConfig override (e.g. num_queries=150)")
+                   help="ModelConfig override (stage 1, e.g. num_queries=150; with --init, only "
+                   "settings that add weights)")
     p.add_argument("--stop-after-s", type=float, default=None,
                    help="checkpoint and stop after this many seconds")
     p.add_argument("--quiet", action="store_true")

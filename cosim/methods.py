@@ -134,7 +134,8 @@ class CoCMTFusion:
         ego = frame.agents[0]
         n = self.model.config.fusion_queries
         own = QueryMessage(torch.from_numpy(ego.queries[:n]), torch.from_numpy(ego.centres[:n]),
-                           torch.from_numpy(ego.scores[:n]), ego.pose, agent_id=0, frame=frame.frame)
+                           torch.from_numpy(ego.scores[:n]), ego.pose, agent_id=0, frame=frame.frame,
+                           codes=torch.from_numpy(ego.codes[:n]))
         messages, items = [], 0
         for agent_id in sorted(received):
             packets = [r.packet for r in received[agent_id]

@@ -29,16 +29,17 @@ from cosim.truth import ground_truth
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: the queries' box codes
 
 
 @dataclass(frozen=True)
 class AgentPerception:
     """What one agent knows after stage 1, in its own sensor frame.
 
-    ``queries`` (Q, D), ``centres`` (Q, 3) and ``scores`` (Q,) are the last decoder
-    layer's, sorted by score (highest first); ``boxes`` (n, 7) / ``box_scores`` (n,)
-    are its post-processed detections (what late fusion sends and no fusion keeps).
+    ``queries`` (Q, D), ``centres`` (Q, 3), ``scores`` (Q,) and the queries' box codes
+    ``codes`` (Q, 8, never sent) are the last layer's, sorted by score (highest first);
+    ``boxes`` (n, 7) / ``box_scores`` (n,) are its post-processed detections (what late
+    fusion sends and no fusion keeps).
     """
 
     vehicle_id: str
@@ -47,6 +48,7 @@ class AgentPerception:
     queries: np.ndarray
     centres: np.ndarray
     scores: np.ndarray
+    codes: np.ndarray
     boxes: np.ndarray
     box_scores: np.ndarray
     points: int
@@ -72,7 +74,8 @@ def _not_computed(view, width: int) -> AgentPerception:
     return AgentPerception(
         vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
         queries=np.zeros((0, width), np.float32), centres=np.zeros((0, 3), np.float32),
-        scores=np.zeros(0, np.float32), boxes=np.zeros((0, 7)), box_scores=np.zeros(0),
+        scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
+        boxes=np.zeros((0, 7)), box_scores=np.zeros(0),
         points=len(view.points))
 
 
@@ -160,7 +163,8 @@ class Perception:
             agents.append(AgentPerception(
                 vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
                 queries=det.queries[row, order].numpy(), centres=det.centres[row, order].numpy(),
-                scores=det.scores[row, order].numpy(), boxes=boxes, box_scores=scores,
+                scores=det.scores[row, order].numpy(), codes=det.layer_codes[-1, row, order].numpy(),
+                boxes=boxes, box_scores=scores,
                 points=len(view.points)))
         return agents
 
@@ -184,7 +188,7 @@ class Perception:
                   "building_boxes": frame.building_boxes,
                   "agent_ids": np.array([a.vehicle_id for a in frame.agents])}
         for i, a in enumerate(frame.agents):
-            for name in ("pose", "queries", "centres", "scores", "boxes", "box_scores"):
+            for name in ("pose", "queries", "centres", "scores", "codes", "boxes", "box_scores"):
                 arrays[f"{name}_{i}"] = getattr(a, name)
             arrays[f"points_{i}"] = np.array(a.points)
         path = self._path(frame.frame)
@@ -196,6 +200,7 @@ class Perception:
             agents = [AgentPerception(
                 vehicle_id=str(vid), pose=d[f"pose_{a}"], position_m=d[f"pose_{a}"][:3, 3].copy(),
                 queries=d[f"queries_{a}"], centres=d[f"centres_{a}"], scores=d[f"scores_{a}"],
+                codes=d[f"codes_{a}"],
                 boxes=d[f"boxes_{a}"], box_scores=d[f"box_scores_{a}"],
                 points=int(d[f"points_{a}"])) for a, vid in enumerate(d["agent_ids"])]
             return FramePerception(

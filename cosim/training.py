@@ -82,7 +82,7 @@ class TrainConfig:
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
     threads: int = 0                # torch intra-op threads; 0 keeps torch's default
-    model: dict = field(default_factory=dict)  # ModelConfig overrides (stage 1 only)
+    model: dict = field(default_factory=dict)  # ModelConfig overrides (on --init: additions)
 
     def __post_init__(self) -> None:
         if self.cohead_init not in ("random", "detector"):
@@ -240,7 +240,7 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     with torch.set_grad_enabled(not cfg.freeze_detector):
         det = model.detect([torch.from_numpy(p) for p in sample.clouds])
     messages = [model.message(det, a, k=_message_k(model, a, cfg.cav_k), pose=sample.poses[a],
-                              agent_id=a, frame=0) for a in range(len(sample.clouds))]
+                              agent_id=a, frame=0, own=a == 0) for a in range(len(sample.clouds))]
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float())
 
@@ -268,7 +268,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
             boxes, scores = model.single_boxes(det, 0)
         else:
             messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=sample.poses[a],
-                                      agent_id=a, frame=0) for a in range(len(clouds))]
+                                      agent_id=a, frame=0, own=a == 0) for a in range(len(clouds))]
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
         acc.add(boxes, scores, sample.targets)
     return acc.ap()
@@ -279,7 +279,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
 
 def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if cfg.stage == 1 and init is not None:
-        return _extended_detector(cfg, init)
+        return _extended_model(cfg, init, "detector.refiner.")
     if cfg.stage == 1:
         sizes = dict(cfg.model)
         preset = sizes.pop("preset", "cpu")
@@ -292,7 +292,7 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
         return build_model(model_cfg, generator=cfg.seed)
     if init is None:
         raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
-    model = _load_init(init).model
+    model = _extended_model(cfg, init, "fusion.prior.") if cfg.model else _load_init(init).model
     if cfg.cohead_init == "detector":
         copy_detector_head(model)
     return model
@@ -306,9 +306,10 @@ def _load_init(init: Path):
         raise CheckpointError(str(exc)) from None
 
 
-def _extended_detector(cfg: TrainConfig, init: Path) -> CoCMT:
-    """Stage 1 from a trained model: its weights, with the ``cfg.model`` sizes changed (the
-    point refiner added); only parameters those sizes add start fresh (seeded)."""
+def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
+    """A trained model with the ``cfg.model`` settings changed: its weights, and only the
+    parameters those settings add (names starting with ``fresh``: the point refiner in
+    stage 1, the co-heads' prior head in stage 2) start fresh (seeded)."""
     trained = _load_init(init)
     try:
         model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
@@ -319,21 +320,30 @@ def _extended_detector(cfg: TrainConfig, init: Path) -> CoCMT:
     except RuntimeError as exc:  # a changed shape
         first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
         raise ConfigError(f"--init {init}: the model settings change trained weights ({first})") from None
-    changed = sorted(set(unexpected) | {k for k in missing if not k.startswith("detector.refiner.")})
+    changed = sorted(set(unexpected) | {k for k in missing if not k.startswith(fresh)})
     if changed:
         raise ConfigError(f"--init {init}: the model settings change trained weights ({', '.join(changed[:3])})")
-    if model.detector.refiner is not None and missing:
+    if model.detector.refiner is not None and any(k.startswith("detector.refiner.") for k in missing):
         model.detector.refiner.start_from(model.detector.heads[-1])
+    if model.fusion.prior is not None and any(k.startswith("fusion.prior.") for k in missing):
+        model.fusion.prior.load_state_dict(model.detector.last_head.state_dict())
     return model
 
 
 def copy_detector_head(model: CoCMT) -> None:
     """Every co-head <- the detector's head on the shared queries (its last decoder head, or
-    the point refiner's message head), centre offsets zeroed (see ``cohead_init``)."""
+    the point refiner's message head), centre offsets zeroed (see ``cohead_init``). With
+    residual co-heads the prior head is that head too, and every co-head output starts at
+    zero, so the co-heads start out returning the senders' boxes and scores."""
     source = model.detector.last_head.state_dict()
+    if model.fusion.prior is not None:
+        model.fusion.prior.load_state_dict(source)
     for head in model.fusion.eqformer.heads:
         head.load_state_dict(source)
-        head.zero_centre_offsets()
+        if model.fusion.prior is not None:
+            head.zero_residuals()
+        else:
+            head.zero_centre_offsets()
 
 
 def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
@@ -347,6 +357,9 @@ def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
     model.detector.frozen_base = refine_only
     for p in model.fusion.parameters():
         p.requires_grad_(cfg.stage == 2)
+    if model.fusion.prior is not None:  # the sender's reading of its queries stays fixed
+        for p in model.fusion.prior.parameters():
+            p.requires_grad_(False)
 
 
 def _optimiser(model: CoCMT, cfg: TrainConfig):

@@ -122,3 +122,50 @@ def test_reordering_cavs_only_permutes_fused_outputs(order, seed):
     rows = torch.cat([torch.arange(i * slots, (i + 1) * slots) for i in [0, *order]])
     torch.testing.assert_close(b.layer_codes, a.layer_codes[:, :, rows], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(b.valid, a.valid[:, rows])
+
+
+def test_residual_coheads_start_from_each_senders_box_and_score():
+    from cocmt.boxes import transform_boxes
+    from cocmt.heads import boxes_to_codes, codes_to_boxes
+
+    cfg = ModelConfig.tiny(cohead_residual=True)
+    fusion = build_fusion(cfg, 0).eval()
+    ego_pose, cav_pose = pose(100.0, 50.0, 0.3), pose(104.0, 47.0, 1.9)
+    g = torch.Generator().manual_seed(5)
+    own_boxes = torch.cat([torch.rand(3, 3, generator=g) * 4, torch.rand(3, 3, generator=g) + 1,
+                           torch.rand(3, 1, generator=g) * 6 - 3], -1)
+    own_boxes[:, 2] = -1.0  # inside the height range, which clamps the reference
+    ego = message(3, ego_pose, 0)
+    ego = QueryMessage(ego.queries, own_boxes[:, :3], ego.scores, ego_pose, 0, 0,
+                       codes=boxes_to_codes(own_boxes))
+    cav = message(4, cav_pose, 1, agent=1)
+    cav_centres = torch.rand(4, 3, generator=g) * 3
+    cav_centres[:, 2] = -1.0
+    cav = QueryMessage(cav.queries, cav_centres, cav.scores, cav_pose, 1, 0)
+    with torch.no_grad():
+        out = fusion([[ego, cav]])
+        sent, _ = fusion.prior(cav.queries[None], torch.rand(1, 4, 3))   # the sender's reading
+    boxes = codes_to_boxes(out.layer_codes[:, 0]).double().numpy()       # (layers, 2 * 4, 7)
+    cav_boxes = codes_to_boxes(sent[0]).double().numpy()
+    cav_boxes[:, :3] = cav.centres.numpy()
+    want = np.concatenate([own_boxes.double().numpy(), np.zeros((1, 7)),
+                           transform_boxes(cav_boxes, relative_transform(cav_pose, ego_pose))])
+    for layer in boxes:
+        np.testing.assert_allclose(layer[:3], want[:3], atol=1e-4)
+        np.testing.assert_allclose(layer[4:, :6], want[4:, :6], atol=1e-4)
+        yaw_error = np.angle(np.exp(1j * (layer[4:, 6] - want[4:, 6])))
+        np.testing.assert_allclose(yaw_error, 0.0, atol=1e-4)
+    torch.testing.assert_close(out.scores[0, out.valid[0]], torch.cat([ego.scores, cav.scores]))
+
+
+def test_a_query_sent_from_outside_the_range_scores_zero():
+    fusion = build_fusion(CFG, 0).eval()
+    ego_pose, cav_pose = pose(0.0, 0.0, 0.0), pose(CFG.range_xy_m + 5.0, 0.0, 0.0)
+    cav = message(3, cav_pose, 1, agent=1)
+    centres = torch.tensor([[-8.0, 0.0, -1.0], [2.0, 0.0, -1.0], [-10.0, 1.0, -1.0]])  # 2nd: outside
+    cav = QueryMessage(cav.queries, centres, cav.scores, cav_pose, 1, 0)
+    with torch.no_grad():
+        out = fusion([[message(2, ego_pose, 0), cav]])
+    n = out.valid.shape[1] // 2
+    scores = out.scores[0, n:n + 3]
+    assert scores[1] == 0 and (scores[[0, 2]] > 0).all()

@@ -55,3 +55,18 @@ def test_head_backward():
     assert codes.shape == (2, 3, 8) and logits.shape == (2, 3, 1)
     (codes.sum() + logits.sum()).backward()
     assert x.grad.abs().sum() > 0
+
+
+def test_with_zero_residuals_a_prior_passes_through_and_residuals_add_to_it():
+    h = head(False)
+    h.zero_residuals()
+    x, ref = torch.randn(2, 5, 16), torch.rand(2, 5, 3)
+    prior_codes, prior_logits = torch.randn(2, 5, 8), torch.randn(2, 5, 1)
+    codes, logits = h(x, ref, prior_codes, prior_logits)
+    torch.testing.assert_close(codes[..., 3:], prior_codes[..., 3:])    # sizes and rotation
+    torch.testing.assert_close(logits, prior_logits)
+    plain, plain_logits = h(x, ref)
+    torch.testing.assert_close(codes[..., :3], plain[..., :3])          # the reference places it
+    torch.nn.init.normal_(h.size[-1].weight, generator=torch.Generator().manual_seed(1))
+    moved, _ = h(x, ref, prior_codes, prior_logits)
+    torch.testing.assert_close(moved[..., 3:6] - prior_codes[..., 3:6], h(x, ref)[0][..., 3:6])

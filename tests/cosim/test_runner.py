@@ -21,8 +21,9 @@ FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m",
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
+    # residual co-heads, as the shipped weights: the ego's own box codes go through the cache
     return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
-                                   detection_threshold=0.0), 0).eval()
+                                   detection_threshold=0.0, cohead_residual=True), 0).eval()
 
 
 @pytest.fixture

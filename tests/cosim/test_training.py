@@ -23,6 +23,8 @@ def data(tmp_path_factory):
 
 def _cfg(**kw):
     base = dict(stage=1, steps=4, batch=2, warmup_steps=1, val_every=0, model=TINY, seed=3)
+    if kw.get("stage") == 2:
+        base["model"] = {}  # stage 2 takes its sizes from --init; settings here add weights
     base.update(kw)
     return TrainConfig(**base)
 
@@ -171,3 +173,25 @@ def test_refine_only_extends_a_trained_detector_and_trains_the_refiner_alone(dat
               tmp_path / "bad", init=stage1)
     with pytest.raises(ConfigError, match="point refiner"):
         train(_cfg(refine_only=True), [data], tmp_path / "none")
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_with_residual_coheads_extends_a_model_and_keeps_the_prior_head_fixed(data, tmp_path):
+    from cosim.errors import ConfigError
+
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    stage2 = train(_cfg(stage=2, steps=3, model={"cohead_residual": True}), [data], tmp_path / "s2",
+                   init=stage1)
+    before, after = load_checkpoint(stage1).model, load_checkpoint(stage2).model
+    assert after.config.cohead_residual and not before.config.cohead_residual
+    head = after.detector.last_head.state_dict()
+    prior = after.fusion.prior.state_dict()
+    assert all(torch.equal(head[k], prior[k]) for k in head)           # the sender's head, fixed
+    det_b, det_a = before.detector.state_dict(), after.detector.state_dict()
+    assert all(torch.equal(det_b[k], det_a[k]) for k in det_b)
+    size = after.fusion.eqformer.heads[-1].size[-1].weight
+    assert size.abs().sum() > 0                                          # residuals learned from 0
+    with pytest.raises(ConfigError, match="change trained weights"):
+        train(_cfg(stage=2, model={"cohead_residual": True, "head_hidden": 8}), [data],
+              tmp_path / "bad", init=stage1)
