@@ -4,7 +4,10 @@ Each layer is matched on its own (Hungarian) and pays a classification loss over
 its (valid) queries plus a code-weighted L1 on its matched boxes. Classification is
 either the CoCMT code's softmax cross-entropy (class weights 1.0 vehicle / 0.1
 background, normalised by the summed weights, the default) or CMT's sigmoid focal loss
-(gamma 2, alpha 0.25, normalised by the number of matched targets).
+(gamma 2, alpha 0.25, normalised by the number of matched targets). With ``iou_targets``
+a matched query's focal target is the BEV IoU of its box with its object (detached)
+instead of 1, the quality focal loss of GFL: scores then rank boxes by how well they are
+placed, which is what AP at a high IoU threshold counts.
 """
 
 from __future__ import annotations
@@ -12,12 +15,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cocmt.boxes import bev_iou
 from cocmt.dense import centre_cells
-from cocmt.heads import boxes_to_codes
+from cocmt.heads import boxes_to_codes, codes_to_boxes
 from cocmt.matcher import CODE_WEIGHTS, HungarianMatcher
 
 
@@ -30,10 +35,15 @@ class LossTerms:
     reg: list[float]
 
 
-def sigmoid_focal_loss(logits: Tensor, targets: Tensor, gamma: float = 2.0, alpha: float = 0.25) -> Tensor:
-    """Element-wise focal loss; ``targets`` one-hot like ``logits``."""
+def sigmoid_focal_loss(logits: Tensor, targets: Tensor, gamma: float = 2.0, alpha: float = 0.25,
+                       soft: bool = False) -> Tensor:
+    """Element-wise focal loss; ``targets`` one-hot like ``logits``. ``soft``: targets in
+    [0, 1] (quality focal loss), the modulating factor |t - p|^gamma and alpha on t > 0."""
     p = logits.sigmoid()
     ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    if soft:
+        alpha_t = torch.where(targets > 0, alpha, 1 - alpha)
+        return alpha_t * (targets - p).abs() ** gamma * ce
     p_t = p * targets + (1 - p) * (1 - targets)
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
     return alpha_t * (1 - p_t) ** gamma * ce
@@ -45,10 +55,13 @@ class SetLoss(nn.Module):
     def __init__(self, *, num_classes: int = 1, classification: str = "softmax", cls_weight: float = 2.0,
                  reg_weight: float = 0.25, background_weight: float = 0.1,
                  code_weights: Sequence[float] = CODE_WEIGHTS, match_cls_weight: float = 2.0,
-                 match_reg_weight: float = 0.25):
+                 match_reg_weight: float = 0.25, iou_targets: bool = False):
         super().__init__()
         if classification not in ("softmax", "focal"):
             raise ValueError(f"classification must be 'softmax' or 'focal', got {classification!r}")
+        if iou_targets and classification != "focal":
+            raise ValueError("iou_targets needs focal classification")
+        self.iou_targets = iou_targets
         self.num_classes, self.classification = num_classes, classification
         self.cls_weight, self.reg_weight = cls_weight, reg_weight
         self.matcher = HungarianMatcher(cls_weight=match_cls_weight, reg_weight=match_reg_weight,
@@ -74,13 +87,17 @@ class SetLoss(nn.Module):
         for codes, logits in zip(layer_codes, layer_logits):
             matches = self.matcher(codes, logits, target_codes, target_labels, valid)
             labels = torch.full((b, q), self.num_classes, dtype=torch.long, device=device)  # background
+            quality = torch.ones(b, q, dtype=logits.dtype, device=device) if self.iou_targets else None
             pred_rows, pred_cols, tgt = [], [], []
             for i, (rows, cols) in enumerate(matches):
                 labels[i, rows] = target_labels[i][cols]
                 pred_rows.append(torch.full_like(rows, i))
                 pred_cols.append(rows)
                 tgt.append(target_codes[i][cols])
-            cls = self._classification(logits[valid], labels[valid], num_pos)
+                if quality is not None and len(rows):
+                    quality[i, rows] = matched_iou(codes[i, rows], target_boxes[i][cols]).to(quality)
+            cls = self._classification(logits[valid], labels[valid], num_pos,
+                                       None if quality is None else quality[valid])
             bi, qi = torch.cat(pred_rows), torch.cat(pred_cols)
             reg = ((codes[bi, qi] - torch.cat(tgt)).abs() * self.code_weights).sum() / num_pos
             total = total + self.cls_weight * cls + self.reg_weight * reg
@@ -88,13 +105,24 @@ class SetLoss(nn.Module):
             reg_parts.append(float(reg.detach()))
         return LossTerms(total=total, cls=cls_parts, reg=reg_parts)
 
-    def _classification(self, logits: Tensor, labels: Tensor, num_pos: int) -> Tensor:
+    def _classification(self, logits: Tensor, labels: Tensor, num_pos: int,
+                        quality: Tensor | None = None) -> Tensor:
         if len(labels) == 0:
             return logits.sum() * 0.0
         if self.classification == "softmax":
             return F.cross_entropy(logits, labels, weight=self.class_weights)  # mean over summed weights
         onehot = F.one_hot(labels, self.num_classes + 1)[:, : self.num_classes].to(logits.dtype)
+        if quality is not None:
+            return sigmoid_focal_loss(logits, onehot * quality[:, None], soft=True).sum() / num_pos
         return sigmoid_focal_loss(logits, onehot).sum() / num_pos
+
+
+@torch.no_grad()
+def matched_iou(codes: Tensor, boxes: Tensor) -> Tensor:
+    """BEV IoU of each predicted box code (M, 8) with its matched target box (M, 7) -> (M,)."""
+    pred = codes_to_boxes(codes.detach().double()).cpu().numpy()
+    iou = bev_iou(pred, boxes.detach().double().cpu().numpy())
+    return torch.from_numpy(np.diagonal(iou).copy()).to(codes.device)
 
 
 @dataclass(frozen=True)

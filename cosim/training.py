@@ -78,6 +78,9 @@ class TrainConfig:
     # ego keeps N of its own. Training at the k a table is measured at also halves the
     # fused sequence (EQFormer cost grows with its square and with its length).
     cav_k: int = 0
+    # Focal targets of matched queries = their box's BEV IoU with the object (the quality
+    # focal loss, cocmt/losses.py) instead of 1, so scores rank boxes by placement.
+    iou_targets: bool = False
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -118,7 +121,10 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         summary = {"frames": len(store), "datasets": [str(p) for p in data], "samples_seen": 0,
                    "wall_s": 0.0}
     _set_trainable(model, cfg)
-    loss_fn = SetLoss(classification=model.config.classification)
+    try:
+        loss_fn = SetLoss(classification=model.config.classification, iou_targets=cfg.iou_targets)
+    except ValueError as exc:
+        raise ConfigError(f"--option iou_targets: {exc}") from None
     log_rows: list[dict] = []
     last_save = time.monotonic()
     started = time.monotonic()

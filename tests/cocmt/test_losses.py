@@ -129,3 +129,25 @@ def test_dense_box_loss_reads_the_cell_of_each_centre():
     elsewhere = codes.clone()
     elsewhere[0, 0, 0] += 5.0  # no box's centre lies in that cell
     assert float(dense_box_loss(elsewhere, [boxes], range_xy_m=12.8)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_iou_targets_pull_a_loosely_placed_match_down_and_a_tight_one_up():
+    from cocmt.heads import boxes_to_codes
+
+    target = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    for shift, iou_targets, sign in ((2.0, True, 1), (2.0, False, -1), (0.0, True, -1)):
+        box = target.clone()
+        box[0, 0] += shift                                   # shift 2 m: IoU 1/3
+        codes = boxes_to_codes(box)[None, None]              # (layers 1, B 1, Q 1, 8)
+        logits = torch.full((1, 1, 1, 1), 2.0, requires_grad=True)   # p = 0.88
+        loss = SetLoss(classification="focal", iou_targets=iou_targets)
+        loss(codes, logits, [target]).total.backward()
+        assert torch.sign(logits.grad.flatten()[0]) == sign  # + : gradient descent lowers p
+
+
+def test_soft_focal_equals_focal_on_binary_targets():
+    logits = torch.linspace(-4, 4, 9)[:, None]
+    for t in (0.0, 1.0):
+        targets = torch.full_like(logits, t)
+        torch.testing.assert_close(sigmoid_focal_loss(logits, targets, soft=True),
+                                   sigmoid_focal_loss(logits, targets))
