@@ -118,7 +118,7 @@ class CooperativeFusion(nn.Module):
             n = max(1, max(m.k for frame in frames for m in frame))
         queries, centres, scores, valid, transforms = [], [], [], [], []
         priors, prior_logits = [], []  # with residual co-heads
-        logits = self.eqformer.heads[0].cls[-1].out_features
+        residual, logits = self.prior is not None, self.eqformer.heads[0].cls[-1].out_features
         for frame in frames:
             ego_pose = frame[0].pose_matrix()
             for slot in range(l):
@@ -132,7 +132,7 @@ class CooperativeFusion(nn.Module):
                     centres.append(F.pad(c, (0, 0, 0, pad)))
                     scores.append(F.pad(m.scores, (0, pad)))
                     valid.append(torch.arange(n, device=m.queries.device) < m.k)
-                    if self.prior is not None:
+                    if residual:
                         codes, prior = self._prior(m, t, c.detach())
                         priors.append(F.pad(codes, (0, 0, 0, pad)))
                         prior_logits.append(F.pad(prior, (0, 0, 0, pad)))
@@ -143,11 +143,11 @@ class CooperativeFusion(nn.Module):
                     centres.append(torch.zeros(n, 3, device=device))
                     scores.append(torch.zeros(n, device=device))
                     valid.append(torch.zeros(n, dtype=torch.bool, device=device))
-                    priors.append(torch.zeros(n, 8, device=device))
-                    prior_logits.append(torch.zeros(n, logits, device=device))
+                    if residual:
+                        priors.append(torch.zeros(n, 8, device=device))
+                        prior_logits.append(torch.zeros(n, logits, device=device))
                 transforms.append(t)
         b = len(frames)
-        residual = self.prior is not None
         return FusedBatch(queries=torch.stack(queries).view(b, l, n, self.width),  # (B, L, N, D)
                           centres=torch.stack(centres).view(b, l, n, 3),
                           scores=torch.stack(scores).view(b, l, n),
