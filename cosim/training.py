@@ -81,6 +81,7 @@ class TrainConfig:
     # Focal targets of matched queries = their box's BEV IoU with the object (the quality
     # focal loss, cocmt/losses.py) instead of 1, so scores rank boxes by placement.
     iou_targets: bool = False
+    reg_weight: float = 0.25        # weight of the box L1 terms (reference 0.25)
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -122,7 +123,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
                    "wall_s": 0.0}
     _set_trainable(model, cfg)
     try:
-        loss_fn = SetLoss(classification=model.config.classification, iou_targets=cfg.iou_targets)
+        loss_fn = SetLoss(classification=model.config.classification, iou_targets=cfg.iou_targets,
+                          reg_weight=cfg.reg_weight)
     except ValueError as exc:
         raise ConfigError(f"--option iou_targets: {exc}") from None
     log_rows: list[dict] = []

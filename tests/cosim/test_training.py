@@ -195,3 +195,15 @@ def test_stage2_with_residual_coheads_extends_a_model_and_keeps_the_prior_head_f
     with pytest.raises(ConfigError, match="change trained weights"):
         train(_cfg(stage=2, model={"cohead_residual": True, "head_hidden": 8}), [data],
               tmp_path / "bad", init=stage1)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_reg_weight_scales_the_box_term_of_the_logged_loss(data, tmp_path):
+    logs = {}
+    for w in (0.25, 1.0):
+        train(_cfg(steps=1, lr=0.0, reg_weight=w), [data], tmp_path / str(w))
+        logs[w] = pd.read_csv(tmp_path / str(w) / "log.csv").iloc[0]
+    a, b = logs[0.25], logs[1.0]
+    assert a.reg == pytest.approx(b.reg) and a.cls == pytest.approx(b.cls)   # same step
+    assert b.loss > a.loss
