@@ -118,7 +118,7 @@ class CooperativeFusion(nn.Module):
             n = max(1, max(m.k for frame in frames for m in frame))
         queries, centres, scores, valid, transforms = [], [], [], [], []
         priors, prior_logits = [], []  # with residual co-heads
-        residual, logits = self.prior is not None, self.eqformer.heads[0].cls[-1].out_features
+        residual, num_logits = self.prior is not None, self.eqformer.heads[0].cls[-1].out_features
         for frame in frames:
             ego_pose = frame[0].pose_matrix()
             for slot in range(l):
@@ -145,7 +145,7 @@ class CooperativeFusion(nn.Module):
                     valid.append(torch.zeros(n, dtype=torch.bool, device=device))
                     if residual:
                         priors.append(torch.zeros(n, 8, device=device))
-                        prior_logits.append(torch.zeros(n, logits, device=device))
+                        prior_logits.append(torch.zeros(n, num_logits, device=device))
                 transforms.append(t)
         b = len(frames)
         return FusedBatch(queries=torch.stack(queries).view(b, l, n, self.width),  # (B, L, N, D)
@@ -154,7 +154,8 @@ class CooperativeFusion(nn.Module):
                           valid=torch.stack(valid).view(b, l, n),
                           transforms=torch.stack(transforms).view(b, l, 4, 4),
                           prior_codes=torch.stack(priors).view(b, l, n, 8) if residual else None,
-                          prior_logits=torch.stack(prior_logits).view(b, l, n, logits) if residual else None)
+                          prior_logits=(torch.stack(prior_logits).view(b, l, n, num_logits)
+                                        if residual else None))
 
     def forward(self, frames: Sequence[Sequence[QueryMessage]]) -> FusionOutput:
         """B frames, each a list of 1..L messages with the ego's own first."""

@@ -331,11 +331,16 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
     changed = sorted(set(unexpected) | {k for k in missing if not k.startswith(fresh)})
     if changed:
         raise ConfigError(f"--init {init}: the model settings change trained weights ({', '.join(changed[:3])})")
-    if model.detector.refiner is not None and any(k.startswith("detector.refiner.") for k in missing):
-        model.detector.refiner.start_from(model.detector.heads[-1])
-    if model.fusion.prior is not None and any(k.startswith("fusion.prior.") for k in missing):
-        model.fusion.prior.load_state_dict(model.detector.last_head.state_dict())
+    if missing:  # only names under ``fresh`` can be missing here
+        _START_FRESH[fresh](model)
     return model
+
+
+# How the parameters an --init extension adds start, by their name prefix.
+_START_FRESH = {
+    "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
+    "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
+}
 
 
 def copy_detector_head(model: CoCMT) -> None:
