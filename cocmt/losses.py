@@ -7,7 +7,10 @@ background, normalised by the summed weights, the default) or CMT's sigmoid foca
 (gamma 2, alpha 0.25, normalised by the number of matched targets). With ``iou_targets``
 a matched query's focal target is the BEV IoU of its box with its object (detached)
 instead of 1, the quality focal loss of GFL: scores then rank boxes by how well they are
-placed, which is what AP at a high IoU threshold counts.
+placed, which is what AP at a high IoU threshold counts. With ``quality_assign`` every
+valid query's focal target is its box's best BEV IoU with any object (one-to-many), so
+duplicates are not taught to vanish: post-processing's NMS removes them, keeping the box
+scored as best placed. The box L1 stays on the Hungarian matches.
 """
 
 from __future__ import annotations
@@ -55,13 +58,14 @@ class SetLoss(nn.Module):
     def __init__(self, *, num_classes: int = 1, classification: str = "softmax", cls_weight: float = 2.0,
                  reg_weight: float = 0.25, background_weight: float = 0.1,
                  code_weights: Sequence[float] = CODE_WEIGHTS, match_cls_weight: float = 2.0,
-                 match_reg_weight: float = 0.25, iou_targets: bool = False):
+                 match_reg_weight: float = 0.25, iou_targets: bool = False, quality_assign: bool = False):
         super().__init__()
         if classification not in ("softmax", "focal"):
             raise ValueError(f"classification must be 'softmax' or 'focal', got {classification!r}")
-        if iou_targets and classification != "focal":
-            raise ValueError("iou_targets needs focal classification")
-        self.iou_targets = iou_targets
+        for name, on in (("iou_targets", iou_targets), ("quality_assign", quality_assign)):
+            if on and classification != "focal":
+                raise ValueError(f"{name} needs focal classification")
+        self.iou_targets, self.quality_assign = iou_targets, quality_assign
         self.num_classes, self.classification = num_classes, classification
         self.cls_weight, self.reg_weight = cls_weight, reg_weight
         self.matcher = HungarianMatcher(cls_weight=match_cls_weight, reg_weight=match_reg_weight,
@@ -96,8 +100,12 @@ class SetLoss(nn.Module):
                 tgt.append(target_codes[i][cols])
                 if quality is not None and len(rows):
                     quality[i, rows] = matched_iou(codes[i, rows], target_boxes[i][cols]).to(quality)
-            cls = self._classification(logits[valid], labels[valid], num_pos,
-                                       None if quality is None else quality[valid])
+            if self.quality_assign:
+                soft = best_iou_targets(codes, target_boxes, target_labels, self.num_classes)
+                cls = sigmoid_focal_loss(logits[valid], soft[valid].to(logits), soft=True).sum() / num_pos
+            else:
+                cls = self._classification(logits[valid], labels[valid], num_pos,
+                                           None if quality is None else quality[valid])
             bi, qi = torch.cat(pred_rows), torch.cat(pred_cols)
             reg = ((codes[bi, qi] - torch.cat(tgt)).abs() * self.code_weights).sum() / num_pos
             total = total + self.cls_weight * cls + self.reg_weight * reg
@@ -125,6 +133,23 @@ def matched_iou(codes: Tensor, boxes: Tensor) -> Tensor:
     return torch.from_numpy(np.diagonal(iou).copy()).to(codes.device)
 
 
+@torch.no_grad()
+def best_iou_targets(codes: Tensor, target_boxes: Sequence[Tensor], target_labels: Sequence[Tensor],
+                     num_classes: int) -> Tensor:
+    """(B, Q, 8) predicted codes -> (B, Q, num_classes) soft targets: each query's best BEV IoU
+    with any object, in that object's class column (0 for a query touching none)."""
+    b, q, _ = codes.shape
+    out = torch.zeros(b, q, num_classes, dtype=torch.float64)
+    for i, (boxes, labels) in enumerate(zip(target_boxes, target_labels)):
+        if len(boxes) == 0:
+            continue
+        pred = codes_to_boxes(codes[i].detach().double()).cpu().numpy()
+        iou = torch.from_numpy(bev_iou(pred, boxes.detach().double().cpu().numpy()))  # (Q, M)
+        best, which = iou.max(dim=1)
+        out[i, torch.arange(q), labels.cpu()[which]] = best
+    return out.to(codes.device)
+
+
 @dataclass(frozen=True)
 class CoCMTLossTerms:
     total: Tensor
@@ -134,15 +159,18 @@ class CoCMTLossTerms:
 
 def deep_supervision_loss(loss: SetLoss, ego_codes: Tensor, ego_logits: Tensor, fused_codes: Tensor,
                           fused_logits: Tensor, fused_valid: Tensor, targets: Sequence[Tensor], *,
-                          single_weight: float = 1.0, cooperative_weight: float = 1.0) -> CoCMTLossTerms:
+                          single_weight: float = 1.0, cooperative_weight: float = 1.0,
+                          cooperative_loss: SetLoss | None = None) -> CoCMTLossTerms:
     """Synergistic deep supervision: the ego's decoder layers and every EQFormer layer,
     all against the same targets (the union of all agents' objects in the ego frame).
 
     ego_codes/ego_logits: (decoder layers, B, Q, .) for the B frames' ego clouds;
-    fused_*: (EQFormer layers, B, S, .) with fused_valid (B, S).
+    fused_*: (EQFormer layers, B, S, .) with fused_valid (B, S). ``cooperative_loss``, if
+    given, scores the EQFormer layers instead of ``loss``.
     """
     single = loss(ego_codes, ego_logits, targets)
-    cooperative = loss(fused_codes, fused_logits, targets, valid=fused_valid)
+    cooperative = (loss if cooperative_loss is None else cooperative_loss)(
+        fused_codes, fused_logits, targets, valid=fused_valid)
     return CoCMTLossTerms(total=single_weight * single.total + cooperative_weight * cooperative.total,
                           single=single, cooperative=cooperative)
 

@@ -81,6 +81,9 @@ class TrainConfig:
     # Focal targets of matched queries = their box's BEV IoU with the object (the quality
     # focal loss, cocmt/losses.py) instead of 1, so scores rank boxes by placement.
     iou_targets: bool = False
+    # Stage 2: every fused slot's focal target is its box's best BEV IoU with any object
+    # (one-to-many, cocmt/losses.py), so NMS, not the co-heads, removes duplicates.
+    quality_assign: bool = False
     reg_weight: float = 0.25        # weight of the box L1 terms (reference 0.25)
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
@@ -91,6 +94,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.cohead_init not in ("random", "detector"):
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
+        if self.quality_assign and self.stage != 2:
+            raise ConfigError("--option quality_assign: only stage 2 has fused slots")
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -125,8 +130,12 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     try:
         loss_fn = SetLoss(classification=model.config.classification, iou_targets=cfg.iou_targets,
                           reg_weight=cfg.reg_weight)
+        coop_loss = None
+        if cfg.quality_assign:
+            coop_loss = SetLoss(classification=model.config.classification, reg_weight=cfg.reg_weight,
+                                quality_assign=True)
     except ValueError as exc:
-        raise ConfigError(f"--option iou_targets: {exc}") from None
+        raise ConfigError(f"--option: {exc}") from None
     log_rows: list[dict] = []
     last_save = time.monotonic()
     started = time.monotonic()
@@ -143,7 +152,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         if cfg.stage == 1 and cfg.refine_only:
             model.detector.eval()  # frozen up to the refiner: batch norms keep their statistics
             model.detector.refiner.train()
-        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache)
+        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache, coop_loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
@@ -182,7 +191,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
 
 
 def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, cfg: TrainConfig,
-          gen: torch.Generator, cache: dict | None = None) -> tuple[torch.Tensor, dict, int]:
+          gen: torch.Generator, cache: dict | None = None,
+          coop_loss: SetLoss | None = None) -> tuple[torch.Tensor, dict, int]:
     rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
     # Dropout draws from torch's global generator: seed it from ours every step, so a
     # resumed run repeats the uninterrupted one exactly.
@@ -221,7 +231,7 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
     ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
     terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused.layer_codes,
-                                  fused.layer_logits, fused.valid, targets)
+                                  fused.layer_logits, fused.valid, targets, cooperative_loss=coop_loss)
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
     return terms.total, parts, len(samples)

@@ -151,3 +151,32 @@ def test_soft_focal_equals_focal_on_binary_targets():
         targets = torch.full_like(logits, t)
         torch.testing.assert_close(sigmoid_focal_loss(logits, targets, soft=True),
                                    sigmoid_focal_loss(logits, targets))
+
+
+def test_quality_assign_targets_each_query_with_its_best_iou_with_any_object():
+    from cocmt.losses import best_iou_targets
+
+    targets = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], [10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    # Along the box's length a shift d leaves an overlap (4 - d) x 2 of a union 16 - (4 - d) x 2.
+    shifts = torch.tensor([0.0, 1.0, 3.0, 10.5, 30.0])
+    pred = targets[:1].repeat(len(shifts), 1)
+    pred[:, 0] += shifts
+    soft = best_iou_targets(boxes_to_codes(pred)[None], [targets], [torch.zeros(2, dtype=torch.long)], 1)
+    overlap = torch.tensor([4.0, 3.0, 1.0, 3.5, 0.0]) * 2.0  # 10.5 lies 0.5 m off the second object
+    torch.testing.assert_close(soft[0, :, 0], (overlap / (16.0 - overlap)).double(), atol=1e-6, rtol=0)
+
+
+def test_quality_assign_raises_both_duplicates_where_hungarian_lowers_one():
+    target = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    box = target.repeat(2, 1)
+    box[1, 0] += 0.2                                         # a near duplicate: IoU 0.9
+    codes = boxes_to_codes(box)[None, None]                  # (layers 1, B 1, Q 2, 8)
+    for quality_assign, signs in ((True, (-1, -1)), (False, (-1, 1))):
+        logits = torch.zeros(1, 1, 2, 1, requires_grad=True)  # p = 0.5 for both
+        SetLoss(classification="focal", quality_assign=quality_assign)(codes, logits, [target]).total.backward()
+        assert tuple(torch.sign(logits.grad.flatten()).tolist()) == signs  # - : descent raises p
+
+
+def test_quality_assign_needs_focal_classification():
+    with pytest.raises(ValueError, match="quality_assign needs focal"):
+        SetLoss(classification="softmax", quality_assign=True)

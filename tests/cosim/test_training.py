@@ -110,6 +110,8 @@ def test_unknown_cohead_init_is_a_clear_error():
 
     with pytest.raises(ConfigError, match="cohead_init"):
         TrainConfig(cohead_init="ego")
+    with pytest.raises(ConfigError, match="quality_assign: only stage 2"):
+        TrainConfig(stage=1, quality_assign=True)
 
 
 @pytest.mark.sumo
