@@ -85,6 +85,9 @@ class TrainConfig:
     # (one-to-many, cocmt/losses.py), so NMS, not the co-heads, removes duplicates.
     quality_assign: bool = False
     reg_weight: float = 0.25        # weight of the box L1 terms (reference 0.25)
+    # Weight of the box L1 in the Hungarian cost (reference 0.25, against 2 on the class
+    # term): larger, and of several queries on one object the best placed is its match.
+    match_reg_weight: float = 0.25
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -129,11 +132,11 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     _set_trainable(model, cfg)
     try:
         loss_fn = SetLoss(classification=model.config.classification, iou_targets=cfg.iou_targets,
-                          reg_weight=cfg.reg_weight)
+                          reg_weight=cfg.reg_weight, match_reg_weight=cfg.match_reg_weight)
         coop_loss = None
         if cfg.quality_assign:
             coop_loss = SetLoss(classification=model.config.classification, reg_weight=cfg.reg_weight,
-                                quality_assign=True)
+                                match_reg_weight=cfg.match_reg_weight, quality_assign=True)
     except ValueError as exc:
         raise ConfigError(f"--option: {exc}") from None
     log_rows: list[dict] = []

@@ -180,3 +180,17 @@ def test_quality_assign_raises_both_duplicates_where_hungarian_lowers_one():
 def test_quality_assign_needs_focal_classification():
     with pytest.raises(ValueError, match="quality_assign needs focal"):
         SetLoss(classification="softmax", quality_assign=True)
+
+
+def test_a_heavier_box_cost_matches_the_better_placed_of_two_duplicates():
+    target = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    box = target.repeat(2, 1)
+    box[1, 0] += 1.0                        # 1 m off: code-weighted L1 2
+    codes = boxes_to_codes(box)[None, None]  # (layers 1, B 1, Q 2, 8)
+    # p 0.3 on the exact box, 0.7 on the shifted one: cost 2 (-p) + w L1 picks the
+    # confident one at the reference w = 0.25 and the exact one at w = 2.
+    for weight, matched in ((0.25, 1), (2.0, 0)):
+        logits = torch.logit(torch.tensor([0.3, 0.7])).view(1, 1, 2, 1).requires_grad_(True)
+        SetLoss(classification="focal", match_reg_weight=weight)(codes, logits, [target]).total.backward()
+        grad = logits.grad.flatten()
+        assert grad[matched] < 0 < grad[1 - matched]  # descent raises the match, lowers the other
