@@ -105,7 +105,7 @@ def test_detector_head_warm_start_puts_fused_boxes_on_the_stage1_centres():
     assert torch.allclose(got, msg.centres.expand_as(got), atol=1e-3)
 
 
-def test_unknown_cohead_init_is_a_clear_error():
+def test_an_unknown_cohead_init_and_quality_assign_in_stage_1_are_clear_errors():
     from cosim.errors import ConfigError
 
     with pytest.raises(ConfigError, match="cohead_init"):
