@@ -131,12 +131,10 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
                    "wall_s": 0.0}
     _set_trainable(model, cfg)
     try:
-        loss_fn = SetLoss(classification=model.config.classification, iou_targets=cfg.iou_targets,
-                          reg_weight=cfg.reg_weight, match_reg_weight=cfg.match_reg_weight)
-        coop_loss = None
-        if cfg.quality_assign:
-            coop_loss = SetLoss(classification=model.config.classification, reg_weight=cfg.reg_weight,
-                                match_reg_weight=cfg.match_reg_weight, quality_assign=True)
+        weights = dict(classification=model.config.classification, reg_weight=cfg.reg_weight,
+                       match_reg_weight=cfg.match_reg_weight)
+        loss_fn = SetLoss(iou_targets=cfg.iou_targets, **weights)
+        coop_loss = SetLoss(quality_assign=True, **weights) if cfg.quality_assign else None
     except ValueError as exc:
         raise ConfigError(f"--option: {exc}") from None
     log_rows: list[dict] = []
