@@ -1,22 +1,21 @@
 """Inference-time sweeps of CoCMT with the shipped checkpoint, on the held-out frames.
 
 k in 10, 20, 30, 50, 80, 120; each EQFormer mask switched off in turn; the proximity
-threshold tau in 5, 10, 20, 30 m and inf. Stage 1 runs once (perception cache), so
-each row re-runs only messages, channel, transport and fusion.
+threshold tau in 5, 10, 20, 30 m and inf, over the five test seeds (AP pooled as in
+bench_ap.py). Stage 1 runs once per seed (perception cache), so each row re-runs only
+messages, channel, transport and fusion: about 20 min for the 1,000 frames here.
 
-    .venv/bin/python benchmarks/bench_ablation.py [--frames 200]
+    .venv/bin/python benchmarks/bench_ablation.py [--frames 200] [--seeds 200-204]
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
-from common import IDEAL_CHANNEL, SCENARIO, TEST_SEED
+from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 
 from cosim.config import load_scenario
-from cosim.runner import run
 
 ROWS = ([("k", f"k={k}", {"model.k_max": k}) for k in (10, 20, 30, 50, 80, 120)]
         + [("masks", "all masks", {"model.k_max": 50}),
@@ -32,7 +31,8 @@ ROWS = ([("k", f"k={k}", {"model.k_max": k}) for k in (10, 20, 30, 50, 80, 120)]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--frames", type=int, default=200, help="frames per seed")
+    parser.add_argument("--seeds", type=parse_seeds, default=TEST_SEEDS)
     parser.add_argument("--checkpoint", default=None)
     args = parser.parse_args()
     print(f"{'sweep':<7}{'setting':<20}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb/msg':>8}{'k':>6}")
@@ -41,9 +41,7 @@ def main() -> None:
         if args.checkpoint:
             overrides["model.checkpoint"] = str(Path(args.checkpoint).resolve())
         scenario = load_scenario(SCENARIO, overrides)
-        with tempfile.TemporaryDirectory() as out:
-            s = run(scenario, out=Path(out), budget_bits=10e6, frames=args.frames,
-                    seed=TEST_SEED).summary["methods"]["cocmt"]
+        s = run_seeds(scenario, args.seeds, args.frames)[0]["methods"]["cocmt"]
         print(f"{group:<7}{label:<20}{s['ap30']:>8.3f}{s['ap50']:>8.3f}{s['ap70']:>8.3f}"
               f"{s['mb_sent_per_message']:>8.3f}{s['items_per_message']:>6.1f}", flush=True)
 

@@ -1,27 +1,27 @@
 """AP table of the shipped checkpoint on the held-out intersection frames, k = 50.
 
 No fusion, late fusion and CoCMT (per-fragment and whole-message) on the same frames,
-over an ideal channel, with the Mb each sends per CAV message.
+over an ideal channel, with the Mb each sends per CAV message. The test split is five
+seeds (five egos' drives); AP pools their frames, and each seed's own AP follows.
 
-    .venv/bin/python benchmarks/bench_ap.py [--frames 200] [--checkpoint PATH]
+    .venv/bin/python benchmarks/bench_ap.py [--frames 200] [--seeds 200-204] [--checkpoint PATH]
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
-from common import IDEAL_CHANNEL, SCENARIO, TEST_SEED
+from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 
 from cosim.cli import format_summary
 from cosim.config import load_scenario
-from cosim.runner import run
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--frames", type=int, default=200, help="frames per seed")
+    parser.add_argument("--seeds", type=parse_seeds, default=TEST_SEEDS)
     parser.add_argument("--k", type=int, default=50)
     parser.add_argument("--checkpoint", default=None)
     args = parser.parse_args()
@@ -29,11 +29,13 @@ def main() -> None:
     if args.checkpoint:
         overrides["model.checkpoint"] = str(Path(args.checkpoint).resolve())
     scenario = load_scenario(SCENARIO, overrides)
-    with tempfile.TemporaryDirectory() as out:
-        result = run(scenario, out=Path(out), budget_bits=10e6, frames=args.frames,
-                     seed=TEST_SEED, progress=True)
-    print(format_summary(result.summary))
-    s = result.summary["methods"]
+    summary, per_seed = run_seeds(scenario, args.seeds, args.frames, progress=True)
+    print(format_summary(summary))
+    print(f"\n{'seed':<6}{'frames':>7}" + "".join(f"{n + ' AP@.5/.7':>23}" for n in summary["methods"]))
+    for seed, s in per_seed.items():
+        print(f"{seed:<6}{s['frames']:>7}" + "".join(
+            f"{m['ap50']:>17.3f}/{m['ap70']:.3f}" for m in s["methods"].values()))
+    s = summary["methods"]
     print(f"\nAP@0.7 order CoCMT > late > none: {s['cocmt']['ap70']:.3f} > "
           f"{s['late']['ap70']:.3f} > {s['no_fusion']['ap70']:.3f}: "
           f"{s['cocmt']['ap70'] > s['late']['ap70'] > s['no_fusion']['ap70']}")

@@ -3,8 +3,9 @@
 Run: .venv/bin/python benchmarks/bench_codec.py [--baseline OLD_CODEC.py]
 Prints three tables:
 1. bits per message for 50 queries (D = 256) at each precision and layout, with the
-   fragment count and the overhead over the payload (50 x 1,040 B = 416,000 bit at
-   fp32; targets: <= 1 % whole-message, <= 3 % per-fragment), then what fit_k picks
+   fragment count and the overhead over the payload (50 x 1,056 B = 422,400 bit at
+   fp32: the paper's 416,000 and each query's box size and yaw; targets: <= 1 %
+   whole-message, <= 3 % per-fragment), then what fit_k picks
    for a few budgets;
 2. codec throughput (best of several runs of many calls) for the 52 KB message
    (goal: encode + decode >= 1 GB/s, fp32, unfragmented), beside the check values
@@ -42,7 +43,8 @@ def message(k: int = K) -> QueryPacket:
     rng = np.random.default_rng(0)
     return QueryPacket(3, 7, 12.3, pose_matrix(105.0, -42.5, 1.9, 0.7),
                        rng.standard_normal((k, WIDTH)).astype(np.float32),
-                       (rng.standard_normal((k, 3)) * 30).astype(np.float32),
+                       np.c_[rng.standard_normal((k, 3)) * 30, rng.uniform(1, 12, (k, 3)),
+                             rng.uniform(-3, 3, k)].astype(np.float32),
                        np.sort(rng.random(k).astype(np.float32))[::-1].copy())
 
 
@@ -61,7 +63,7 @@ def best_s(fn: Callable[[], object], calls: int, rounds: int = 7) -> float:
 def sizes_table() -> None:
     payload = K * codec.item_bytes("query", "fp32", WIDTH) * 8
     print(f"bits per message, k = {K}, D = {WIDTH}, MTU {codec.DEFAULT_MTU_BYTES} B; "
-          f"paper payload {payload:,} bit")
+          f"payload {payload:,} bit")
     print(f"{'precision':>9} {'layout':>14} {'fragments':>9} {'bits':>9} {'payload':>9} "
           f"{'overhead':>9} {'B/packet':>8} {'max B':>6}")
     for precision in ("fp32", "fp16", "int8"):

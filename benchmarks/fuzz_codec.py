@@ -46,7 +46,8 @@ def corpus(rng: np.random.Generator) -> tuple[list[bytes], list[bytes]]:
         msg = QueryPacket(int(rng.integers(0, 9)), int(rng.integers(0, 1000)), 4.2,
                           pose_matrix(10.0, -3.0, 1.9, 0.3),
                           rng.standard_normal((k, width)).astype(np.float32),
-                          rng.standard_normal((k, 3)).astype(np.float32),
+                          np.c_[rng.standard_normal((k, 3)), rng.uniform(1, 5, (k, 3)),
+                                rng.uniform(-3, 3, k)].astype(np.float32),
                           rng.random(k).astype(np.float32))
         for precision in ("fp32", "fp16", "int8"):
             records.append(codec.encode(msg, precision, message_id=next(ids)))

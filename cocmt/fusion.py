@@ -13,11 +13,12 @@ of the full 5 x 64. With the validity mask off (the paper's no-mask ablation) pa
 takes part in attention, so the sequence is always padded to the full L x N.
 
 With ``cohead_residual`` the co-heads refine each query's own box and score instead of
-predicting them afresh. The prior of a slot is what its sender reported: the centre and
-score it sent, and the size and yaw that the sender's head (``prior``, a copy of the
-detector's head on the shared queries) reads from the query, or the ego's own box codes
-for its own queries (never sent). Zero residuals return the senders' boxes, which late
-fusion merges by NMS; the co-heads learn where the fused evidence moves them.
+predicting them afresh. The prior of a slot is what its sender reported: the box and
+score it sent with the query (``QueryMessage.codes``; a message without boxes gets the
+size and yaw that the sender's head, ``prior``, a copy of the detector's head on the
+shared queries, reads from the query). The prior's logits are that head's, shifted so
+that the best class has the sent score. Zero residuals return the senders' boxes,
+which late fusion merges by NMS; the co-heads learn where the fused evidence moves them.
 """
 
 from __future__ import annotations

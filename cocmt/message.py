@@ -1,4 +1,4 @@
-"""What one agent shares in a frame: its top-k queries, their centres and scores, its pose."""
+"""What one agent shares in a frame: its top-k queries, their boxes and scores, its pose."""
 
 from __future__ import annotations
 
@@ -19,8 +19,9 @@ class QueryMessage:
     ``queries`` (k, D), ``centres`` (k, 3, metres, the sender's sensor frame),
     ``scores`` (k,) foreground probabilities; ``pose`` (4, 4) sender sensor frame ->
     world, float64 (numpy or tensor). k may be 0 (nothing worth sending or nothing
-    arrived). ``codes`` (k, 8), optional, are the queries' full box codes in the sender's
-    frame: the ego knows its own, a received message has none (they are not sent).
+    arrived). ``codes`` (k, 8) are the queries' box codes in the sender's frame, the
+    boxes it refined (their centres are ``centres``); they travel with the queries, and
+    a message without them (None) leaves the fusion to read sizes and yaw from the queries.
     """
 
     queries: Tensor
@@ -54,9 +55,9 @@ class QueryMessage:
 
 
 def select_top_k(output: DetectorOutput, index: int, k: int, *, pose: np.ndarray | Tensor,
-                 agent_id: str | int, frame: int, own: bool = False) -> QueryMessage:
-    """The ``k`` highest-scoring queries of cloud ``index`` of a detector batch; ``own``:
-    the ego's own message, which keeps the queries' box codes (the last layer's).
+                 agent_id: str | int, frame: int) -> QueryMessage:
+    """The ``k`` highest-scoring queries of cloud ``index`` of a detector batch, with the
+    last layer's box codes.
 
     Gradients flow through the selected tensors, so the same message serves training.
     """
@@ -67,4 +68,4 @@ def select_top_k(output: DetectorOutput, index: int, k: int, *, pose: np.ndarray
     top = torch.topk(scores, k, sorted=True).indices  # (k,)
     return QueryMessage(queries=output.queries[index, top], centres=output.centres[index, top],
                         scores=scores[top], pose=pose, agent_id=agent_id, frame=frame,
-                        codes=output.layer_codes[-1, index, top] if own else None)
+                        codes=output.layer_codes[-1, index, top])

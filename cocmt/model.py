@@ -36,15 +36,14 @@ class CoCMT(nn.Module):
         return self.detector(clouds)
 
     def message(self, output: DetectorOutput, index: int, *, pose: np.ndarray | Tensor,
-                agent_id: str | int, frame: int, k: int | None = None, own: bool = False) -> QueryMessage:
+                agent_id: str | int, frame: int, k: int | None = None) -> QueryMessage:
         """The top-``k`` queries of cloud ``index``; ``pose`` is its sensor -> world (4, 4).
 
         ``k`` defaults to the fusion's per-agent slots N, which is also what the ego keeps
-        of its own queries; a CAV's k is set by the bandwidth budget. ``own``: the ego's
-        message to itself, with the queries' box codes, which are never sent.
+        of its own queries; a CAV's k is set by the bandwidth budget.
         """
         k = self.config.fusion_queries if k is None else k
-        return select_top_k(output, index, k, pose=pose, agent_id=agent_id, frame=frame, own=own)
+        return select_top_k(output, index, k, pose=pose, agent_id=agent_id, frame=frame)
 
     def fuse(self, ego: QueryMessage, received: Sequence[QueryMessage] = ()) -> FusionOutput:
         """Stage 2 for one frame: the ego's own message and up to L-1 received ones (B = 1)."""

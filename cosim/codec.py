@@ -12,7 +12,7 @@ three layouts:
   header; one lost chunk loses the message (what the peers do; kept for comparison).
 * ``message``: one full record, unfragmented (``encode``/``decode``).
 
-Byte layout (version 2, little-endian)
+Byte layout (version 3, little-endian)
 --------------------------------------
 Full record (types 1 = query message, 2 = box message), 88 bytes of overhead::
 
@@ -36,7 +36,7 @@ Full record (types 1 = query message, 2 = box message), 88 bytes of overhead::
 Compact fragment (the ``per_fragment`` layout), 31 bytes of overhead::
 
     off size type     field
-      0    1 u8       tag: 0xD0 | box << 2 | precision (0xD: a version 2 fragment;
+      0    1 u8       tag: 0xE0 | box << 2 | precision (0xE: a version 3 fragment;
                       box 1 for boxes, which are fp32; bit 3 reserved, 0)
       1    2 u16      message id mod 65,536
       3    1 u8       agent id (0..255)
@@ -55,15 +55,19 @@ Bodies, column blocks (float32 blocks first, so every float32 block starts on a
 4-byte boundary whatever n and D are)::
 
     queries, int8 only: scales  n   x f32   per-query scale, feature = int8 x scale
-                        centres n x 3 f32   metres, sender sensor frame
+                        boxes   n x 7 f32   the query's box as its sender refined it:
+                                            x, y, z, l, w, h, yaw, sender sensor frame
                         scores  n   x f32   foreground probability in [0, 1]
                         features n x D      f32 (fp32), f16 (fp16) or i8 (int8)
     boxes:              boxes   n x 7 f32   x, y, z, l, w, h, yaw, sender frame
                         scores  n   x f32
 
-Centres and scores stay float32 at every precision: fp16 would round a centre 60 m
-away to 3 cm, and together they are 16 of a query's 1,040 bytes. A fp32 query is
-1,040 B, fp16 528 B, int8 276 B; a box 32 B.
+A query travels with its box and score, so the ego starts from what the sender
+concluded (its centre places the query; its size and yaw are the co-heads' prior)
+and refines it from what the fused queries add. Boxes and scores stay float32 at every
+precision: fp16 would round a centre 60 m away to 3 cm, and together they are 32 of a
+query's 1,056 bytes. A fp32 query is 1,056 B, fp16 544 B, int8 292 B; a box 32 B.
+(Version 2 carried only the centres, 16 B less per query; its records are refused.)
 
 Whole-message chunk (type 3), 10 bytes of header, no check value of its own (the
 Fletcher-64 of the record it carries checks the reassembled bytes)::
@@ -103,8 +107,9 @@ kernel, 3-4x faster than zlib.crc32 here), and the same pass checks that the rec
 float32 values are finite and its scores probabilities. Both kernels compile once and
 are cached on disk by numba.
 
-Sizes for 50 fp32 queries (416,000 bit of payload, MTU 1,398 B): whole-message
-419,744 bit in 38 packets (+0.90 %); per-fragment 428,400 bit in 50 packets (+2.98 %).
+Sizes for 50 fp32 queries (422,400 bit of payload: 416,000 of features, centres and
+scores and 6,400 of sizes and yaws; MTU 1,398 B): whole-message 426,224 bit in 39
+packets (+0.90 %); per-fragment 434,800 bit in 50 packets (+2.94 %).
 :func:`encoded_bits` gives the exact figure for any k, precision, layout and MTU, and
 :func:`fit_k` the largest k within a budget.
 
@@ -135,9 +140,9 @@ Precision = Literal["fp32", "fp16", "int8"]
 Layout = Literal["per_fragment", "whole_message", "message"]
 Kind = Literal["query", "box"]
 
-VERSION = 2
+VERSION = 3
 MAGIC = 0xC7
-FRAGMENT_TAG = 0xD0            # high nibble of a compact fragment's first byte
+FRAGMENT_TAG = 0xE0            # high nibble of a compact fragment's first byte
 DEFAULT_MTU_BYTES = 1398       # GeoNetworking payload limit
 HEADER_BYTES = 80
 CHECK_BYTES = 8
@@ -172,11 +177,12 @@ _U32 = 0xFFFFFFFF
 
 @dataclass(frozen=True, eq=False)
 class QueryPacket:
-    """One CAV's CoCMT queries for one frame: top-k features, centres and scores.
+    """One CAV's CoCMT queries for one frame: top-k features, their boxes and scores.
 
-    ``queries`` (k, D) float32, ``centres`` (k, 3) float32 metres in the sender's
-    sensor frame, ``scores`` (k,) float32 probabilities, ``pose`` (4, 4) float64
-    sender sensor -> world. ``precision`` records how the features travelled.
+    ``queries`` (k, D) float32, ``boxes`` (k, 7) float32 x, y, z, l, w, h, yaw (metres,
+    radians) in the sender's sensor frame, the box each query's sender refined (its
+    centre places the query), ``scores`` (k,) float32 probabilities, ``pose`` (4, 4)
+    float64 sender sensor -> world. ``precision`` records how the features travelled.
     """
 
     agent_id: int
@@ -184,13 +190,18 @@ class QueryPacket:
     timestamp_s: float
     pose: np.ndarray
     queries: np.ndarray
-    centres: np.ndarray
+    boxes: np.ndarray
     scores: np.ndarray
     precision: Precision = "fp32"
 
     @property
     def k(self) -> int:
         return len(self.scores)
+
+    @property
+    def centres(self) -> np.ndarray:
+        """(k, 3) the boxes' centres, where the queries sit."""
+        return self.boxes[:, :3]
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,7 +233,7 @@ def item_bytes(kind: Kind = "query", precision: Precision = "fp32", width: int =
     if precision not in _FEATURE_DTYPE:
         raise ValueError(f"unknown precision {precision!r} (accepted: {', '.join(_PRECISIONS)})")
     scale = 4 if precision == "int8" else 0
-    return scale + 16 + width * _FEATURE_DTYPE[precision].itemsize
+    return scale + 4 * (BOX_DIM + 1) + width * _FEATURE_DTYPE[precision].itemsize
 
 
 def items_per_fragment(kind: Kind = "query", precision: Precision = "fp32", width: int = 256,
@@ -322,13 +333,13 @@ def _scan(view: memoryview, floats: tuple[int, int], scores: tuple[int, int]
 def _value_words(rtype: int, precision: Precision, n: int, width: int
                  ) -> tuple[tuple[int, int], tuple[int, int]]:
     """Word ranges of a full record's float32 values that travel verbatim (all of a
-    fp32 body; scales, centres and scores otherwise) and of its scores."""
+    fp32 body; scales, boxes and scores otherwise) and of its scores."""
     at = HEADER_BYTES // 4
     if rtype == _T_BOX:
         return (at, at + 8 * n), (at + 7 * n, at + 8 * n)
     lead = n if precision == "int8" else 0
-    floats = 4 * n + (n * width if precision == "fp32" else lead)
-    return (at, at + floats), (at + lead + 3 * n, at + lead + 4 * n)
+    floats = 8 * n + (n * width if precision == "fp32" else lead)
+    return (at, at + floats), (at + lead + 7 * n, at + lead + 8 * n)
 
 
 def _finite(array: np.ndarray) -> bool:
@@ -457,30 +468,31 @@ def _blocks(msg: Packet, precision: Precision, scanned: bool = False
     if precision not in _FEATURE_DTYPE:
         raise ValueError(f"unknown precision {precision!r} (accepted: {', '.join(_PRECISIONS)})")
     queries = np.ascontiguousarray(msg.queries, dtype=_F4)
-    centres = np.ascontiguousarray(msg.centres, dtype=_F4)
+    boxes = np.ascontiguousarray(msg.boxes, dtype=_F4)
     scores = np.ascontiguousarray(msg.scores, dtype=_F4)
-    if queries.ndim != 2 or centres.shape != (len(queries), 3) or scores.shape != (len(queries),):
-        raise PacketError(f"queries (k, D), centres (k, 3), scores (k,) expected, got "
-                          f"{queries.shape}, {centres.shape}, {scores.shape}")
+    if (queries.ndim != 2 or boxes.shape != (len(queries), BOX_DIM)
+            or scores.shape != (len(queries),)):
+        raise PacketError(f"queries (k, D), boxes (k, 7), scores (k,) expected, got "
+                          f"{queries.shape}, {boxes.shape}, {scores.shape}")
+    if not ((scanned or _finite(boxes)) and (boxes[:, 3:6] >= 0).all()):
+        raise PacketError("boxes must be finite with non-negative sizes")
     if not scanned:
-        if not _finite(centres):
-            raise PacketError("centres must be finite")
         _check_scores(scores)
     if precision == "fp32":
         if not (scanned or _finite(queries)):
             raise PacketError("queries must be finite")
-        return _T_QUERY, queries.shape[1], [centres, scores, queries]
+        return _T_QUERY, queries.shape[1], [boxes, scores, queries]
     if not _finite(queries):
         raise PacketError("queries must be finite")
     if precision == "fp16":
         if queries.size and np.abs(queries).max() > 65504.0:
             raise PacketError("a query feature exceeds the fp16 range")
-        return _T_QUERY, queries.shape[1], [centres, scores, queries.astype("<f2")]
+        return _T_QUERY, queries.shape[1], [boxes, scores, queries.astype("<f2")]
     peak = np.abs(queries).max(axis=1) if queries.shape[1] else np.zeros(len(queries), _F4)
     scales = (peak / 127.0).astype(_F4)
     safe = np.where(scales > 0, scales, 1.0).astype(_F4)
     ints = np.clip(np.rint(queries / safe[:, None]), -127, 127).astype("i1")
-    return _T_QUERY, queries.shape[1], [scales, centres, scores, ints]
+    return _T_QUERY, queries.shape[1], [scales, boxes, scores, ints]
 
 
 def _check_scores(scores: np.ndarray) -> None:
@@ -727,7 +739,7 @@ def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> H
 
 def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
     """Checked, writable item arrays of records that each hold ``header.n`` items, joined
-    in order: [boxes, scores] or [centres, scores, queries].
+    in order: [boxes, scores] or [boxes, scores, queries].
 
     The bodies are copied once into one buffer (M, bytes) and every array is a view
     of it (one record) or one copy of a column of it (several records), so a message
@@ -756,16 +768,16 @@ def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
             _decoded_scores(scores)
         return [boxes, scores]
     lead = n if precision == "int8" else 0          # the int8 scales come first
-    at = 4 * (lead + 4 * n)
+    at = 4 * (lead + 8 * n)
     if precision == "fp32":                         # every word of the body is a float32
-        floats = raw.view(_F4)                      # (M, 4n + nD)
+        floats = raw.view(_F4)                      # (M, 8n + nD)
         if not (scanned or _finite(floats)):
-            raise PacketError("a centre, score or query feature is not finite")
-        queries = floats[:, 4 * n:].reshape(rows * n, width)
+            raise PacketError("a box, score or query feature is not finite")
+        queries = floats[:, 8 * n:].reshape(rows * n, width)
     else:
-        floats = block(0, at, _F4)                  # (M, 4n or 5n)
+        floats = block(0, at, _F4)                  # (M, 8n or 9n)
         if not (scanned or _finite(floats)):
-            raise PacketError("a scale, centre or score is not finite")
+            raise PacketError("a scale, box or score is not finite")
         if lead and n and floats[:, :n].min() < 0:
             raise PacketError("int8 scales must be non-negative")
         # the conversion to float32 makes the copy
@@ -776,11 +788,13 @@ def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
                 queries *= floats[:, :n].reshape(rows * n, 1)
         if not _finite(queries):            # NaN/inf codes, an int8 scale near the maximum
             raise PacketError("a query feature is not finite")
-    centres = floats[:, lead:lead + 3 * n].reshape(rows * n, 3)
-    scores = floats[:, lead + 3 * n:lead + 4 * n].reshape(rows * n)
+    boxes = floats[:, lead:lead + 7 * n].reshape(rows * n, BOX_DIM)
+    if boxes.size and boxes[:, 3:6].min() < 0:
+        raise PacketError("box sizes must be non-negative")
+    scores = floats[:, lead + 7 * n:lead + 8 * n].reshape(rows * n)
     if not scanned:
         _decoded_scores(scores)
-    return [centres, scores, queries]
+    return [boxes, scores, queries]
 
 
 def _decoded_scores(scores: np.ndarray) -> None:

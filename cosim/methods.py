@@ -7,7 +7,8 @@ Every method sees the same frames and the same channel realisation.
 * ``no_fusion``: the ego's own detections; sends nothing.
 * ``late``: each CAV's post-processed boxes (highest scores first, as many as fit),
   merged in the ego frame with rotated NMS.
-* ``cocmt``: each CAV's top-k queries (k as large as the budget allows), per-fragment
+* ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
+  budget allows), per-fragment
   layout, so every arrived fragment is fused; ``cocmt_whole``: the same queries in
   the whole-message layout, where one lost fragment loses the message.
 """
@@ -20,6 +21,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from cocmt.heads import boxes_to_codes, codes_to_boxes
 from cocmt.late import AgentDetections, late_fusion
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT
@@ -118,13 +120,15 @@ class CoCMTFusion:
     def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
               budget_bits: float, message_id: int) -> Offered:
         width = agent.queries.shape[1]
-        k, precision, bits = codec.fit_k(budget_bits, self.k_max, precisions=self.codec.precisions,
+        k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
+        k, precision, bits = codec.fit_k(budget_bits, k_max, precisions=self.codec.precisions,
                                          width=width, layout=self.layout,
                                          mtu_bytes=self.codec.mtu_bytes)
         if bits == 0 or k == 0:
             return NOTHING
+        boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
         packet = codec.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
-                                   agent.centres[:k], agent.scores[:k], precision)
+                                   boxes, agent.scores[:k], precision)
         fragments = codec.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
                                    layout=self.layout, message_id=message_id)
         return Offered(fragments, 8 * sum(map(len, fragments)), k, precision)
@@ -144,11 +148,11 @@ class CoCMTFusion:
                 continue
             p = packets[0]
             queries = np.concatenate([q.queries for q in packets]).astype(np.float32)
-            centres = np.concatenate([q.centres for q in packets]).astype(np.float32)
+            boxes = torch.from_numpy(np.concatenate([q.boxes for q in packets]).astype(np.float32))
             scores = np.concatenate([q.scores for q in packets]).astype(np.float32)
-            messages.append(QueryMessage(torch.from_numpy(queries), torch.from_numpy(centres),
+            messages.append(QueryMessage(torch.from_numpy(queries), boxes[:, :3].contiguous(),
                                          torch.from_numpy(scores), p.pose, agent_id=agent_id,
-                                         frame=frame.frame))
+                                         frame=frame.frame, codes=boxes_to_codes(boxes)))
             items += len(scores)
         messages = messages[: self.model.config.max_agents - 1]
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))

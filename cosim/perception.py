@@ -37,7 +37,7 @@ class AgentPerception:
     """What one agent knows after stage 1, in its own sensor frame.
 
     ``queries`` (Q, D), ``centres`` (Q, 3), ``scores`` (Q,) and the queries' box codes
-    ``codes`` (Q, 8, never sent) are the last layer's, sorted by score (highest first);
+    ``codes`` (Q, 8; sent as boxes) are the last layer's, sorted by score (highest first);
     ``boxes`` (n, 7) / ``box_scores`` (n,) are its post-processed detections (what late
     fusion sends and no fusion keeps).
     """

@@ -54,6 +54,7 @@ class RunResult:
     links: pd.DataFrame       # one row per (frame, method, CAV slot): deterministic
     timings: pd.DataFrame     # one row per frame: wall-clock seconds per stage
     bev: dict                 # the frame kept for the bird's-eye plot
+    accumulators: dict        # method name -> APAccumulator: runs over several seeds pool these
 
 
 def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
@@ -160,7 +161,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     frames_df, links_df = pd.DataFrame(frame_rows), pd.DataFrame(link_rows)
     summary = _summary(scenario, seed, budget, methods, accumulators, frames_df, links_df,
                        perception)
-    result = RunResult(Path(out), summary, frames_df, links_df, pd.DataFrame(timing_rows), bev)
+    result = RunResult(Path(out), summary, frames_df, links_df, pd.DataFrame(timing_rows), bev,
+                       accumulators)
     write_run(result, scenario)
     return result
 

@@ -259,7 +259,7 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     with torch.set_grad_enabled(not cfg.freeze_detector):
         det = model.detect([torch.from_numpy(p) for p in sample.clouds])
     messages = [model.message(det, a, k=_message_k(model, a, cfg.cav_k), pose=sample.poses[a],
-                              agent_id=a, frame=0, own=a == 0) for a in range(len(sample.clouds))]
+                              agent_id=a, frame=0) for a in range(len(sample.clouds))]
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float())
 
@@ -287,7 +287,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
             boxes, scores = model.single_boxes(det, 0)
         else:
             messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=sample.poses[a],
-                                      agent_id=a, frame=0, own=a == 0) for a in range(len(clouds))]
+                                      agent_id=a, frame=0) for a in range(len(clouds))]
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
         acc.add(boxes, scores, sample.targets)
     return acc.ap()

@@ -158,6 +158,27 @@ def test_residual_coheads_start_from_each_senders_box_and_score():
     torch.testing.assert_close(out.scores[0, out.valid[0]], torch.cat([ego.scores, cav.scores]))
 
 
+def test_residual_coheads_start_from_the_box_a_cav_sent():
+    from cocmt.boxes import transform_boxes
+    from cocmt.heads import boxes_to_codes, codes_to_boxes
+
+    fusion = build_fusion(ModelConfig.tiny(cohead_residual=True), 0).eval()
+    ego_pose, cav_pose = pose(100.0, 50.0, 0.3), pose(104.0, 47.0, 1.9)
+    g = torch.Generator().manual_seed(6)
+    sent = torch.cat([torch.rand(4, 2, generator=g) * 3, torch.full((4, 1), -1.0),
+                      torch.rand(4, 3, generator=g) * 3 + 1, torch.rand(4, 1, generator=g) * 6 - 3], -1)
+    cav = message(4, cav_pose, 1, agent=1)
+    cav = QueryMessage(cav.queries, sent[:, :3], cav.scores, cav_pose, 1, 0, codes=boxes_to_codes(sent))
+    with torch.no_grad():
+        out = fusion([[message(2, ego_pose, 0), cav]])
+    n = out.valid.shape[1] // 2
+    got = codes_to_boxes(out.layer_codes[:, 0, n:n + 4]).double().numpy()   # (layers, 4, 7)
+    want = transform_boxes(sent.double().numpy(), relative_transform(cav_pose, ego_pose))
+    for layer in got:     # the sender's own sizes and yaw, not the prior head's reading
+        np.testing.assert_allclose(layer[:, :6], want[:, :6], atol=1e-4)
+        np.testing.assert_allclose(np.angle(np.exp(1j * (layer[:, 6] - want[:, 6]))), 0.0, atol=1e-4)
+
+
 def test_a_query_sent_from_outside_the_range_scores_zero():
     fusion = build_fusion(CFG, 0).eval()
     ego_pose, cav_pose = pose(0.0, 0.0, 0.0), pose(CFG.range_xy_m + 5.0, 0.0, 0.0)

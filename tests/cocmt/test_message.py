@@ -42,11 +42,10 @@ def test_inconsistent_message_rejected_and_pose_as_float64():
     assert m.pose_matrix().dtype == np.float64
 
 
-def test_own_message_keeps_its_box_codes_and_a_sent_one_has_none():
+def test_a_message_keeps_its_queries_box_codes():
     out = output(torch.tensor([[0.1, 0.9, 0.5, 0.7]]))
-    own = select_top_k(out, 0, 2, pose=np.eye(4), agent_id=0, frame=0, own=True)
-    assert torch.equal(own.codes, out.layer_codes[-1, 0, [1, 3]])
-    assert select_top_k(out, 0, 2, pose=np.eye(4), agent_id=0, frame=0).codes is None
+    m = select_top_k(out, 0, 2, pose=np.eye(4), agent_id=0, frame=0)
+    assert torch.equal(m.codes, out.layer_codes[-1, 0, [1, 3]])
     with pytest.raises(ValueError, match="codes"):
         QueryMessage(torch.zeros(2, 4), torch.zeros(2, 3), torch.zeros(2), np.eye(4), 0, 0,
                      codes=torch.zeros(2, 7))

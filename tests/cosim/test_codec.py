@@ -24,8 +24,14 @@ def make_queries(k: int, width: int = 256, seed: int = 0, agent: int = 3,
         agent_id=agent, frame=frame, timestamp_s=12.3,
         pose=pose_matrix(105.0, -42.5, 1.9, 0.7),
         queries=rng.standard_normal((k, width)).astype(np.float32),
-        centres=(rng.standard_normal((k, 3)) * 30).astype(np.float32),
+        boxes=query_boxes(rng, k),
         scores=np.sort(rng.random(k).astype(np.float32))[::-1].copy())
+
+
+def query_boxes(rng: np.random.Generator, k: int) -> np.ndarray:
+    """(k, 7) boxes: centres within 30 m or so, sizes of vehicles, any yaw."""
+    return np.c_[rng.standard_normal((k, 3)) * 30, rng.uniform(1, 12, (k, 3)),
+                 rng.uniform(-math.pi, math.pi, k)].astype(np.float32)
 
 
 def make_boxes(n: int, seed: int = 0) -> BoxPacket:
@@ -38,7 +44,7 @@ def make_boxes(n: int, seed: int = 0) -> BoxPacket:
 def same_queries(a: QueryPacket, b: QueryPacket, atol: float = 0.0) -> None:
     assert (a.agent_id, a.frame, a.timestamp_s) == (b.agent_id, b.frame, b.timestamp_s)
     np.testing.assert_allclose(a.pose, b.pose, atol=1e-4, rtol=0)
-    np.testing.assert_array_equal(a.centres, b.centres)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
     np.testing.assert_array_equal(a.scores, b.scores)
     np.testing.assert_allclose(a.queries, b.queries, atol=atol, rtol=0)
 
@@ -47,26 +53,29 @@ def same_queries(a: QueryPacket, b: QueryPacket, atol: float = 0.0) -> None:
 
 
 def test_paper_payload_and_fp32_query_size():
-    # 256 features + 3 centre + 1 score at 32 bit, the paper's count
-    assert codec.item_bytes("query", "fp32", 256) == 1040
-    assert 50 * codec.item_bytes() * 8 == 416_000
+    # 256 features + 3 centre + 1 score at 32 bit, the paper's count, and the box's
+    # size and yaw: 4 more
+    assert codec.item_bytes("query", "fp32", 256) == 1040 + 16
+    assert 50 * codec.item_bytes() * 8 == 416_000 + 6_400
+    assert codec.item_bytes("query", "fp16", 256) == 544
+    assert codec.item_bytes("query", "int8", 256) == 292
 
 
 def test_whole_message_overhead_within_one_percent():
     bits = codec.encoded_bits(50, layout="whole_message")
-    assert bits <= 416_000 * 1.01
-    # 88 B of record header and check value, 10 B per chunk, ceil(52,088 / 1,388) = 38
-    assert bits == 8 * (52_000 + 88 + 38 * 10)
+    assert bits <= 422_400 * 1.01
+    # 88 B of record header and check value, 10 B per chunk, ceil(52,888 / 1,388) = 39
+    assert bits == 8 * (52_800 + 88 + 39 * 10)
 
 
 def test_per_fragment_overhead_within_three_percent():
     assert codec.items_per_fragment("query", "fp32", 256, 1398) == 1
     assert codec.fragment_count(50, layout="per_fragment") == 50
     bits = codec.encoded_bits(50, layout="per_fragment")
-    assert bits == 8 * 50 * (1040 + 31)
-    assert bits - 416_000 <= 0.03 * 416_000
+    assert bits == 8 * 50 * (1056 + 31)
+    assert bits - 422_400 <= 0.03 * 422_400
     packets = codec.fragment(make_queries(50), layout="per_fragment")
-    assert [len(p) for p in packets] == [1071] * 50
+    assert [len(p) for p in packets] == [1087] * 50
 
 
 def test_a_fragment_holds_at_most_255_items():
@@ -112,11 +121,11 @@ def test_fit_k_is_the_largest_k_that_fits(budget, k_max, layout, precisions):
 
 def test_fit_k_prefers_fidelity_when_all_queries_fit():
     assert codec.fit_k(1e7, 50, precisions=("fp32", "int8"))[:2] == (50, "fp32")
-    # 25 fp16 fragments of two queries: 25 x (31 + 2 x 528) B = 217,400 bit; fp32 holds 26
+    # 25 fp16 fragments of two queries: 25 x (31 + 2 x 544) B = 223,800 bit; fp32 holds 26
     k, precision, bits = codec.fit_k(230_000, 50, precisions=("fp32", "fp16", "int8"))
-    assert (k, precision, bits) == (50, "fp16", 217_400)
-    assert codec.fit_k(230_000, 50, precisions=("fp32",))[0] == 230_000 // 8 // 1071 == 26
-    assert codec.fit_k(416_000, 50)[0] == 48  # headers cost two fp32 queries at 0.416 Mb
+    assert (k, precision, bits) == (50, "fp16", 223_800)
+    assert codec.fit_k(230_000, 50, precisions=("fp32",))[0] == 230_000 // 8 // 1087 == 26
+    assert codec.fit_k(422_400, 50)[0] == 48  # headers cost two fp32 queries of the payload
 
 
 def test_fit_k_stays_within_what_a_fragment_can_number():
@@ -200,7 +209,7 @@ def flip_every_bit(data: bytes):
 
 def test_every_single_bit_error_is_caught():
     record = codec.encode(make_queries(2, 4), "int8", message_id=3)
-    piece = codec.fragment(make_queries(2, 4), "fp16", mtu_bytes=60)[1]
+    piece = codec.fragment(make_queries(2, 4), "fp16", mtu_bytes=75)[1]
     for bad in flip_every_bit(record):
         with pytest.raises(PacketError):
             codec.decode(bad)
@@ -251,7 +260,7 @@ def one_fragment_alone(msg, precision="fp32", **kw):
 def test_compact_pose_error_is_bounded(yaw, pitch, roll, position):
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = rotation(yaw, pitch, roll), position
-    msg = QueryPacket(1, 2, 0.5, pose, np.ones((1, 4), np.float32), np.zeros((1, 3), np.float32),
+    msg = QueryPacket(1, 2, 0.5, pose, np.ones((1, 4), np.float32), np.ones((1, 7), np.float32),
                       np.ones(1, np.float32))
     out = one_fragment_alone(msg).packet.pose
     assert out.dtype == np.float64 and out.shape == (4, 4)
@@ -271,7 +280,7 @@ def test_compact_pose_error_is_bounded(yaw, pitch, roll, position):
 @given(yaw=angles, x=st.floats(-8000, 8000), y=st.floats(-8000, 8000))
 def test_compact_yaw_only_pose_moves_a_point_60m_away_by_under_3mm(yaw, x, y):
     pose = pose_matrix(x, y, 1.9, yaw)
-    msg = QueryPacket(1, 2, 0.5, pose, np.ones((1, 4), np.float32), np.zeros((1, 3), np.float32),
+    msg = QueryPacket(1, 2, 0.5, pose, np.ones((1, 4), np.float32), np.ones((1, 7), np.float32),
                       np.ones(1, np.float32))
     out = one_fragment_alone(msg).packet.pose
     far = np.array([60.0 * math.cos(0.3), 60.0 * math.sin(0.3), 0.0])
@@ -281,8 +290,8 @@ def test_compact_yaw_only_pose_moves_a_point_60m_away_by_under_3mm(yaw, x, y):
 
 def test_every_fragment_decodes_alone():
     msg = make_queries(5, 32, agent=4, frame=9)
-    pieces = codec.fragment(msg, "fp16", mtu_bytes=200, message_id=8)
-    assert len(pieces) == 3                      # 2 + 2 + 1 queries of 80 B
+    pieces = codec.fragment(msg, "fp16", mtu_bytes=230, message_id=8)
+    assert len(pieces) == 3                      # 2 + 2 + 1 queries of 96 B
     reference = codec.decode(codec.encode(msg, "fp16"))
     for i, piece in enumerate(pieces):
         (got,), _ = codec.reassemble([piece], sender=4)
@@ -291,12 +300,12 @@ def test_every_fragment_decodes_alone():
         assert (got.k, got.message_id, got.packet.agent_id, got.packet.frame) == (5, 8, 4, 9)
         assert got.packet.timestamp_s == 12.3 and got.packet.precision == "fp16"
         np.testing.assert_array_equal(got.packet.queries, reference.queries[rows])
-        np.testing.assert_array_equal(got.packet.centres, msg.centres[rows])
+        np.testing.assert_array_equal(got.packet.boxes, msg.boxes[rows])
 
 
 def test_compact_fields_wrap_and_round_as_documented():
     msg = QueryPacket(7, 70_000, 12.3004, pose_matrix(1.0, 2.0, 0.0, 0.1),
-                      np.ones((1, 8), np.float32), np.zeros((1, 3), np.float32),
+                      np.ones((1, 8), np.float32), np.ones((1, 7), np.float32),
                       np.ones(1, np.float32))
     (got,), _ = codec.reassemble(codec.fragment(msg, message_id=70_001))
     assert got.message_id == 70_001 % 65_536 and got.packet.frame == 70_000 % 65_536
@@ -309,10 +318,10 @@ def test_compact_fields_wrap_and_round_as_documented():
 def test_what_a_compact_fragment_cannot_carry_is_refused(change):
     msg = make_queries(4096 if change == "k" else 2, 1)
     if change == "agent":
-        msg = QueryPacket(256, 1, 0.0, msg.pose, msg.queries, msg.centres, msg.scores)
+        msg = QueryPacket(256, 1, 0.0, msg.pose, msg.queries, msg.boxes, msg.scores)
     if change == "far":
         msg = QueryPacket(1, 1, 0.0, pose_matrix(8400.0, 0.0, 0.0, 0.0), msg.queries,
-                          msg.centres, msg.scores)
+                          msg.boxes, msg.scores)
     with pytest.raises(PacketError, match="whole_message"):
         codec.fragment(msg, layout="per_fragment")
     chunks = codec.fragment(msg, layout="whole_message", mtu_bytes=65535)
@@ -341,7 +350,7 @@ def valid() -> bytes:
 
 
 def valid_fragment() -> bytes:
-    return codec.fragment(make_queries(4, 16), "int8", mtu_bytes=110, message_id=11)[1]
+    return codec.fragment(make_queries(4, 16), "int8", mtu_bytes=140, message_id=11)[1]
 
 
 def kfn(k: int, first: int, n: int) -> int:
@@ -357,9 +366,10 @@ CORRUPTIONS = {
     "flipped body bit": lambda b: b[:100] + bytes([b[100] ^ 0x10]) + b[101:],
     "wrong magic": lambda b: patch(b, 0, "<B", 0x00),
     "version 1": lambda b: patch(b, 1, "<B", 1 << 4 | 1),
-    "chunk type": lambda b: patch(b, 1, "<B", 2 << 4 | 3),
-    "unknown type": lambda b: patch(b, 1, "<B", 2 << 4 | 9),
-    "version 1 fragment type": lambda b: patch(b, 1, "<B", 2 << 4 | 4),
+    "version 2 (centres only)": lambda b: patch(b, 1, "<B", 2 << 4 | 1),
+    "chunk type": lambda b: patch(b, 1, "<B", codec.VERSION << 4 | 3),
+    "unknown type": lambda b: patch(b, 1, "<B", codec.VERSION << 4 | 9),
+    "version 1 fragment type": lambda b: patch(b, 1, "<B", codec.VERSION << 4 | 4),
     "bad precision": lambda b: patch(b, 2, "<B", 7),
     "flags set": lambda b: patch(b, 3, "<B", 1),
     "k above max": lambda b: patch(patch(b, 16, "<H", 5000), 20, "<H", 5000),
@@ -373,10 +383,12 @@ CORRUPTIONS = {
     "NaN scale": lambda b: patch(b, 80, "<f", float("nan")),
     "negative scale": lambda b: patch(b, 80, "<f", -1.0),
     "NaN centre": lambda b: patch(b, 96, "<f", float("nan")),
-    "score above 1": lambda b: patch(b, 144, "<f", 1.5),
+    "negative box size": lambda b: patch(b, 96 + 12, "<f", -1.0),
+    "NaN yaw": lambda b: patch(b, 96 + 24, "<f", float("nan")),
+    "score above 1": lambda b: patch(b, 208, "<f", 1.5),
 }
 
-# the fragment: int8, 16 wide, queries 2 and 3 of 36 B (scales at 29, centres 37, scores 61)
+# the fragment: int8, 16 wide, queries 2 and 3 of 52 B (scales at 29, boxes 37, scores 93)
 FRAGMENT_CORRUPTIONS = {
     "empty": lambda b: b"",
     "truncated": lambda b: b[:-1],
@@ -384,10 +396,11 @@ FRAGMENT_CORRUPTIONS = {
     "oversized": lambda b: b + b"\0",
     "bad checksum": lambda b: b[:-1] + bytes([b[-1] ^ 1]),
     "flipped body bit": lambda b: b[:100] + bytes([b[100] ^ 0x10]) + b[101:],
-    "precision 3": lambda b: patch(b, 0, "<B", 0xD3),
-    "reserved tag bit": lambda b: patch(b, 0, "<B", 0xDA),
-    "box at int8": lambda b: patch(b, 0, "<B", 0xD6),
-    "box length": lambda b: patch(b, 0, "<B", 0xD4),
+    "version 2 fragment": lambda b: patch(b, 0, "<B", 0xD2),
+    "precision 3": lambda b: patch(b, 0, "<B", 0xE3),
+    "reserved tag bit": lambda b: patch(b, 0, "<B", 0xEA),
+    "box at int8": lambda b: patch(b, 0, "<B", 0xE6),
+    "box length": lambda b: patch(b, 0, "<B", 0xE4),
     "k above max": lambda b: patch(b, 10, "<I", kfn(4000, 2, 2)),
     "n above k": lambda b: patch(b, 10, "<I", kfn(4, 3, 2)),
     "empty of a non-empty message": lambda b: resign(patch(b, 10, "<I", kfn(4, 0, 0))),
@@ -396,7 +409,8 @@ FRAGMENT_CORRUPTIONS = {
     "NaN scale": lambda b: patch(b, 29, "<f", float("nan")),
     "negative scale": lambda b: patch(b, 29, "<f", -1.0),
     "NaN centre": lambda b: patch(b, 37, "<f", float("nan")),
-    "score above 1": lambda b: patch(b, 61, "<f", 1.5),
+    "negative box size": lambda b: patch(b, 37 + 12, "<f", -1.0),
+    "score above 1": lambda b: patch(b, 93, "<f", 1.5),
 }
 
 
@@ -432,7 +446,7 @@ def test_every_fragment_corruption_is_a_packet_error(name):
 
 
 def test_bad_values_drop_only_their_fragment():
-    pieces = codec.fragment(make_queries(3, 16), layout="per_fragment", mtu_bytes=120)
+    pieces = codec.fragment(make_queries(3, 16), layout="per_fragment", mtu_bytes=130)
     assert len(pieces) == 3
     bad = patch(pieces[1], 29, "<f", float("nan"))     # re-signed: passes header and CRC
     (got,), rejected = codec.reassemble([pieces[0], bad, pieces[2]])
@@ -455,7 +469,7 @@ def test_non_bytes_input_is_a_packet_error():
 
 def test_a_huge_length_field_allocates_nothing():
     # a chunk claiming 65,535 parts of a message: only what arrived is stored
-    chunk = struct.pack("<BBIHH", codec.MAGIC, 2 << 4 | 3, 1, 0, 0xFFFF) + b"x" * 8
+    chunk = struct.pack("<BBIHH", codec.MAGIC, codec.VERSION << 4 | 3, 1, 0, 0xFFFF) + b"x" * 8
     r = Reassembler(max_fragments=0xFFFF)
     r.add(chunk)
     (got,) = r.finish()
@@ -467,12 +481,16 @@ def test_a_huge_length_field_allocates_nothing():
 def test_encoder_rejects_nonsense():
     good = make_queries(3)
     for bad in (
-        QueryPacket(1, 1, 0.0, np.full((4, 4), np.nan), good.queries, good.centres, good.scores),
-        QueryPacket(1, 1, float("nan"), good.pose, good.queries, good.centres, good.scores),
-        QueryPacket(1, 1, 0.0, good.pose, good.queries * np.nan, good.centres, good.scores),
-        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.centres, good.scores + 2),
-        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.centres[:2], good.scores),
-        QueryPacket(-1, 1, 0.0, good.pose, good.queries, good.centres, good.scores),
+        QueryPacket(1, 1, 0.0, np.full((4, 4), np.nan), good.queries, good.boxes, good.scores),
+        QueryPacket(1, 1, float("nan"), good.pose, good.queries, good.boxes, good.scores),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries * np.nan, good.boxes, good.scores),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes, good.scores + 2),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes[:2], good.scores),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes[:, :3], good.scores),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes * [1, 1, 1, -1, 1, 1, 1],
+                    good.scores),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes * np.nan, good.scores),
+        QueryPacket(-1, 1, 0.0, good.pose, good.queries, good.boxes, good.scores),
     ):
         with pytest.raises(PacketError):
             codec.encode(bad)
@@ -512,7 +530,7 @@ def test_reassembly_under_shuffle_duplicates_and_loss(k, precision, layout, data
     np.testing.assert_array_equal(got.indices, expect)
     assert got.k == k and got.complete == (len(expect) == k)
     np.testing.assert_array_equal(got.packet.queries, reference.queries[expect])
-    np.testing.assert_array_equal(got.packet.centres, reference.centres[expect])
+    np.testing.assert_array_equal(got.packet.boxes, reference.boxes[expect])
 
 
 def test_messages_of_several_senders_stay_apart():

@@ -1,0 +1,54 @@
+"""What CoCMT's sender puts in its packets and what the ego fuses of them."""
+
+import numpy as np
+import torch
+
+from cocmt.boxes import transform_boxes
+from cocmt.config import ModelConfig
+from cocmt.heads import boxes_to_codes
+from cocmt.model import build_model
+from cosim import codec
+from cosim.config import CodecConfig
+from cosim.methods import CoCMTFusion
+from cosim.perception import AgentPerception, FramePerception
+from cosim.world import pose_matrix, relative_pose
+
+
+def agent(pose: np.ndarray, boxes: np.ndarray, width: int, seed: int) -> AgentPerception:
+    rng = np.random.default_rng(seed)
+    k = len(boxes)
+    codes = boxes_to_codes(torch.from_numpy(boxes).float()).numpy()
+    return AgentPerception(
+        vehicle_id=f"v{seed}", pose=pose, position_m=pose[:3, 3].copy(),
+        queries=rng.standard_normal((k, width)).astype(np.float32),
+        centres=codes[:, :3].copy(), scores=np.linspace(0.9, 0.5, k).astype(np.float32),
+        codes=codes, boxes=np.zeros((0, 7)), box_scores=np.zeros(0), points=100)
+
+
+def test_a_cav_sends_its_refined_boxes_and_the_ego_fuses_from_them():
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    with torch.no_grad():
+        for head in model.fusion.eqformer.heads:
+            head.zero_residuals()          # the fused boxes are then the senders' own
+    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
+    sent = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4],
+                     [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5],
+                     [5.0, -6.0, -1.0, 3.9, 1.7, 1.5, 3.0]])
+    ego = agent(ego_pose, np.zeros((0, 7)), model.config.width, 0)
+    cav = agent(cav_pose, sent, model.config.width, 1)
+
+    offered = method.offer(cav, 1, 0, 0.0, 1e6, 0)
+    (received,), rejected = codec.reassemble(offered.fragments, sender=1)
+    assert rejected == 0 and offered.items == 3
+    np.testing.assert_allclose(received.packet.boxes, sent, atol=1e-5)   # size and yaw travel
+
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.zeros(2, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    fused = method.fuse(frame, {1: [received]})
+    want = transform_boxes(sent, relative_pose(cav_pose, ego_pose))
+    got = fused.boxes[np.argsort(-fused.scores)]
+    assert fused.items_fused == 3 and len(got) == 3
+    np.testing.assert_allclose(got[:, :6], want[:, :6], atol=1e-3)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got[:, 6] - want[:, 6]))), 0.0, atol=1e-3)
