@@ -1,7 +1,8 @@
 """Inference-time sweeps of CoCMT with the shipped checkpoint, on the held-out frames.
 
 k in 10, 20, 30, 50, 80, 120; each EQFormer mask switched off in turn; the proximity
-threshold tau in 5, 10, 20, 30 m and inf, over the five test seeds (AP pooled as in
+threshold tau in 5, 10, 20, 30 m and inf; each query sent with its box or, as in the
+paper, with its centre alone; over the five test seeds (AP pooled as in
 bench_ap.py). Stage 1 runs once per seed (perception cache), so each row re-runs only
 messages, channel, transport and fusion: about 20 min for the 1,000 frames here.
 
@@ -26,7 +27,10 @@ ROWS = ([("k", f"k={k}", {"model.k_max": k}) for k in (10, 20, 30, 50, 80, 120)]
                                   "model.use_proximity_mask": False, "model.use_score_mask": False})]
         + [("tau", f"tau={t} m", {"model.k_max": 50, "model.proximity": f"{t}m"})
            for t in (5, 10, 20, 30)]
-        + [("tau", "tau=inf", {"model.k_max": 50, "model.use_proximity_mask": False})])
+        + [("tau", "tau=inf", {"model.k_max": 50, "model.use_proximity_mask": False})]
+        + [("message", "with boxes", {"model.k_max": 50}),
+           ("message", "centres only (paper)", {"model.k_max": 50,
+                                                "channel.codec.query_boxes": False})])
 
 
 def main() -> None:

@@ -20,7 +20,8 @@ Full record (types 1 = query message, 2 = box message), 88 bytes of overhead::
       0    1 u8       magic 0xC7
       1    1 u8       version << 4 | type
       2    1 u8       precision: 0 fp32, 1 fp16, 2 int8 (boxes: always 0)
-      3    1 u8       flags, reserved, must be 0
+      3    1 u8       flags: bit 0 set = queries with their centres only (the paper's
+                      message, below); the other bits reserved, 0; boxes: 0
       4    4 u32      message id (chosen by the sender, unique per sender and message)
       8    4 u32      agent id
      12    4 u32      frame
@@ -36,8 +37,9 @@ Full record (types 1 = query message, 2 = box message), 88 bytes of overhead::
 Compact fragment (the ``per_fragment`` layout), 31 bytes of overhead::
 
     off size type     field
-      0    1 u8       tag: 0xE0 | box << 2 | precision (0xE: a version 3 fragment;
-                      box 1 for boxes, which are fp32; bit 3 reserved, 0)
+      0    1 u8       tag: 0xE0 | centres << 3 | box << 2 | precision (0xE: a version 3
+                      fragment; box 1 for boxes, which are fp32; centres 1 for
+                      queries with their centres only)
       1    2 u16      message id mod 65,536
       3    1 u8       agent id (0..255)
       4    2 u16      frame mod 65,536 (the message id tells wrapped frames apart)
@@ -62,12 +64,17 @@ Bodies, column blocks (float32 blocks first, so every float32 block starts on a
     boxes:              boxes   n x 7 f32   x, y, z, l, w, h, yaw, sender frame
                         scores  n   x f32
 
+    queries with their centres only (flag bit 0, kind ``query_centre``): as above with
+                        centres n x 3 f32   in place of the boxes
+
 A query travels with its box and score, so the ego starts from what the sender
 concluded (its centre places the query; its size and yaw are the co-heads' prior)
-and refines it from what the fused queries add. Boxes and scores stay float32 at every
-precision: fp16 would round a centre 60 m away to 3 cm, and together they are 32 of a
-query's 1,056 bytes. A fp32 query is 1,056 B, fp16 544 B, int8 292 B; a box 32 B.
-(Version 2 carried only the centres, 16 B less per query; its records are refused.)
+and refines it from what the fused queries add. The paper's message sends the centre
+alone (``query_centre``, 16 B less per query; the ego's fusion then reads size and yaw
+from the query). Boxes, centres and scores stay float32 at every precision: fp16 would
+round a centre 60 m away to 3 cm, and together they are 32 of a query's 1,056 bytes. A
+fp32 query is 1,056 B (centres only: 1,040 B), fp16 544 B (528 B), int8 292 B (276 B);
+a box 32 B. Version 2 records (the centres-only body alone) are refused.
 
 Whole-message chunk (type 3), 10 bytes of header, no check value of its own (the
 Fletcher-64 of the record it carries checks the reassembled bytes)::
@@ -109,7 +116,8 @@ are cached on disk by numba.
 
 Sizes for 50 fp32 queries (422,400 bit of payload: 416,000 of features, centres and
 scores and 6,400 of sizes and yaws; MTU 1,398 B): whole-message 426,224 bit in 39
-packets (+0.90 %); per-fragment 434,800 bit in 50 packets (+2.94 %).
+packets (+0.90 %); per-fragment 434,800 bit in 50 packets (+2.94 %). With centres only
+(the paper's 416,000 bit): 419,744 bit in 38 packets and 428,400 bit in 50.
 :func:`encoded_bits` gives the exact figure for any k, precision, layout and MTU, and
 :func:`fit_k` the largest k within a budget.
 
@@ -138,7 +146,7 @@ from cosim.errors import PacketError
 
 Precision = Literal["fp32", "fp16", "int8"]
 Layout = Literal["per_fragment", "whole_message", "message"]
-Kind = Literal["query", "box"]
+Kind = Literal["query", "query_centre", "box"]
 
 VERSION = 3
 MAGIC = 0xC7
@@ -181,8 +189,9 @@ class QueryPacket:
 
     ``queries`` (k, D) float32, ``boxes`` (k, 7) float32 x, y, z, l, w, h, yaw (metres,
     radians) in the sender's sensor frame, the box each query's sender refined (its
-    centre places the query), ``scores`` (k,) float32 probabilities, ``pose`` (4, 4)
-    float64 sender sensor -> world. ``precision`` records how the features travelled.
+    centre places the query), or (k, 3) the centres alone (the paper's message);
+    ``scores`` (k,) float32 probabilities, ``pose`` (4, 4) float64 sender sensor ->
+    world. ``precision`` records how the features travelled.
     """
 
     agent_id: int
@@ -202,6 +211,10 @@ class QueryPacket:
     def centres(self) -> np.ndarray:
         """(k, 3) the boxes' centres, where the queries sit."""
         return self.boxes[:, :3]
+
+    @property
+    def kind(self) -> Kind:
+        return "query" if np.shape(self.boxes)[-1] == BOX_DIM else "query_centre"
 
 
 @dataclass(frozen=True, eq=False)
@@ -232,8 +245,15 @@ def item_bytes(kind: Kind = "query", precision: Precision = "fp32", width: int =
         return 4 * (BOX_DIM + 1)
     if precision not in _FEATURE_DTYPE:
         raise ValueError(f"unknown precision {precision!r} (accepted: {', '.join(_PRECISIONS)})")
+    if kind not in ("query", "query_centre"):
+        raise ValueError(f"unknown kind {kind!r} (accepted: query, query_centre, box)")
     scale = 4 if precision == "int8" else 0
-    return scale + 4 * (BOX_DIM + 1) + width * _FEATURE_DTYPE[precision].itemsize
+    return scale + 4 * (_box_dim(kind) + 1) + width * _FEATURE_DTYPE[precision].itemsize
+
+
+def _box_dim(kind: Kind) -> int:
+    """Floats of a query's box block: the whole box, or its centre alone."""
+    return 3 if kind == "query_centre" else BOX_DIM
 
 
 def items_per_fragment(kind: Kind = "query", precision: Precision = "fp32", width: int = 256,
@@ -330,7 +350,7 @@ def _scan(view: memoryview, floats: tuple[int, int], scores: tuple[int, int]
     return fletcher_tail((s1, s2), view), problem
 
 
-def _value_words(rtype: int, precision: Precision, n: int, width: int
+def _value_words(rtype: int, precision: Precision, n: int, width: int, box_dim: int = BOX_DIM
                  ) -> tuple[tuple[int, int], tuple[int, int]]:
     """Word ranges of a full record's float32 values that travel verbatim (all of a
     fp32 body; scales, boxes and scores otherwise) and of its scores."""
@@ -338,8 +358,8 @@ def _value_words(rtype: int, precision: Precision, n: int, width: int
     if rtype == _T_BOX:
         return (at, at + 8 * n), (at + 7 * n, at + 8 * n)
     lead = n if precision == "int8" else 0
-    floats = 8 * n + (n * width if precision == "fp32" else lead)
-    return (at, at + floats), (at + lead + 7 * n, at + lead + 8 * n)
+    floats = (box_dim + 1) * n + (n * width if precision == "fp32" else lead)
+    return (at, at + floats), (at + lead + box_dim * n, at + lead + (box_dim + 1) * n)
 
 
 def _finite(array: np.ndarray) -> bool:
@@ -470,10 +490,10 @@ def _blocks(msg: Packet, precision: Precision, scanned: bool = False
     queries = np.ascontiguousarray(msg.queries, dtype=_F4)
     boxes = np.ascontiguousarray(msg.boxes, dtype=_F4)
     scores = np.ascontiguousarray(msg.scores, dtype=_F4)
-    if (queries.ndim != 2 or boxes.shape != (len(queries), BOX_DIM)
-            or scores.shape != (len(queries),)):
-        raise PacketError(f"queries (k, D), boxes (k, 7), scores (k,) expected, got "
-                          f"{queries.shape}, {boxes.shape}, {scores.shape}")
+    if (queries.ndim != 2 or boxes.ndim != 2 or len(boxes) != len(queries)
+            or boxes.shape[1] not in (3, BOX_DIM) or scores.shape != (len(queries),)):
+        raise PacketError(f"queries (k, D), boxes (k, 7) or centres (k, 3), scores (k,) "
+                          f"expected, got {queries.shape}, {boxes.shape}, {scores.shape}")
     if not ((scanned or _finite(boxes)) and (boxes[:, 3:6] >= 0).all()):
         raise PacketError("boxes must be finite with non-negative sizes")
     if not scanned:
@@ -519,18 +539,24 @@ def _prepare(msg: Packet, precision: Precision, message_id: int, scanned: bool =
     return context, rtype, width, blocks, k
 
 
+def _kind_of(msg: Packet) -> Kind:
+    return "box" if isinstance(msg, BoxPacket) else msg.kind
+
+
 def _full_record(rtype: int, precision: Precision, message_id: int, context: tuple, k: int,
-                 width: int, blocks: list[np.ndarray]) -> bytes:
+                 width: int, blocks: list[np.ndarray], kind: Kind) -> bytes:
     agent, frame, ts, (pose_bytes, _) = context
     at = HEADER_BYTES
     out = bytearray(at + sum(b.nbytes for b in blocks) + CHECK_BYTES)
-    _HEADER.pack_into(out, 0, MAGIC, VERSION << 4 | rtype, _PRECISIONS.index(precision), 0,
+    flags = 1 if kind == "query_centre" else 0
+    _HEADER.pack_into(out, 0, MAGIC, VERSION << 4 | rtype, _PRECISIONS.index(precision), flags,
                       message_id, agent, frame, k, 0, k, width, ts)
     out[32:at] = pose_bytes
     for block in blocks:
         out[at:at + block.nbytes] = _bytes_of(block)
         at += block.nbytes
-    sums, problem = _scan(memoryview(out)[:at], *_value_words(rtype, precision, k, width))
+    words = _value_words(rtype, precision, k, width, 3 if flags else BOX_DIM)
+    sums, problem = _scan(memoryview(out)[:at], *words)
     if problem:
         raise PacketError(f"cannot encode: {problem}")
     _CHECK.pack_into(out, at, *sums)
@@ -540,7 +566,7 @@ def _full_record(rtype: int, precision: Precision, message_id: int, context: tup
 def encode(msg: Packet, precision: Precision = "fp32", *, message_id: int = 0) -> bytes:
     """One unfragmented full record (the ``message`` layout), read back by :func:`decode`."""
     context, rtype, width, blocks, k = _prepare(msg, precision, message_id, scanned=True)
-    return _full_record(rtype, precision, message_id, context, k, width, blocks)
+    return _full_record(rtype, precision, message_id, context, k, width, blocks, _kind_of(msg))
 
 
 def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEFAULT_MTU_BYTES,
@@ -555,13 +581,13 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
         return [encode(msg, precision, message_id=message_id)]
     context, rtype, width, blocks, k = _prepare(msg, precision, message_id,
                                                 scanned=layout == "whole_message")
-    kind: Kind = "box" if rtype == _T_BOX else "query"
+    kind = _kind_of(msg)
     count = fragment_count(k, kind=kind, precision=precision, width=width, layout=layout,
                            mtu_bytes=mtu_bytes)
     if count > _U16:
         raise ValueError(f"{count} fragments exceed the {_U16} a message may have")
     if layout == "whole_message":
-        record = _full_record(rtype, precision, message_id, context, k, width, blocks)
+        record = _full_record(rtype, precision, message_id, context, k, width, blocks, kind)
         room = mtu_bytes - CHUNK_HEADER_BYTES
         return [_CHUNK.pack(MAGIC, VERSION << 4 | _T_CHUNK, message_id, i, count)
                 + record[i * room:(i + 1) * room] for i in range(count)]
@@ -578,7 +604,8 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
     ts_ms = round(ts * 1000.0)
     if ts_ms > _U32:
         raise PacketError(f"timestamp {ts} s does not fit a compact fragment")
-    tag = FRAGMENT_TAG | (4 if rtype == _T_BOX else 0) | _PRECISIONS.index(precision)
+    tag = (FRAGMENT_TAG | (8 if kind == "query_centre" else 0) | (4 if rtype == _T_BOX else 0)
+           | _PRECISIONS.index(precision))
     header = np.frombuffer(_FRAG.pack(tag, message_id & _U16, agent, frame & _U16, ts_ms, 0)
                            + pose_bytes, np.uint8)
     per = items_per_fragment(kind, precision, width, mtu_bytes)
@@ -644,6 +671,7 @@ class Header(NamedTuple):
     body_start: int
     body_stop: int
     value_error: str | None = None
+    box_dim: int = BOX_DIM       # floats of a query's box block: 7, or 3 for centres only
 
     @property
     def is_box(self) -> bool:
@@ -673,20 +701,23 @@ def read_header(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
     rtype = vt & 0x0F
     if rtype not in (_T_QUERY, _T_BOX):
         raise PacketError(f"packet type {rtype} is not a record")
-    if pcode >= len(_PRECISIONS) or flags != 0:
+    is_box = rtype == _T_BOX
+    if pcode >= len(_PRECISIONS) or flags > (0 if is_box else 1):
         raise PacketError(f"bad precision {pcode} or flags {flags}")
     precision = _PRECISIONS[pcode]
-    is_box = rtype == _T_BOX
+    kind: Kind = "box" if is_box else ("query_centre" if flags else "query")
     if is_box and (precision != "fp32" or width != BOX_DIM):
         raise PacketError("a box record must be fp32 with width 7")
     if k > max_items or width > max_width:
         raise PacketError(f"k = {k} or D = {width} exceeds the limits {max_items} / {max_width}")
     if first != 0 or n != k:
         raise PacketError(f"items [{first}, {first + n}) are not the message's {k}")
-    per_item = item_bytes("box" if is_box else "query", precision, width)
+    per_item = item_bytes(kind, precision, width)
     if size != RECORD_OVERHEAD_BYTES + n * per_item:
         raise PacketError(f"length {size} B does not match {n} items of {per_item} B")
-    sums, problem = _scan(view[:size - CHECK_BYTES], *_value_words(rtype, precision, n, width))
+    box_dim = _box_dim(kind)
+    sums, problem = _scan(view[:size - CHECK_BYTES],
+                          *_value_words(rtype, precision, n, width, box_dim))
     if sums != _CHECK.unpack_from(view, size - CHECK_BYTES):
         raise PacketError("checksum mismatch")
     if not (math.isfinite(ts) and ts >= 0.0):
@@ -694,7 +725,7 @@ def read_header(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
     pose = _pose_of_full(bytes(view[32:HEADER_BYTES]))
     context = bytes(view[1:18]) + bytes(view[22:HEADER_BYTES])
     return Header(rtype, precision, mid, agent, frame, k, first, n, width, ts, context, pose,
-                  HEADER_BYTES, size - CHECK_BYTES, problem)
+                  HEADER_BYTES, size - CHECK_BYTES, problem, box_dim)
 
 
 def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> Header:
@@ -703,10 +734,11 @@ def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> H
         raise PacketError(f"truncated: {size} B is shorter than the {FRAGMENT_OVERHEAD_BYTES} B "
                           f"fragment header and check value")
     tag, mid, agent, frame, ts_ms, kfn = _FRAG.unpack_from(view, 0)
-    is_box, pcode = bool(tag & 4), tag & 3
-    if tag & 8 or pcode >= len(_PRECISIONS) or (is_box and pcode):
+    is_box, centres_only, pcode = bool(tag & 4), bool(tag & 8), tag & 3
+    if pcode >= len(_PRECISIONS) or (is_box and (pcode or centres_only)):
         raise PacketError(f"bad fragment tag 0x{tag:02X}")
     precision = _PRECISIONS[pcode]
+    kind: Kind = "box" if is_box else ("query_centre" if centres_only else "query")
     k, first, n = kfn & 0xFFF, kfn >> 12 & 0xFFF, kfn >> 24
     if k > max_items:
         raise PacketError(f"k = {k} exceeds the limit {max_items}")
@@ -722,7 +754,7 @@ def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> H
         if body:
             raise PacketError(f"an empty fragment of {size} B")
     else:
-        fixed, step = item_bytes("query", precision, 0), _FEATURE_DTYPE[precision].itemsize
+        fixed, step = item_bytes(kind, precision, 0), _FEATURE_DTYPE[precision].itemsize
         per_item = body // n
         width = (per_item - fixed) // step
         if body % n or per_item < fixed or (per_item - fixed) % step or width > max_width:
@@ -734,18 +766,18 @@ def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> H
     context = bytes(view[:10]) + struct.pack("<HH", k, width) + pose_bytes
     return Header(_T_BOX_FRAG if is_box else _T_QUERY_FRAG, precision, mid, agent, frame, k,
                   first, n, width, ts_ms / 1000.0, context, _pose_of_compact(pose_bytes),
-                  FRAGMENT_HEADER_BYTES, size - FRAGMENT_CHECK_BYTES)
+                  FRAGMENT_HEADER_BYTES, size - FRAGMENT_CHECK_BYTES, None, _box_dim(kind))
 
 
 def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
     """Checked, writable item arrays of records that each hold ``header.n`` items, joined
-    in order: [boxes, scores] or [boxes, scores, queries].
+    in order: [boxes, scores] or [boxes (or centres), scores, queries].
 
     The bodies are copied once into one buffer (M, bytes) and every array is a view
     of it (one record) or one copy of a column of it (several records), so a message
     of many fragments costs a handful of numpy calls, not a handful per fragment.
     """
-    n, width, precision = header.n, header.width, header.precision
+    n, width, precision, b = header.n, header.width, header.precision, header.box_dim
     rows = len(bodies)
     scanned = header.value_error is not None and rows == 1
     if scanned and header.value_error:
@@ -768,14 +800,14 @@ def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
             _decoded_scores(scores)
         return [boxes, scores]
     lead = n if precision == "int8" else 0          # the int8 scales come first
-    at = 4 * (lead + 8 * n)
+    at = 4 * (lead + (b + 1) * n)
     if precision == "fp32":                         # every word of the body is a float32
-        floats = raw.view(_F4)                      # (M, 8n + nD)
+        floats = raw.view(_F4)                      # (M, (b + 1) n + nD)
         if not (scanned or _finite(floats)):
             raise PacketError("a box, score or query feature is not finite")
-        queries = floats[:, 8 * n:].reshape(rows * n, width)
+        queries = floats[:, (b + 1) * n:].reshape(rows * n, width)
     else:
-        floats = block(0, at, _F4)                  # (M, 8n or 9n)
+        floats = block(0, at, _F4)                  # (M, (b + 1) n, + n scales for int8)
         if not (scanned or _finite(floats)):
             raise PacketError("a scale, box or score is not finite")
         if lead and n and floats[:, :n].min() < 0:
@@ -788,10 +820,10 @@ def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
                 queries *= floats[:, :n].reshape(rows * n, 1)
         if not _finite(queries):            # NaN/inf codes, an int8 scale near the maximum
             raise PacketError("a query feature is not finite")
-    boxes = floats[:, lead:lead + 7 * n].reshape(rows * n, BOX_DIM)
-    if boxes.size and boxes[:, 3:6].min() < 0:
+    boxes = floats[:, lead:lead + b * n].reshape(rows * n, b)
+    if b == BOX_DIM and boxes.size and boxes[:, 3:6].min() < 0:
         raise PacketError("box sizes must be non-negative")
-    scores = floats[:, lead + 7 * n:lead + 8 * n].reshape(rows * n)
+    scores = floats[:, lead + b * n:lead + (b + 1) * n].reshape(rows * n)
     if not scanned:
         _decoded_scores(scores)
     return [boxes, scores, queries]

@@ -226,6 +226,13 @@ class CodecConfig:
     precisions: tuple[Literal["fp32", "fp16", "int8"], ...] = ("fp32",)
     layout: Literal["per_fragment", "whole_message"] = "per_fragment"
     mtu_bytes: int = bounded(1398, lo=256, hi=65535)   # GeoNetworking payload limit
+    # Each CoCMT query travels with the box its sender refined (+16 B); false sends the
+    # paper's message, the centre alone, and the ego reads size and yaw from the query.
+    query_boxes: bool = True
+
+    @property
+    def query_kind(self) -> str:
+        return "query" if self.query_boxes else "query_centre"
 
     def problem(self) -> tuple[str, str] | None:
         from cosim.codec import items_per_fragment   # the codec owns the byte sizes
@@ -236,7 +243,7 @@ class CodecConfig:
             return "precisions", "each precision at most once"
         if self.layout == "per_fragment":
             for p in self.precisions:
-                if items_per_fragment("query", p, 256, self.mtu_bytes) == 0:
+                if items_per_fragment(self.query_kind, p, 256, self.mtu_bytes) == 0:
                     return "mtu_bytes", f"{self.mtu_bytes} B cannot carry one 256-wide {p} query"
         return None
 

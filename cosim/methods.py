@@ -122,11 +122,13 @@ class CoCMTFusion:
         width = agent.queries.shape[1]
         k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
         k, precision, bits = codec.fit_k(budget_bits, k_max, precisions=self.codec.precisions,
-                                         width=width, layout=self.layout,
+                                         kind=self.codec.query_kind, width=width, layout=self.layout,
                                          mtu_bytes=self.codec.mtu_bytes)
         if bits == 0 or k == 0:
             return NOTHING
         boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
+        if not self.codec.query_boxes:
+            boxes = agent.centres[:k]                    # the paper's message
         packet = codec.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
                                    boxes, agent.scores[:k], precision)
         fragments = codec.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
@@ -150,9 +152,10 @@ class CoCMTFusion:
             queries = np.concatenate([q.queries for q in packets]).astype(np.float32)
             boxes = torch.from_numpy(np.concatenate([q.boxes for q in packets]).astype(np.float32))
             scores = np.concatenate([q.scores for q in packets]).astype(np.float32)
+            codes = boxes_to_codes(boxes) if boxes.shape[1] == 7 else None   # centres only: None
             messages.append(QueryMessage(torch.from_numpy(queries), boxes[:, :3].contiguous(),
                                          torch.from_numpy(scores), p.pose, agent_id=agent_id,
-                                         frame=frame.frame, codes=boxes_to_codes(boxes)))
+                                         frame=frame.frame, codes=codes))
             items += len(scores)
         messages = messages[: self.model.config.max_agents - 1]
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))

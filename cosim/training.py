@@ -39,6 +39,7 @@ from cocmt.checkpoint import load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
+from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
 from cosim.errors import CheckpointError, ConfigError
 from cosim.files import replacing
@@ -78,6 +79,9 @@ class TrainConfig:
     # ego keeps N of its own. Training at the k a table is measured at also halves the
     # fused sequence (EQFormer cost grows with its square and with its length).
     cav_k: int = 0
+    # Stage 2: CAV messages carry each query's box (the default wire format); false trains
+    # for the paper's message (``channel.codec.query_boxes: false``), centres only.
+    cav_boxes: bool = True
     # Focal targets of matched queries = their box's BEV IoU with the object (the quality
     # focal loss, cocmt/losses.py) instead of 1, so scores rank boxes by placement.
     iou_targets: bool = False
@@ -166,7 +170,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         row = {"step": step, "loss": float(loss.detach()), **parts, "samples_per_s": samples / dt,
                "lr": sched.get_last_lr()[0]}
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
-            aps = validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k)
+            aps = validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes)
             row.update({val_names[t]: v for t, v in aps.items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
@@ -258,10 +262,20 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
     with torch.set_grad_enabled(not cfg.freeze_detector):
         det = model.detect([torch.from_numpy(p) for p in sample.clouds])
-    messages = [model.message(det, a, k=_message_k(model, a, cfg.cav_k), pose=sample.poses[a],
-                              agent_id=a, frame=0) for a in range(len(sample.clouds))]
+    messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes)
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float())
+
+
+def _messages(model: CoCMT, det, poses: list[np.ndarray], cav_k: int,
+              cav_boxes: bool) -> list[QueryMessage]:
+    """Every agent's message of one frame, the ego's first; without ``cav_boxes`` the
+    CAVs' lack their boxes, as the paper's message does."""
+    messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=poses[a], agent_id=a,
+                              frame=0) for a in range(len(poses))]
+    if not cav_boxes:
+        messages[1:] = [replace(m, codes=None) for m in messages[1:]]
+    return messages
 
 
 def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
@@ -272,7 +286,7 @@ def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
 
 @torch.no_grad()
 def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
-             cav_k: int = 0) -> dict[float, float]:
+             cav_k: int = 0, cav_boxes: bool = True) -> dict[float, float]:
     """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV, sending
     ``cav_k`` queries each, 0 for the fusion's N)."""
     model.eval()
@@ -286,8 +300,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
         if stage == 1:
             boxes, scores = model.single_boxes(det, 0)
         else:
-            messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=sample.poses[a],
-                                      agent_id=a, frame=0) for a in range(len(clouds))]
+            messages = _messages(model, det, sample.poses[:len(clouds)], cav_k, cav_boxes)
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
         acc.add(boxes, scores, sample.targets)
     return acc.ap()

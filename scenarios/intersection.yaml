@@ -61,3 +61,4 @@ channel:
     precisions: [fp32]
     layout: per_fragment      # or whole_message
     mtu_bytes: 1398
+    query_boxes: true         # each query with its sender's box; false: centre only (paper)

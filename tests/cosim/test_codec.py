@@ -371,7 +371,8 @@ CORRUPTIONS = {
     "unknown type": lambda b: patch(b, 1, "<B", codec.VERSION << 4 | 9),
     "version 1 fragment type": lambda b: patch(b, 1, "<B", codec.VERSION << 4 | 4),
     "bad precision": lambda b: patch(b, 2, "<B", 7),
-    "flags set": lambda b: patch(b, 3, "<B", 1),
+    "reserved flag set": lambda b: patch(b, 3, "<B", 2),
+    "centres flag on a record with boxes": lambda b: patch(b, 3, "<B", 1),
     "k above max": lambda b: patch(patch(b, 16, "<H", 5000), 20, "<H", 5000),
     "n above k": lambda b: patch(b, 20, "<H", 5),
     "first not 0": lambda b: patch(b, 18, "<H", 1),
@@ -398,7 +399,7 @@ FRAGMENT_CORRUPTIONS = {
     "flipped body bit": lambda b: b[:100] + bytes([b[100] ^ 0x10]) + b[101:],
     "version 2 fragment": lambda b: patch(b, 0, "<B", 0xD2),
     "precision 3": lambda b: patch(b, 0, "<B", 0xE3),
-    "reserved tag bit": lambda b: patch(b, 0, "<B", 0xEA),
+    "centres flag on a box": lambda b: patch(b, 0, "<B", 0xEC),
     "box at int8": lambda b: patch(b, 0, "<B", 0xE6),
     "box length": lambda b: patch(b, 0, "<B", 0xE4),
     "k above max": lambda b: patch(b, 10, "<I", kfn(4000, 2, 2)),
@@ -486,7 +487,7 @@ def test_encoder_rejects_nonsense():
         QueryPacket(1, 1, 0.0, good.pose, good.queries * np.nan, good.boxes, good.scores),
         QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes, good.scores + 2),
         QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes[:2], good.scores),
-        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes[:, :3], good.scores),
+        QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes[:, :5], good.scores),
         QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes * [1, 1, 1, -1, 1, 1, 1],
                     good.scores),
         QueryPacket(1, 1, 0.0, good.pose, good.queries, good.boxes * np.nan, good.scores),
@@ -600,3 +601,44 @@ def test_mutated_packets_only_ever_raise_packet_error(seed, edits, cut, sign, no
             pass
     for message in r.finish():
         assert message.packet is None or len(message.indices) == message.packet.k
+
+
+# ---------------------------------------------------------------- the paper's message
+
+
+def centres_only(msg: QueryPacket) -> QueryPacket:
+    return QueryPacket(msg.agent_id, msg.frame, msg.timestamp_s, msg.pose, msg.queries,
+                       msg.boxes[:, :3].copy(), msg.scores, msg.precision)
+
+
+def test_the_papers_message_sends_each_query_with_its_centre_alone():
+    assert codec.item_bytes("query_centre", "fp32", 256) == 1040
+    assert 50 * codec.item_bytes("query_centre") * 8 == 416_000
+    assert codec.encoded_bits(50, kind="query_centre", layout="whole_message") == 419_744
+    assert codec.encoded_bits(50, kind="query_centre", layout="per_fragment") == 428_400
+    assert codec.fit_k(416_000, 50, kind="query_centre")[0] == 48
+
+
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "int8"])
+@pytest.mark.parametrize("layout", ["message", "whole_message", "per_fragment"])
+def test_centres_only_round_trip_in_every_layout(precision, layout):
+    msg = centres_only(make_queries(7, 24, seed=3))
+    assert msg.kind == "query_centre"
+    packets = codec.fragment(msg, precision, layout=layout, mtu_bytes=400)
+    assert 8 * sum(map(len, packets)) == codec.encoded_bits(
+        7, kind="query_centre", precision=precision, width=24, layout=layout, mtu_bytes=400)
+    (got,), rejected = codec.reassemble(packets)
+    assert rejected == 0 and got.complete and got.packet.boxes.shape == (7, 3)
+    same_queries(got.packet, codec.decode(codec.encode(msg, precision)))
+    np.testing.assert_array_equal(got.packet.centres, msg.centres)
+    # the same queries with their boxes are a different message, 16 B per query longer
+    boxed = codec.fragment(make_queries(7, 24, seed=3), precision, layout="message")
+    assert len(boxed[0]) - len(codec.encode(msg, precision)) == 7 * 16
+
+
+def test_fragments_with_and_without_boxes_never_mix():
+    with_boxes = codec.fragment(make_queries(2, 16), layout="per_fragment", mtu_bytes=140)
+    without = codec.fragment(centres_only(make_queries(2, 16)), layout="per_fragment",
+                             mtu_bytes=140)
+    (got,), rejected = codec.reassemble([with_boxes[0], without[1]])
+    assert rejected == 1 and got.packet.boxes.shape == (1, 7)    # the first kept

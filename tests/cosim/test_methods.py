@@ -52,3 +52,16 @@ def test_a_cav_sends_its_refined_boxes_and_the_ego_fuses_from_them():
     assert fused.items_fused == 3 and len(got) == 3
     np.testing.assert_allclose(got[:, :6], want[:, :6], atol=1e-3)
     np.testing.assert_allclose(np.angle(np.exp(1j * (got[:, 6] - want[:, 6]))), 0.0, atol=1e-3)
+
+
+def test_the_papers_message_carries_centres_only():
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    boxed = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    paper = CoCMTFusion(model, CodecConfig(query_boxes=False), layout="per_fragment", k_max=8,
+                        name="cocmt")
+    sent = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4], [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5]])
+    cav = agent(pose_matrix(4.0, -3.0, 1.9, 1.6), sent, model.config.width, 1)
+    a, b = boxed.offer(cav, 1, 0, 0.0, 1e6, 0), paper.offer(cav, 1, 0, 0.0, 1e6, 0)
+    assert a.bits - b.bits == 2 * 16 * 8                    # 4 float32 per query fewer
+    (got,), _ = codec.reassemble(b.fragments, sender=1)
+    np.testing.assert_allclose(got.packet.boxes, sent[:, :3], atol=1e-5)

@@ -150,6 +150,11 @@ def test_cav_messages_carry_cav_k_queries_and_the_ego_keeps_all_its_slots(data):
         sample = _stage2_detections(model, store, (0, False), _cfg(stage=2, cav_k=cav_k))
         assert len(sample.messages) >= 2
         assert [m.k for m in sample.messages] == [12] + [want] * (len(sample.messages) - 1)
+        # every message carries its queries' boxes, as the wire format sends them
+        assert all(m.codes is not None and m.codes.shape == (m.k, 8) for m in sample.messages)
+    paper = _stage2_detections(model, store, (0, False), _cfg(stage=2, cav_boxes=False))
+    assert paper.messages[0].codes is not None                 # the ego knows its own boxes
+    assert all(m.codes is None for m in paper.messages[1:])     # the paper's message: centres
 
 
 @pytest.mark.sumo
