@@ -555,7 +555,7 @@ def _full_record(rtype: int, precision: Precision, message_id: int, context: tup
     for block in blocks:
         out[at:at + block.nbytes] = _bytes_of(block)
         at += block.nbytes
-    words = _value_words(rtype, precision, k, width, 3 if flags else BOX_DIM)
+    words = _value_words(rtype, precision, k, width, _box_dim(kind))
     sums, problem = _scan(memoryview(out)[:at], *words)
     if problem:
         raise PacketError(f"cannot encode: {problem}")

@@ -8,9 +8,9 @@ Every method sees the same frames and the same channel realisation.
 * ``late``: each CAV's post-processed boxes (highest scores first, as many as fit),
   merged in the ego frame with rotated NMS.
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
-  budget allows), per-fragment
-  layout, so every arrived fragment is fused; ``cocmt_whole``: the same queries in
-  the whole-message layout, where one lost fragment loses the message.
+  budget allows), per-fragment layout, so every arrived fragment is fused;
+  ``cocmt_whole``: the same queries in the whole-message layout, where one lost
+  fragment loses the message.
 """
 
 from __future__ import annotations
@@ -126,8 +126,9 @@ class CoCMTFusion:
                                          mtu_bytes=self.codec.mtu_bytes)
         if bits == 0 or k == 0:
             return NOTHING
-        boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
-        if not self.codec.query_boxes:
+        if self.codec.query_boxes:
+            boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
+        else:
             boxes = agent.centres[:k]                    # the paper's message
         packet = codec.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
                                    boxes, agent.scores[:k], precision)
