@@ -39,14 +39,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=parse_seeds, default=TEST_SEEDS)
     parser.add_argument("--checkpoint", default=None)
     args = parser.parse_args()
-    print(f"{'sweep':<7}{'setting':<20}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb/msg':>8}{'k':>6}")
+    print(f"{'sweep':<9}{'setting':<22}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb/msg':>8}{'k':>6}")
     for group, label, extra in ROWS:
         overrides = {**IDEAL_CHANNEL, "run.methods": ["cocmt"], **extra}
         if args.checkpoint:
             overrides["model.checkpoint"] = str(Path(args.checkpoint).resolve())
         scenario = load_scenario(SCENARIO, overrides)
         s = run_seeds(scenario, args.seeds, args.frames)[0]["methods"]["cocmt"]
-        print(f"{group:<7}{label:<20}{s['ap30']:>8.3f}{s['ap50']:>8.3f}{s['ap70']:>8.3f}"
+        print(f"{group:<9}{label:<22}{s['ap30']:>8.3f}{s['ap50']:>8.3f}{s['ap70']:>8.3f}"
               f"{s['mb_sent_per_message']:>8.3f}{s['items_per_message']:>6.1f}", flush=True)
 
 
