@@ -4,7 +4,8 @@ k in 10, 20, 30, 50, 80, 120; each EQFormer mask switched off in turn; the proxi
 threshold tau in 5, 10, 20, 30 m and inf; each query sent with its box or, as in the
 paper, with its centre alone; over the five test seeds (AP pooled as in
 bench_ap.py). Stage 1 runs once per seed (perception cache), so each row re-runs only
-messages, channel, transport and fusion: about 20 min for the 1,000 frames here.
+messages, channel, transport and fusion: 17 min here for ``--frames 100`` (500 frames),
+about twice that for the default 1,000.
 
     .venv/bin/python benchmarks/bench_ablation.py [--frames 200] [--seeds 200-204]
 """
