@@ -251,6 +251,10 @@ def item_bytes(kind: Kind = "query", precision: Precision = "fp32", width: int =
     return scale + 4 * (_box_dim(kind) + 1) + width * _FEATURE_DTYPE[precision].itemsize
 
 
+def _record_kind(is_box: bool, centres_only: bool) -> Kind:
+    return "box" if is_box else ("query_centre" if centres_only else "query")
+
+
 def _box_dim(kind: Kind) -> int:
     """Floats of a query's box block: the whole box, or its centre alone."""
     return 3 if kind == "query_centre" else BOX_DIM
@@ -480,8 +484,7 @@ def _blocks(msg: Packet, precision: Precision, scanned: bool = False
         if boxes.ndim != 2 or boxes.shape[1] != BOX_DIM or scores.shape != (len(boxes),):
             raise PacketError(f"boxes must be (n, 7) with scores (n,), got {boxes.shape}, "
                               f"{scores.shape}")
-        if not ((scanned or _finite(boxes)) and (boxes[:, 3:6] >= 0).all()):
-            raise PacketError("boxes must be finite with non-negative sizes")
+        _check_boxes(boxes, scanned)
         if not scanned:
             _check_scores(scores)
         return _T_BOX, BOX_DIM, [boxes, scores]
@@ -494,8 +497,7 @@ def _blocks(msg: Packet, precision: Precision, scanned: bool = False
             or boxes.shape[1] not in (3, BOX_DIM) or scores.shape != (len(queries),)):
         raise PacketError(f"queries (k, D), boxes (k, 7) or centres (k, 3), scores (k,) "
                           f"expected, got {queries.shape}, {boxes.shape}, {scores.shape}")
-    if not ((scanned or _finite(boxes)) and (boxes[:, 3:6] >= 0).all()):
-        raise PacketError("boxes must be finite with non-negative sizes")
+    _check_boxes(boxes, scanned)
     if not scanned:
         _check_scores(scores)
     if precision == "fp32":
@@ -513,6 +515,13 @@ def _blocks(msg: Packet, precision: Precision, scanned: bool = False
     safe = np.where(scales > 0, scales, 1.0).astype(_F4)
     ints = np.clip(np.rint(queries / safe[:, None]), -127, 127).astype("i1")
     return _T_QUERY, queries.shape[1], [scales, boxes, scores, ints]
+
+
+def _check_boxes(boxes: np.ndarray, scanned: bool) -> None:
+    """Finite (unless ``scanned``: the record's scan checks that) with non-negative
+    sizes; (n, 3) centres have no sizes to check."""
+    if not ((scanned or _finite(boxes)) and (not boxes[:, 3:6].size or boxes[:, 3:6].min() >= 0)):
+        raise PacketError("boxes must be finite with non-negative sizes")
 
 
 def _check_scores(scores: np.ndarray) -> None:
@@ -705,7 +714,7 @@ def read_header(data: bytes | bytearray | memoryview, *, max_items: int = 1024,
     if pcode >= len(_PRECISIONS) or flags > (0 if is_box else 1):
         raise PacketError(f"bad precision {pcode} or flags {flags}")
     precision = _PRECISIONS[pcode]
-    kind: Kind = "box" if is_box else ("query_centre" if flags else "query")
+    kind = _record_kind(is_box, bool(flags))
     if is_box and (precision != "fp32" or width != BOX_DIM):
         raise PacketError("a box record must be fp32 with width 7")
     if k > max_items or width > max_width:
@@ -738,7 +747,7 @@ def _read_fragment_header(view: memoryview, max_items: int, max_width: int) -> H
     if pcode >= len(_PRECISIONS) or (is_box and (pcode or centres_only)):
         raise PacketError(f"bad fragment tag 0x{tag:02X}")
     precision = _PRECISIONS[pcode]
-    kind: Kind = "box" if is_box else ("query_centre" if centres_only else "query")
+    kind = _record_kind(is_box, centres_only)
     k, first, n = kfn & 0xFFF, kfn >> 12 & 0xFFF, kfn >> 24
     if k > max_items:
         raise PacketError(f"k = {k} exceeds the limit {max_items}")
@@ -794,8 +803,7 @@ def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
         cut = 4 * BOX_DIM * n
         boxes = block(0, cut, _F4).reshape(rows * n, BOX_DIM)
         scores = block(cut, cut + 4 * n, _F4).reshape(rows * n)
-        if not ((scanned or _finite(boxes)) and (not boxes.size or boxes[:, 3:6].min() >= 0)):
-            raise PacketError("boxes must be finite with non-negative sizes")
+        _check_boxes(boxes, scanned)
         if not scanned:
             _decoded_scores(scores)
         return [boxes, scores]
@@ -821,8 +829,7 @@ def body_arrays(header: Header, bodies: list[memoryview]) -> list[np.ndarray]:
         if not _finite(queries):            # NaN/inf codes, an int8 scale near the maximum
             raise PacketError("a query feature is not finite")
     boxes = floats[:, lead:lead + b * n].reshape(rows * n, b)
-    if b == BOX_DIM and boxes.size and boxes[:, 3:6].min() < 0:
-        raise PacketError("box sizes must be non-negative")
+    _check_boxes(boxes, scanned=True)                 # finite: checked with the floats above
     scores = floats[:, lead + b * n:lead + (b + 1) * n].reshape(rows * n)
     if not scanned:
         _decoded_scores(scores)
