@@ -160,17 +160,20 @@ class CoCMTLossTerms:
 def deep_supervision_loss(loss: SetLoss, ego_codes: Tensor, ego_logits: Tensor, fused_codes: Tensor,
                           fused_logits: Tensor, fused_valid: Tensor, targets: Sequence[Tensor], *,
                           single_weight: float = 1.0, cooperative_weight: float = 1.0,
-                          cooperative_loss: SetLoss | None = None) -> CoCMTLossTerms:
+                          cooperative_loss: SetLoss | None = None,
+                          fused_targets: Sequence[Tensor] | None = None) -> CoCMTLossTerms:
     """Synergistic deep supervision: the ego's decoder layers and every EQFormer layer,
     all against the same targets (the union of all agents' objects in the ego frame).
 
     ego_codes/ego_logits: (decoder layers, B, Q, .) for the B frames' ego clouds;
     fused_*: (EQFormer layers, B, S, .) with fused_valid (B, S). ``cooperative_loss``, if
-    given, scores the EQFormer layers instead of ``loss``.
+    given, scores the EQFormer layers instead of ``loss``; ``fused_targets``, if given,
+    are theirs instead of ``targets``.
     """
     single = loss(ego_codes, ego_logits, targets)
     cooperative = (loss if cooperative_loss is None else cooperative_loss)(
-        fused_codes, fused_logits, targets, valid=fused_valid)
+        fused_codes, fused_logits, targets if fused_targets is None else fused_targets,
+        valid=fused_valid)
     return CoCMTLossTerms(total=single_weight * single.total + cooperative_weight * cooperative.total,
                           single=single, cooperative=cooperative)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cocmt.boxes import BOX_DIM, nms_bev
+from cocmt.boxes import BOX_DIM, bev_iou, nms_bev
 
 
 def postprocess(
@@ -45,3 +45,27 @@ def postprocess(
 
     inside = (np.abs(b[:, 0]) <= range_m) & (np.abs(b[:, 1]) <= range_m)
     return b[inside], s[inside]
+
+
+def drop_own_box(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    own_box: np.ndarray,
+    *,
+    iou: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The detections without those of the ego itself: BEV IoU with ``own_box`` >= ``iou``.
+
+    CAVs see the ego and report it, yet the ego is not ground truth (an agent is not its
+    own object). OpenCOOD scores such boxes as false positives, which charges every
+    cooperative method for boxes the ego can discard exactly: no other vehicle can
+    overlap its footprint. ``own_box`` is the ego's (7,) box in its sensor frame.
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    s = np.asarray(scores, dtype=np.float64)
+    if s.shape != (len(b),):
+        raise ValueError(f"scores must be ({len(b)},), got shape {s.shape}")
+    if not len(b):
+        return b.reshape(0, BOX_DIM), s
+    keep = bev_iou(b, np.asarray(own_box, dtype=np.float64).reshape(1, BOX_DIM))[:, 0] < iou
+    return b[keep], s[keep]

@@ -144,6 +144,9 @@ class EvaluationConfig:
     range_m: float = quantity("distance", 51.2, lo=1.0, hi=500.0)   # half-width, x and y
     visible_only: bool = False     # keep only objects with >= min_points on some agent
     min_points: int = bounded(1, lo=1, hi=1000)
+    # CAVs see the ego and report it; the ego drops boxes on its own footprint (BEV IoU
+    # >= 0.1). false keeps them as OpenCOOD does, where each one is a false positive.
+    drop_self: bool = True
     iou_thresholds: tuple[float, ...] = (0.3, 0.5, 0.7)
 
     def problem(self) -> tuple[str, str] | None:

@@ -81,6 +81,13 @@ class FrameSample:
     clouds: list[np.ndarray]   # per agent (P_a, 4), ego first
     poses: list[np.ndarray]    # per agent 4x4 sensor -> world
     targets: np.ndarray        # (G, 7) in the ego frame
+    own_box: np.ndarray        # (7,) the ego's own vehicle in its frame (never a target)
+
+
+def own_box(frame: dict[str, np.ndarray]) -> np.ndarray:
+    """The ego's (7,) box in its sensor frame, from the frame's world boxes."""
+    (index,) = np.flatnonzero(frame["world_ids"] == frame["agent_ids"][0])
+    return transform_boxes(frame["world_boxes"][index:index + 1], invert_pose(frame["poses"][0]))[0]
 
 
 def stage2_sample(frame: dict[str, np.ndarray], range_m: float, max_agents: int,
@@ -93,7 +100,8 @@ def stage2_sample(frame: dict[str, np.ndarray], range_m: float, max_agents: int,
     if targets == "seen":
         keep &= points.sum(axis=1) > 0
     return FrameSample(clouds=[frame[f"points_{a}"].astype(np.float32) for a in range(agents)],
-                       poses=[frame["poses"][a] for a in range(agents)], targets=boxes[keep])
+                       poses=[frame["poses"][a] for a in range(agents)], targets=boxes[keep],
+                       own_box=own_box(frame))
 
 
 def flip_frame(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -25,6 +25,7 @@ from cocmt.heads import boxes_to_codes, codes_to_boxes
 from cocmt.late import AgentDetections, late_fusion
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT
+from cocmt.postprocess import drop_own_box
 from cosim import codec
 from cosim.config import CodecConfig
 from cosim.perception import AgentPerception, FramePerception
@@ -161,6 +162,13 @@ class CoCMTFusion:
         messages = messages[: self.model.config.max_agents - 1]
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))
         return Fused(boxes, scores, items)
+
+
+def without_own_box(fused: Fused, frame: FramePerception) -> Fused:
+    """The ego's report: ``fused`` less the boxes on its own footprint, which CAVs that
+    see the ego send back to it (``evaluation.drop_self``)."""
+    boxes, scores = drop_own_box(fused.boxes, fused.scores, frame.own_box)
+    return Fused(boxes, scores, fused.items_fused)
 
 
 def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, *, k_max: int,

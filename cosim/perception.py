@@ -26,6 +26,7 @@ from cosim.network import cache_root
 from cosim.sensing import sense
 from cosim.traffic import Traffic
 from cosim.truth import ground_truth
+from cosim.world import invert_pose, transform_boxes
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +69,12 @@ class FramePerception:
     building_boxes: np.ndarray      # (B, 7) world frame
     timings_s: dict = field(default_factory=dict, compare=False)
 
+    @property
+    def own_box(self) -> np.ndarray:
+        """The ego's (7,) box in its sensor frame."""
+        world = self.vehicle_boxes[int(self.agent_vehicles[0])][None]
+        return transform_boxes(world, invert_pose(self.agents[0].pose))[0]
+
 
 def _not_computed(view, width: int) -> AgentPerception:
     """An agent whose stage 1 runs in another process: only its pose is known here."""
@@ -83,6 +90,7 @@ def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
     """What stage-1 outputs depend on: scene, agents, sensor, evaluation, seed, weights."""
     content = {k: to_dict(getattr(scenario, k)) for k in
                ("network", "traffic", "agents", "lidar", "evaluation", "frame_rate_hz")}
+    content["evaluation"].pop("drop_self")      # what the ego reports, not what it perceives
     content.update(seed=seed, checkpoint=checkpoint_hash, format=CACHE_FORMAT)
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 

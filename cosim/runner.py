@@ -33,7 +33,7 @@ from cosim.channel import Fate, Offer, Scene, build_channel
 from cosim.config import Scenario, to_dict
 from cosim.errors import CheckpointError, PacketError
 from cosim.files import write_text
-from cosim.methods import Fused, Method, build_methods
+from cosim.methods import Fused, Method, build_methods, without_own_box
 from cosim.perception import FramePerception, Perception, file_hash
 from cosim.agent import spawn
 from cosim.transport import build_bus
@@ -136,6 +136,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                     transport_frame = fp.frame * len(methods) + mi
                     fused, rows = _one_method(fp, method, budget, channel, bus, senders, slots,
                                               transport_frame, timings)
+                    if scenario.evaluation.drop_self:
+                        fused = without_own_box(fused, fp)
                     t0 = time.perf_counter()
                     match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
                     accumulators[method.name].add_match(match)

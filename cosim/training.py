@@ -41,6 +41,7 @@ from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
+from cocmt.postprocess import drop_own_box
 from cosim.errors import CheckpointError, ConfigError
 from cosim.files import replacing
 from cosim.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
@@ -92,6 +93,10 @@ class TrainConfig:
     # Weight of the box L1 in the Hungarian cost (reference 0.25, against 2 on the class
     # term): larger, and of several queries on one object the best placed is its match.
     match_reg_weight: float = 0.25
+    # Stage 2: the ego's own box is one more target of the fused slots (not of the ego's
+    # decoder, which has no points on it), so the co-heads need not learn to score the
+    # CAVs' boxes of the ego down: the ego drops those anyway (evaluation.drop_self).
+    own_box_target: bool = False
     checkpoint_every_s: float = 120.0
     val_every: int = 250            # steps; 0 disables
     val_frames: int = 40
@@ -103,6 +108,8 @@ class TrainConfig:
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
         if self.quality_assign and self.stage != 2:
             raise ConfigError("--option quality_assign: only stage 2 has fused slots")
+        if self.own_box_target and self.stage != 2:
+            raise ConfigError("--option own_box_target: only stage 2 has fused slots")
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -232,11 +239,14 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
                 cache[key] = sample
         samples.append(sample)
     targets = [s.targets for s in samples]
+    fused_targets = ([torch.cat([s.targets, s.own_box[None]]) for s in samples]
+                     if cfg.own_box_target else targets)
     fused = model.fuse_batch([s.messages for s in samples])
     ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
     ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
     terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused.layer_codes,
-                                  fused.layer_logits, fused.valid, targets, cooperative_loss=coop_loss)
+                                  fused.layer_logits, fused.valid, targets, cooperative_loss=coop_loss,
+                                  fused_targets=fused_targets)
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
     return terms.total, parts, len(samples)
@@ -250,6 +260,7 @@ class _Detections:
     ego_codes: torch.Tensor     # (decoder layers, Q, 8)
     ego_logits: torch.Tensor    # (decoder layers, Q, C)
     targets: torch.Tensor       # (G, 7) ego frame
+    own_box: torch.Tensor       # (7,) the ego's own vehicle, ego frame
 
 
 def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
@@ -264,7 +275,8 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
         det = model.detect([torch.from_numpy(p) for p in sample.clouds])
     messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes)
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
-                       torch.from_numpy(sample.targets).float())
+                       torch.from_numpy(sample.targets).float(),
+                       torch.from_numpy(sample.own_box).float())
 
 
 def _messages(model: CoCMT, det, poses: list[np.ndarray], cav_k: int,
@@ -288,7 +300,7 @@ def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
 def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
              cav_k: int = 0, cav_boxes: bool = True) -> dict[float, float]:
     """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV, sending
-    ``cav_k`` queries each, 0 for the fusion's N)."""
+    ``cav_k`` queries each, 0 for the fusion's N), its own box dropped as a run drops it."""
     model.eval()
     acc = APAccumulator()
     count = min(frames, len(store))
@@ -302,7 +314,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
         else:
             messages = _messages(model, det, sample.poses[:len(clouds)], cav_k, cav_boxes)
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
-        acc.add(boxes, scores, sample.targets)
+        acc.add(*drop_own_box(boxes, scores, sample.own_box), sample.targets)
     return acc.ap()
 
 

@@ -194,3 +194,18 @@ def test_a_heavier_box_cost_matches_the_better_placed_of_two_duplicates():
         SetLoss(classification="focal", match_reg_weight=weight)(codes, logits, [target]).total.backward()
         grad = logits.grad.flatten()
         assert grad[matched] < 0 < grad[1 - matched]  # descent raises the match, lowers the other
+
+
+def test_fused_targets_replace_the_targets_of_the_fused_layers_only():
+    loss = SetLoss()
+    ego_codes, ego_logits = predictions(layers=3)
+    fused_codes, fused_logits = predictions(layers=2, q=8, seed=1)
+    valid = torch.ones(2, 8, dtype=torch.bool)
+    extra = [torch.cat([b, torch.tensor([[0.0, 0.0, -1.0, 4.6, 1.8, 1.5, 0.0]])]) for b in BOXES]
+    same = deep_supervision_loss(loss, ego_codes, ego_logits, fused_codes, fused_logits, valid, BOXES)
+    more = deep_supervision_loss(loss, ego_codes, ego_logits, fused_codes, fused_logits, valid, BOXES,
+                                 fused_targets=extra)
+    assert float(more.single.total.detach()) == pytest.approx(float(same.single.total.detach()))
+    assert float(more.cooperative.total.detach()) != pytest.approx(float(same.cooperative.total.detach()))
+    alone = loss(fused_codes, fused_logits, extra, valid=valid)
+    assert float(more.cooperative.total.detach()) == pytest.approx(float(alone.total.detach()))

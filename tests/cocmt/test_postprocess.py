@@ -1,11 +1,11 @@
-"""Post-processing: order of the steps, strict thresholds, square range."""
+"""Post-processing: order of the steps, strict thresholds, square range, the ego's own box."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cocmt.postprocess import postprocess
+from cocmt.postprocess import drop_own_box, postprocess
 
 
 def boxes_at(*xy: tuple[float, float]) -> np.ndarray:
@@ -65,3 +65,26 @@ def test_inputs_are_left_alone_and_shapes_checked():
         postprocess(b, s[:1], range_m=10.0)
     out_b, out_s = postprocess(np.zeros((0, 7)), np.zeros(0), range_m=10.0)
     assert out_b.shape == (0, 7) and out_s.shape == (0,)
+
+
+def test_drop_own_box_removes_only_boxes_on_the_ego():
+    own = np.array([0.0, 0.0, -1.0, 4.6, 1.8, 1.5, 0.0])
+    b = np.array([[0.3, 0.1, -1.0, 4.5, 1.9, 1.5, 0.05],     # a CAV's box of the ego
+                  [0.0, 3.5, -1.0, 4.6, 1.8, 1.5, 0.0],      # the car in the next lane
+                  [6.0, 0.0, -1.0, 4.6, 1.8, 1.5, 0.0],      # the car ahead
+                  [0.0, 1.0, -1.0, 4.6, 1.8, 1.5, 0.0]])     # half its width on the ego (IoU 0.29)
+    out_b, out_s = drop_own_box(b, np.array([0.9, 0.8, 0.7, 0.6]), own)
+    assert out_s.tolist() == [0.8, 0.7]
+    np.testing.assert_array_equal(out_b, b[1:3])
+    # the ego's heading counts: a crossing box over its nose overlaps it
+    crossing = np.array([[2.0, 0.0, -1.0, 4.6, 1.8, 1.5, np.pi / 2]])
+    assert len(drop_own_box(crossing, np.array([0.5]), own)[1]) == 0
+    assert len(drop_own_box(crossing, np.array([0.5]), own, iou=0.5)[1]) == 1
+
+
+def test_drop_own_box_empty_and_shapes():
+    own = np.array([0.0, 0.0, -1.0, 4.6, 1.8, 1.5, 0.0])
+    b, s = drop_own_box(np.zeros((0, 7)), np.zeros(0), own)
+    assert b.shape == (0, 7) and s.shape == (0,)
+    with pytest.raises(ValueError, match="scores"):
+        drop_own_box(boxes_at((0, 0)), np.zeros(2), own)

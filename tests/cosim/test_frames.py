@@ -68,3 +68,20 @@ def test_stage2_targets_union_of_what_agents_saw():
     assert len(seen.clouds) == 2 and len(seen.targets) == 1
     assert len(stage2_sample(frame, 51.2, 5, targets="all").targets) == 2
     assert len(stage2_sample(frame, 51.2, 1).clouds) == 1
+
+
+def test_stage2_own_box_is_the_ego_vehicle_in_its_frame_flipped_or_not():
+    frame = _frame()
+    own = stage2_sample(frame, 51.2, 5).own_box
+    np.testing.assert_allclose(own[:2], [0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(own[3:6], [4.6, 1.8, 1.5])
+    assert own[6] == pytest.approx(0.0, abs=1e-9)
+    assert own[2] == pytest.approx(0.75 - 1.8)        # the box centre below the sensor
+    frame["world_ids"] = np.array(["c", "b", "a", "d"])  # the ego is now vehicle 2
+    assert stage2_sample(frame, 51.2, 5).own_box[0] == pytest.approx(
+        transform_points(frame["world_boxes"][2:3, :3], np.linalg.inv(frame["poses"][0]))[0, 0])
+    frame = _frame()
+    frame["world_boxes"][0, 6] += 0.2                  # the body yawed against the sensor
+    flipped = stage2_sample(flip_frame(frame), 51.2, 5).own_box
+    assert stage2_sample(frame, 51.2, 5).own_box[6] == pytest.approx(0.2)
+    assert flipped[6] == pytest.approx(-0.2) and flipped[1] == pytest.approx(0.0, abs=1e-9)

@@ -1,5 +1,7 @@
 """What CoCMT's sender puts in its packets and what the ego fuses of them."""
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -9,7 +11,7 @@ from cocmt.heads import boxes_to_codes
 from cocmt.model import build_model
 from cosim import codec
 from cosim.config import CodecConfig
-from cosim.methods import CoCMTFusion
+from cosim.methods import CoCMTFusion, LateFusion, without_own_box
 from cosim.perception import AgentPerception, FramePerception
 from cosim.world import pose_matrix, relative_pose
 
@@ -65,3 +67,30 @@ def test_the_papers_message_carries_centres_only():
     assert a.bits - b.bits == 2 * 16 * 8                    # 4 float32 per query fewer
     (got,), _ = codec.reassemble(b.fragments, sender=1)
     np.testing.assert_allclose(got.packet.boxes, sent[:, :3], atol=1e-5)
+
+
+def test_the_ego_drops_a_cavs_box_of_itself_and_keeps_the_others():
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(112.0, 47.0, 1.9, 2.9)
+    # world boxes: a car beside the ego, the ego's body (centred below its sensor), the CAV
+    world = np.array([[100.0 - 3.5 * np.sin(0.3), 50.0 + 3.5 * np.cos(0.3), 0.75, 4.6, 1.8, 1.5, 0.3],
+                      [100.0, 50.0, 0.75, 4.6, 1.8, 1.5, 0.3],
+                      [112.0, 47.0, 0.75, 4.6, 1.8, 1.5, 2.9]])
+    to_cav = np.linalg.inv(cav_pose)
+    seen = transform_boxes(world[:2], to_cav) + np.array([0.2, -0.1, 0, 0.1, 0, 0, 0.02])  # its errors
+    cav = AgentPerception(vehicle_id="v1", pose=cav_pose, position_m=cav_pose[:3, 3].copy(),
+                          queries=np.zeros((0, 8), np.float32), centres=np.zeros((0, 3), np.float32),
+                          scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
+                          boxes=seen, box_scores=np.array([0.9, 0.8]), points=100)
+    ego = replace(cav, vehicle_id="v0", pose=ego_pose, position_m=ego_pose[:3, 3].copy(),
+                  boxes=np.zeros((0, 7)), box_scores=np.zeros(0))
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.array([1, 2]),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=world, building_boxes=np.zeros((0, 7)))
+    np.testing.assert_allclose(frame.own_box[[0, 1, 3, 4, 5, 6]], [0, 0, 4.6, 1.8, 1.5, 0], atol=1e-9)
+    late = LateFusion(CodecConfig(), range_m=51.2)
+    (received,), _ = codec.reassemble(late.offer(cav, 1, 0, 0.0, 1e6, 0).fragments, sender=1)
+    fused = late.fuse(frame, {1: [received]})
+    assert sorted(fused.scores.round(3)) == [0.8, 0.9]          # the ego among the CAV's boxes
+    report = without_own_box(fused, frame)
+    assert report.scores.round(3).tolist() == [0.9] and report.items_fused == 2
+    assert abs(report.boxes[0, 0]) < 0.5 and abs(report.boxes[0, 1] - 3.5) < 0.5   # the car beside

@@ -168,3 +168,14 @@ def test_scenario_switches_rebuild_the_shipped_model_with_its_weights():
     assert switched.config.proximity_m == 20.0 and plain.config.proximity_m == 10.0
     a, b = plain.state_dict(), switched.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_the_perception_cache_key_ignores_what_the_ego_reports_but_not_what_it_sees():
+    from cosim.perception import perception_key
+    base = load_scenario(SCENARIO)
+    keep = load_scenario(SCENARIO, {"evaluation.drop_self": False})
+    wider = load_scenario(SCENARIO, {"evaluation.range": "60m"})
+    assert keep.evaluation.drop_self is False and base.evaluation.drop_self is True
+    assert perception_key(base, 0, "w") == perception_key(keep, 0, "w")
+    assert perception_key(base, 0, "w") != perception_key(wider, 0, "w")
+    assert perception_key(base, 0, "w") != perception_key(base, 1, "w")
