@@ -214,3 +214,29 @@ def test_reg_weight_scales_the_box_term_of_the_logged_loss(data, tmp_path):
     a, b = logs[0.25], logs[1.0]
     assert a.reg == pytest.approx(b.reg) and a.cls == pytest.approx(b.cls)   # same step
     assert b.loss > a.loss
+
+
+def test_own_box_target_adds_the_ego_to_the_fused_targets_only(data):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.losses import SetLoss
+    from cocmt.model import build_model
+    from cosim.errors import ConfigError
+    from cosim.frames import FrameStore
+    from cosim.training import _stage2_detections, _step
+
+    with pytest.raises(ConfigError, match="own_box_target: only stage 2"):
+        TrainConfig(stage=1, own_box_target=True)
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store = FrameStore([data])
+    own = _stage2_detections(model, store, (0, False), _cfg(stage=2)).own_box
+    assert own[:2].abs().max() < 1.0 and own[3] > 3.0    # the roof's vehicle, under the sensor
+    parts = {}
+    for flag in (False, True):
+        cfg = _cfg(stage=2, own_box_target=flag)
+        loss = SetLoss(classification=model.config.classification)
+        _, parts[flag], _ = _step(model, loss, store, np.array([0, 1]), cfg,
+                                  torch.Generator().manual_seed(0))
+    assert parts[True]["single"] == pytest.approx(parts[False]["single"])   # the ego's decoder
+    assert parts[True]["cls"] != pytest.approx(parts[False]["cls"])         # the fused slots
