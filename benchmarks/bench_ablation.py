@@ -2,7 +2,8 @@
 
 k in 10, 20, 30, 50, 80, 120; each EQFormer mask switched off in turn; the proximity
 threshold tau in 5, 10, 20, 30 m and inf; each query sent with its box or, as in the
-paper, with its centre alone; over the five test seeds (AP pooled as in
+paper, with its centre alone; the NMS merging duplicates at IoU 0.4, 0.5 (the default)
+and 0.6, or plain (the reference's); over the five test seeds (AP pooled as in
 bench_ap.py). Stage 1 runs once per seed (perception cache), so each row re-runs only
 messages, channel, transport and fusion: 17 min here for ``--frames 100`` (500 frames),
 about twice that for the default 1,000.
@@ -31,7 +32,9 @@ ROWS = ([("k", f"k={k}", {"model.k_max": k}) for k in (10, 20, 30, 50, 80, 120)]
         + [("tau", "tau=inf", {"model.k_max": 50, "model.use_proximity_mask": False})]
         + [("message", "with boxes", {"model.k_max": 50}),
            ("message", "centres only (paper)", {"model.k_max": 50,
-                                                "channel.codec.query_boxes": False})])
+                                                "channel.codec.query_boxes": False})]
+        + [("nms", f"merge IoU {m}", {"model.k_max": 50, "model.merge_iou": m}) for m in (0.4, 0.5, 0.6)]
+        + [("nms", "plain (reference)", {"model.k_max": 50, "model.merge_iou": 1.0})])
 
 
 def main() -> None:

@@ -1,7 +1,9 @@
 """AP table of the shipped checkpoint on the held-out intersection frames, k = 50.
 
 No fusion, late fusion and CoCMT (per-fragment and whole-message) on the same frames,
-over an ideal channel, with the Mb each sends per CAV message. The test split is five
+over an ideal channel, with the Mb each sends per CAV message. Late fusion is the
+paper's (plain NMS); "late_merged" is late fusion whose NMS merges duplicates as
+CoCMT's does (``model.merge_iou``), the stronger baseline. The test split is five
 seeds (five egos' drives); AP pools their frames, and each seed's own AP follows.
 
     .venv/bin/python benchmarks/bench_ap.py [--frames 200] [--seeds 200-204] [--checkpoint PATH]
@@ -25,7 +27,8 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=50)
     parser.add_argument("--checkpoint", default=None)
     args = parser.parse_args()
-    overrides = {**IDEAL_CHANNEL, "model.k_max": args.k}
+    overrides = {**IDEAL_CHANNEL, "model.k_max": args.k,
+                 "run.methods": ["no_fusion", "late", "late_merged", "cocmt", "cocmt_whole"]}
     if args.checkpoint:
         overrides["model.checkpoint"] = str(Path(args.checkpoint).resolve())
     scenario = load_scenario(SCENARIO, overrides)
@@ -39,6 +42,8 @@ def main() -> None:
     print(f"\nAP@0.7 order CoCMT > late > none: {s['cocmt']['ap70']:.3f} > "
           f"{s['late']['ap70']:.3f} > {s['no_fusion']['ap70']:.3f}: "
           f"{s['cocmt']['ap70'] > s['late']['ap70'] > s['no_fusion']['ap70']}")
+    print(f"AP@0.7 CoCMT > merged late fusion: {s['cocmt']['ap70']:.3f} > "
+          f"{s['late_merged']['ap70']:.3f}: {s['cocmt']['ap70'] > s['late_merged']['ap70']}")
     print(f"floors: CoCMT AP@0.5 {s['cocmt']['ap50']:.3f} (>= 0.85), "
           f"AP@0.7 {s['cocmt']['ap70']:.3f} (>= 0.70)")
 

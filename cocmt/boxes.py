@@ -1,4 +1,4 @@
-"""Oriented 3-D boxes: corners, rigid motion, the box code, rotated BEV IoU, NMS.
+"""Oriented 3-D boxes: corners, rigid motion, the box code, rotated BEV IoU, NMS, merging.
 
 A box is 7 numbers ``(x, y, z, l, w, h, yaw)``: its centre in metres, its length
 (along its heading), width and height, and its yaw in radians counter-clockwise
@@ -228,6 +228,52 @@ def nms_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.n
         kept.append(rank)
         suppressed |= iou[rank] > iou_threshold
     return order[np.asarray(kept, dtype=np.int64)].astype(np.int64)
+
+
+def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
+              merge_iou: float) -> tuple[np.ndarray, np.ndarray]:
+    """NMS whose kept boxes absorb their duplicates -> merged (K, 7) boxes, (K,) scores.
+
+    The greedy pass is ``nms_bev``'s. A kept box's duplicates are the boxes it suppresses
+    with BEV IoU > ``merge_iou`` (>= ``iou_threshold``); the box it reports has their
+    score-weighted centre and size and its own yaw (yaws of one object may differ by pi),
+    and the score that at least one of them is right, 1 - prod(1 - s) (noisy-or).
+
+    Why: a query set trained by one-to-one matching has one positive per object, so
+    several views of one object share its probability rather than each carrying it;
+    the best view's score alone ranks the object too low. Weighted box fusion (Solovyev
+    et al., 2021) merges overlapping boxes from several detectors the same way.
+    Returns best first; equal scores keep the input order.
+    """
+    b = _as_boxes(boxes)
+    s = np.asarray(scores, dtype=np.float64)
+    if s.shape != (len(b),):
+        raise ValueError(f"scores must be ({len(b)},), got shape {s.shape}")
+    if not 0.0 <= iou_threshold <= merge_iou <= 1.0:
+        raise ValueError(f"need 0 <= iou_threshold <= merge_iou <= 1, got {iou_threshold}, {merge_iou}")
+    order = np.argsort(-s, kind="stable")
+    b, s = b[order], s[order]
+    iou = bev_iou(b, b)
+    suppressed = np.zeros(len(b), dtype=bool)
+    out_b, out_s = [], []
+    for rank in range(len(b)):
+        if suppressed[rank]:
+            continue
+        members = ~suppressed & (iou[rank] > merge_iou)
+        members[rank] = True
+        box, score = b[rank].copy(), s[rank]
+        if members.sum() > 1:
+            weights = s[members] + 1e-12  # all-zero scores still average
+            box[:6] = weights @ b[members, :6] / weights.sum()
+            score = 1.0 - np.prod(1.0 - np.clip(s[members], 0.0, 1.0))
+        out_b.append(box)
+        out_s.append(score)
+        suppressed |= iou[rank] > iou_threshold
+        suppressed[rank] = True
+    merged_b = np.asarray(out_b, dtype=np.float64).reshape(-1, BOX_DIM)
+    merged_s = np.asarray(out_s, dtype=np.float64)
+    best = np.argsort(-merged_s, kind="stable")
+    return merged_b[best], merged_s[best]
 
 
 @numba.njit(cache=True)

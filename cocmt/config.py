@@ -106,6 +106,10 @@ class ModelConfig:
     # reached AP@0.7 0.836 against the co-heads' own 0.792; yaw was the largest share.
     # Off by default, so configs stored before it existed load as they were.
     cohead_residual: bool = False
+    # With a value, the fused detections' NMS merges each kept box with the duplicates it
+    # suppresses above this BEV IoU (noisy-or score, weighted centre and size:
+    # cocmt.boxes.merge_bev). None is plain NMS, the reference's; stage-1 boxes keep NMS.
+    merge_iou: float | None = None
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
     use_score_mask: bool = True
@@ -134,6 +138,8 @@ class ModelConfig:
             problems.append("refine_points must be >= 0")
         if self.cohead_residual and self.classification != "focal":
             problems.append("cohead_residual needs classification 'focal' (a logit per class)")
+        if self.merge_iou is not None and not 0.15 <= self.merge_iou <= 1.0:
+            problems.append("merge_iou must lie in [0.15, 1] (the NMS IoU is 0.15) or be None")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:
             problems.append("backbone_layers and backbone_channels hold three blocks")
         if not (0.0 <= self.dropout < 1.0 and 0.0 <= self.attention_dropout < 1.0):

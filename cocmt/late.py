@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cocmt.boxes import BOX_DIM, nms_bev, transform_boxes
+from cocmt.boxes import BOX_DIM, merge_bev, nms_bev, transform_boxes
 
 BOX_NUMBERS = BOX_DIM + 1  # 7 box numbers and the score
 BITS_PER_NUMBER = 32  # float32
@@ -51,12 +51,14 @@ def late_fusion(
     *,
     nms_iou: float = 0.15,
     range_m: float,
+    merge_iou: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Merge the ego's post-processed detections with its collaborators' -> (boxes, scores).
 
     The ego's boxes come first in the pool, so on an exact score tie the ego's own
     detection is the one kept. Boxes whose centre, in the ego frame, lies outside
-    |x|, |y| <= range_m are dropped after NMS, as in ``postprocess``.
+    |x|, |y| <= range_m are dropped after NMS, as in ``postprocess``. With ``merge_iou``
+    the NMS merges duplicates (``cocmt.boxes.merge_bev``) instead of dropping them.
     """
     pools_b = [np.asarray(ego_boxes, dtype=np.float64).reshape(-1, BOX_DIM)]
     pools_s = [np.asarray(ego_scores, dtype=np.float64).reshape(-1)]
@@ -68,7 +70,10 @@ def late_fusion(
         raise ValueError("every agent must send one score per box")
     boxes, scores = np.concatenate(pools_b), np.concatenate(pools_s)
 
-    kept = nms_bev(boxes, scores, nms_iou)
-    boxes, scores = boxes[kept], scores[kept]
+    if merge_iou is None:
+        kept = nms_bev(boxes, scores, nms_iou)
+        boxes, scores = boxes[kept], scores[kept]
+    else:
+        boxes, scores = merge_bev(boxes, scores, nms_iou, merge_iou)
     inside = (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
     return boxes[inside], scores[inside]

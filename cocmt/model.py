@@ -62,7 +62,7 @@ class CoCMT(nn.Module):
         scores = fused.scores[index][valid].double().cpu().numpy()
         threshold = self.config.detection_threshold if score_threshold is None else score_threshold
         return postprocess(boxes, scores, score_threshold=threshold, nms_iou=nms_iou, top=top,
-                           range_m=self.config.range_xy_m)
+                           range_m=self.config.range_xy_m, merge_iou=self.config.merge_iou)
 
     @torch.no_grad()
     def single_boxes(self, output: DetectorOutput, index: int, *, score_threshold: float | None = None,

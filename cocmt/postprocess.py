@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cocmt.boxes import BOX_DIM, bev_iou, nms_bev
+from cocmt.boxes import BOX_DIM, bev_iou, merge_bev, nms_bev
 
 
 def postprocess(
@@ -20,12 +20,14 @@ def postprocess(
     nms_iou: float = 0.15,
     top: int = 300,
     range_m: float,
+    merge_iou: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 7) boxes and (N,) scores -> the kept (K, 7) boxes and (K,) scores, best first.
 
     Steps: the ``top`` highest scores; scores strictly above ``score_threshold``;
-    rotated BEV NMS suppressing IoU > ``nms_iou``; centres with |x| <= range_m and
-    |y| <= range_m (the square evaluation range around the ego).
+    rotated BEV NMS suppressing IoU > ``nms_iou``, where with ``merge_iou`` each kept
+    box absorbs the duplicates it suppresses above that IoU (``cocmt.boxes.merge_bev``);
+    centres with |x| <= range_m and |y| <= range_m (the square evaluation range).
     """
     b = np.asarray(boxes, dtype=np.float64)
     s = np.asarray(scores, dtype=np.float64)
@@ -40,8 +42,11 @@ def postprocess(
     order = order[s[order] > score_threshold]
     b, s = b[order], s[order]
 
-    kept = nms_bev(b, s, nms_iou)
-    b, s = b[kept], s[kept]
+    if merge_iou is None:
+        kept = nms_bev(b, s, nms_iou)
+        b, s = b[kept], s[kept]
+    else:
+        b, s = merge_bev(b, s, nms_iou, merge_iou)
 
     inside = (np.abs(b[:, 0]) <= range_m) & (np.abs(b[:, 1]) <= range_m)
     return b[inside], s[inside]

@@ -269,7 +269,8 @@ class ModelConfig:
 
     ``checkpoint`` is relative to the scenario file. The mask switches, ``proximity``
     (tau) and ``score_threshold`` (theta) rebuild the fusion with the same weights, so
-    ablations need no retraining; ``detection_threshold`` is the post-processing score cut.
+    ablations need no retraining; ``detection_threshold`` is the post-processing score cut
+    and ``merge_iou`` how the fused boxes' NMS treats duplicates (``cocmt.boxes.merge_bev``).
     """
 
     checkpoint: str = "../checkpoints/cocmt-cpu.pt"
@@ -280,9 +281,15 @@ class ModelConfig:
     proximity_m: float | None = quantity("distance", None, lo=0.0, hi=1e4)  # None: the checkpoint's
     score_threshold: float | None = bounded(None, lo=0.0, hi=1.0)           # None: the checkpoint's
     detection_threshold: float | None = bounded(None, lo=0.0, hi=1.0)       # None: the checkpoint's
+    # The fused boxes' NMS merges duplicates above this IoU; 1 is plain NMS, the
+    # reference's. 0.5 was chosen on the validation seeds (checkpoints/README.md).
+    merge_iou: float = bounded(0.5, lo=0.15, hi=1.0)
 
 
-METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
+# late_merged: late fusion whose ego merges duplicates as CoCMT's NMS does (a stronger
+# baseline than the paper's); runs only when named.
+METHODS = ("no_fusion", "late", "late_merged", "cocmt", "cocmt_whole")
+DEFAULT_METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
 
 
 @dataclass(frozen=True)
@@ -291,7 +298,7 @@ class RunConfig:
 
     budget_bits: float = quantity("size", 0.5e6, lo=0.0, hi=1e10)   # per CAV message, per frame
     frames: int = bounded(100, lo=1, hi=10**6)
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = DEFAULT_METHODS
 
     def problem(self) -> tuple[str, str] | None:
         for i, name in enumerate(self.methods):

@@ -50,6 +50,7 @@ class Fused:
 
 
 NOTHING = Offered(fragments=[], bits=0, items=0, precision="fp32")
+DEFAULT_MERGE_IOU = 0.5  # late_merged's IoU when CoCMT's NMS is plain NMS
 
 
 class Method(Protocol):
@@ -76,10 +77,12 @@ class NoFusion:
 
 
 class LateFusion:
-    name = "late"
+    """The paper's late fusion; with ``merge_iou`` its NMS merges duplicates instead."""
 
-    def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256):
+    def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256, *,
+                 merge_iou: float | None = None, name: str = "late"):
         self.codec, self.range_m, self.max_boxes = codec_cfg, range_m, max_boxes
+        self.merge_iou, self.name = merge_iou, name
 
     def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
               budget_bits: float, message_id: int) -> Offered:
@@ -106,7 +109,8 @@ class LateFusion:
                 messages.append(AgentDetections(r.packet.boxes.astype(np.float64),
                                                 r.packet.scores.astype(np.float64), to_ego))
                 items += r.packet.k
-        boxes, scores = late_fusion(ego.boxes, ego.box_scores, messages, range_m=self.range_m)
+        boxes, scores = late_fusion(ego.boxes, ego.box_scores, messages, range_m=self.range_m,
+                                    merge_iou=self.merge_iou)
         return Fused(boxes, scores, items)
 
 
@@ -177,6 +181,8 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
     makers = {
         "no_fusion": lambda: NoFusion(range_m),
         "late": lambda: LateFusion(codec_cfg, range_m),
+        "late_merged": lambda: LateFusion(codec_cfg, range_m, name="late_merged",
+                                          merge_iou=model.config.merge_iou or DEFAULT_MERGE_IOU),
         "cocmt": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout, k_max=k_max,
                                      name="cocmt"),
         "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,

@@ -15,6 +15,7 @@ from cocmt.boxes import corners_bev, transform_boxes  # noqa: E402
 from cosim.files import replacing  # noqa: E402
 
 STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", "late fusion"),
+         "late_merged": ("tab:cyan", "v", "late fusion (merged)"),
          "cocmt": ("tab:red", "o", "CoCMT (per-fragment)"),
          "cocmt_whole": ("tab:orange", "D", "CoCMT (whole message)")}
 

@@ -15,6 +15,7 @@ from cocmt.boxes import (
     corners_bev,
     decode,
     encode,
+    merge_bev,
     nms_bev,
     points_in_boxes,
     polygon_area,
@@ -234,6 +235,51 @@ def test_nms_does_not_chain_through_a_suppressed_box():
 
 def test_nms_of_nothing():
     assert nms_bev(np.zeros((0, 7)), np.zeros(0), 0.5).tolist() == []
+
+
+# ---- merging duplicates ---------------------------------------------------------------
+
+def test_merging_two_views_of_one_object_adds_their_evidence_and_averages_the_box():
+    # IoU 2.0 / 2.2: duplicates at merge_iou 0.5; yaw pi is the same rectangle turned
+    # round. The far box stays alone.
+    boxes = np.concatenate([box(x=0.1, l=2.0, yaw=math.pi), box(l=2.2), box(x=9.0)])
+    merged, scores = merge_bev(boxes, np.array([0.3, 0.5, 0.7]), 0.15, 0.5)
+    assert scores == pytest.approx([0.7, 1 - 0.5 * 0.7])        # noisy-or; still best first
+    assert merged[1, 0] == pytest.approx(0.3 * 0.1 / 0.8)        # score-weighted
+    assert merged[1, 3] == pytest.approx((0.3 * 2.0 + 0.5 * 2.2) / 0.8)
+    assert merged[1, 6] == 0.0                                  # the best view's yaw
+    assert merged[0].tolist() == box(x=9.0)[0].tolist()
+
+
+def test_a_suppressed_box_below_the_merge_iou_is_dropped_without_counting():
+    boxes = np.concatenate([box(), box(x=0.5)])                 # IoU 1/3: in (0.15, 0.5]
+    merged, scores = merge_bev(boxes, np.array([0.9, 0.8]), 0.15, 0.5)
+    assert scores.tolist() == [0.9] and merged.tolist() == box().tolist()
+
+
+def test_a_merged_cluster_can_outrank_a_single_more_confident_box():
+    boxes = np.concatenate([box(x=20.0), box(), box(x=0.1), box(x=-0.1)])
+    merged, scores = merge_bev(boxes, np.array([0.6, 0.4, 0.4, 0.4]), 0.15, 0.5)
+    assert scores == pytest.approx([1 - 0.6 ** 3, 0.6])
+    assert merged[0, 0] == pytest.approx(0.0) and merged[1, 0] == 20.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_merging_at_iou_one_is_plain_nms(seed):
+    rng = np.random.default_rng(seed)
+    boxes = np.concatenate([box(x, y, l, w, yaw) for x, y, l, w, yaw in
+                            zip(*rng.uniform([-5, -5, 1, 1, -3], [5, 5, 4, 2, 3], (12, 5)).T)])
+    scores = rng.uniform(0, 1, 12)
+    merged, merged_scores = merge_bev(boxes, scores, 0.15, 1.0)
+    kept = nms_bev(boxes, scores, 0.15)
+    assert np.array_equal(merged, boxes[kept]) and np.array_equal(merged_scores, scores[kept])
+
+
+def test_merge_thresholds_are_checked():
+    with pytest.raises(ValueError, match="merge_iou"):
+        merge_bev(box(), np.array([0.5]), 0.5, 0.3)
+    assert merge_bev(np.zeros((0, 7)), np.zeros(0), 0.15, 0.5)[0].shape == (0, 7)
 
 
 # ---- points in boxes ---------------------------------------------------------------

@@ -49,6 +49,15 @@ def test_the_same_car_from_two_agents_merges_into_the_more_confident():
     assert boxes[0, 1] == pytest.approx(7.1)  # the CAV's estimate of the merged car
 
 
+def test_merged_late_fusion_counts_both_views_of_the_shared_car():
+    ego_b, ego_s = car(10.0, 7.0, math.pi / 2), np.array([0.6])
+    seen_by_cav = AgentDetections(car(2.1, 0.0, 0.05), np.array([0.8]),
+                                  pose(10.0, 5.0, math.pi / 2))
+    boxes, scores = late_fusion(ego_b, ego_s, [seen_by_cav], range_m=100.0, merge_iou=0.5)
+    assert scores == pytest.approx([1 - 0.2 * 0.4])
+    assert boxes[0, 1] == pytest.approx((0.8 * 7.1 + 0.6 * 7.0) / 1.4)
+
+
 def test_without_messages_the_ego_boxes_pass_through():
     ego_b = np.concatenate([car(5.0, 0.0, 0.0), car(-15.0, 4.0, 1.0)])
     boxes, scores = late_fusion(ego_b, np.array([0.3, 0.9]), [], range_m=50.0)

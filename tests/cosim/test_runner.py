@@ -168,6 +168,8 @@ def test_scenario_switches_rebuild_the_shipped_model_with_its_weights():
     assert switched.config.proximity_m == 20.0 and plain.config.proximity_m == 10.0
     a, b = plain.state_dict(), switched.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    plain_nms, _ = load_model(load_scenario(SCENARIO, {"model.merge_iou": 1.0}))
+    assert plain.config.merge_iou == 0.5 and plain_nms.config.merge_iou is None
 
 
 def test_the_perception_cache_key_ignores_what_the_ego_reports_but_not_what_it_sees():
