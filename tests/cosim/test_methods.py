@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
 import torch
 
 from cocmt.boxes import transform_boxes
@@ -11,7 +12,7 @@ from cocmt.heads import boxes_to_codes
 from cocmt.model import build_model
 from cosim import codec
 from cosim.config import CodecConfig
-from cosim.methods import CoCMTFusion, LateFusion, without_own_box
+from cosim.methods import CoCMTFusion, LateFusion, build_methods, without_own_box
 from cosim.perception import AgentPerception, FramePerception
 from cosim.world import pose_matrix, relative_pose
 
@@ -94,3 +95,25 @@ def test_the_ego_drops_a_cavs_box_of_itself_and_keeps_the_others():
     report = without_own_box(fused, frame)
     assert report.scores.round(3).tolist() == [0.9] and report.items_fused == 2
     assert abs(report.boxes[0, 0]) < 0.5 and abs(report.boxes[0, 1] - 3.5) < 0.5   # the car beside
+
+
+def test_merged_late_fusion_counts_the_ego_and_a_cav_seeing_one_car():
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(112.0, 47.0, 1.9, 2.9)
+    car = np.array([[100.0 - 3.5 * np.sin(0.3), 50.0 + 3.5 * np.cos(0.3), 0.75, 4.6, 1.8, 1.5, 0.3]])
+    seen = transform_boxes(car, np.linalg.inv(cav_pose)) + np.array([0.2, -0.1, 0, 0.1, 0, 0, 0.02])
+    cav = AgentPerception(vehicle_id="v1", pose=cav_pose, position_m=cav_pose[:3, 3].copy(),
+                          queries=np.zeros((0, 8), np.float32), centres=np.zeros((0, 3), np.float32),
+                          scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
+                          boxes=seen, box_scores=np.array([0.8]), points=100)
+    ego = replace(cav, vehicle_id="v0", pose=ego_pose, position_m=ego_pose[:3, 3].copy(),
+                  boxes=transform_boxes(car, np.linalg.inv(ego_pose)), box_scores=np.array([0.6]))
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.array([1, 2]),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=car, building_boxes=np.zeros((0, 7)))
+    model = build_model(ModelConfig.tiny(), 0)
+    late, merged = build_methods(("late", "late_merged"), model, CodecConfig(), k_max=8, range_m=51.2)
+    (received,), _ = codec.reassemble(late.offer(cav, 1, 0, 0.0, 1e6, 0).fragments, sender=1)
+    assert late.fuse(frame, {1: [received]}).scores == pytest.approx([0.8])       # the best view
+    fused = merged.fuse(frame, {1: [received]})
+    assert merged.name == "late_merged" and fused.scores == pytest.approx([1 - 0.2 * 0.4])
+    assert abs(fused.boxes[0, 1] - 3.5) < 0.2                   # between the two views
