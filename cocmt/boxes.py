@@ -231,7 +231,7 @@ def nms_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.n
 
 
 def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
-              merge_iou: float) -> tuple[np.ndarray, np.ndarray]:
+              merge_iou: float | None) -> tuple[np.ndarray, np.ndarray]:
     """NMS whose kept boxes absorb their duplicates -> merged (K, 7) boxes, (K,) scores.
 
     The greedy pass is ``nms_bev``'s. A kept box's duplicates are the boxes it suppresses
@@ -243,10 +243,13 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
     several views of one object share its probability rather than each carrying it;
     the best view's score alone ranks the object too low. Weighted box fusion (Solovyev
     et al., 2021) merges overlapping boxes from several detectors the same way.
-    Returns best first; equal scores keep the input order.
+    Returns best first; equal scores keep the input order. ``merge_iou`` None is plain NMS.
     """
     b = _as_boxes(boxes)
     s = np.asarray(scores, dtype=np.float64)
+    if merge_iou is None:
+        kept = nms_bev(b, s, iou_threshold)
+        return b[kept], s[kept]
     if s.shape != (len(b),):
         raise ValueError(f"scores must be ({len(b)},), got shape {s.shape}")
     if not 0.0 <= iou_threshold <= merge_iou <= 1.0:

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cocmt.boxes import BOX_DIM, merge_bev, nms_bev, transform_boxes
+from cocmt.boxes import BOX_DIM, merge_bev, transform_boxes
 
 BOX_NUMBERS = BOX_DIM + 1  # 7 box numbers and the score
 BITS_PER_NUMBER = 32  # float32
@@ -70,10 +70,6 @@ def late_fusion(
         raise ValueError("every agent must send one score per box")
     boxes, scores = np.concatenate(pools_b), np.concatenate(pools_s)
 
-    if merge_iou is None:
-        kept = nms_bev(boxes, scores, nms_iou)
-        boxes, scores = boxes[kept], scores[kept]
-    else:
-        boxes, scores = merge_bev(boxes, scores, nms_iou, merge_iou)
+    boxes, scores = merge_bev(boxes, scores, nms_iou, merge_iou)
     inside = (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
     return boxes[inside], scores[inside]

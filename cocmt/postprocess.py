@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cocmt.boxes import BOX_DIM, bev_iou, merge_bev, nms_bev
+from cocmt.boxes import BOX_DIM, bev_iou, merge_bev
 
 
 def postprocess(
@@ -42,11 +42,7 @@ def postprocess(
     order = order[s[order] > score_threshold]
     b, s = b[order], s[order]
 
-    if merge_iou is None:
-        kept = nms_bev(b, s, nms_iou)
-        b, s = b[kept], s[kept]
-    else:
-        b, s = merge_bev(b, s, nms_iou, merge_iou)
+    b, s = merge_bev(b, s, nms_iou, merge_iou)
 
     inside = (np.abs(b[:, 0]) <= range_m) & (np.abs(b[:, 1]) <= range_m)
     return b[inside], s[inside]
