@@ -7,6 +7,7 @@ CoCMT's does (``model.merge_iou``), the stronger baseline. The test split is fiv
 seeds (five egos' drives); AP pools their frames, and each seed's own AP follows.
 
     .venv/bin/python benchmarks/bench_ap.py [--frames 200] [--seeds 200-204] [--checkpoint PATH]
+        [--scenario scenarios/highway.yaml]   # another scene than the one trained on
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ def main() -> None:
     parser.add_argument("--seeds", type=parse_seeds, default=TEST_SEEDS)
     parser.add_argument("--k", type=int, default=50)
     parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--scenario", default=str(SCENARIO))
     args = parser.parse_args()
     overrides = {**IDEAL_CHANNEL, "model.k_max": args.k,
                  "run.methods": ["no_fusion", "late", "late_merged", "cocmt", "cocmt_whole"]}
     if args.checkpoint:
         overrides["model.checkpoint"] = str(Path(args.checkpoint).resolve())
-    scenario = load_scenario(SCENARIO, overrides)
+    scenario = load_scenario(args.scenario, overrides)
     summary, per_seed = run_seeds(scenario, args.seeds, args.frames, progress=True)
     print(format_summary(summary))
     print(f"\n{'seed':<6}{'frames':>7}" + "".join(f"{n + ' AP@.5/.7':>23}" for n in summary["methods"]))
