@@ -10,7 +10,12 @@ instead of 1, the quality focal loss of GFL: scores then rank boxes by how well 
 placed, which is what AP at a high IoU threshold counts. With ``quality_assign`` every
 valid query's focal target is its box's best BEV IoU with any object (one-to-many), so
 duplicates are not taught to vanish: post-processing's NMS removes them, keeping the box
-scored as best placed. The box L1 stays on the Hungarian matches.
+scored as best placed. With ``bag_assign`` an object's queries are a bag (every valid
+query whose box has BEV IoU > 0.5 with it, and its Hungarian match) whose probability is
+the noisy-or of their scores, the score merging NMS gives the object
+(``cocmt.boxes.merge_bev``); the loss is the focal loss of that probability, and every
+query in no bag is a focal negative, so views of one object share its score without
+being taught to vanish. The box L1 stays on the Hungarian matches.
 """
 
 from __future__ import annotations
@@ -58,14 +63,16 @@ class SetLoss(nn.Module):
     def __init__(self, *, num_classes: int = 1, classification: str = "softmax", cls_weight: float = 2.0,
                  reg_weight: float = 0.25, background_weight: float = 0.1,
                  code_weights: Sequence[float] = CODE_WEIGHTS, match_cls_weight: float = 2.0,
-                 match_reg_weight: float = 0.25, iou_targets: bool = False, quality_assign: bool = False):
+                 match_reg_weight: float = 0.25, iou_targets: bool = False, quality_assign: bool = False,
+                 bag_assign: bool = False):
         super().__init__()
         if classification not in ("softmax", "focal"):
             raise ValueError(f"classification must be 'softmax' or 'focal', got {classification!r}")
-        for name, on in (("iou_targets", iou_targets), ("quality_assign", quality_assign)):
+        for name, on in (("iou_targets", iou_targets), ("quality_assign", quality_assign),
+                         ("bag_assign", bag_assign)):
             if on and classification != "focal":
                 raise ValueError(f"{name} needs focal classification")
-        self.iou_targets, self.quality_assign = iou_targets, quality_assign
+        self.iou_targets, self.quality_assign, self.bag_assign = iou_targets, quality_assign, bag_assign
         self.num_classes, self.classification = num_classes, classification
         self.cls_weight, self.reg_weight = cls_weight, reg_weight
         self.matcher = HungarianMatcher(cls_weight=match_cls_weight, reg_weight=match_reg_weight,
@@ -100,7 +107,10 @@ class SetLoss(nn.Module):
                 tgt.append(target_codes[i][cols])
                 if quality is not None and len(rows):
                     quality[i, rows] = matched_iou(codes[i, rows], target_boxes[i][cols]).to(quality)
-            if self.quality_assign:
+            if self.bag_assign:
+                bags = bag_members(codes, target_boxes, matches, valid)
+                cls = noisy_or_bag_loss(logits, bags, target_labels, valid) / num_pos
+            elif self.quality_assign:
                 soft = best_iou_targets(codes, target_boxes, target_labels, self.num_classes)
                 cls = sigmoid_focal_loss(logits[valid], soft[valid].to(logits), soft=True).sum() / num_pos
             else:
@@ -148,6 +158,48 @@ def best_iou_targets(codes: Tensor, target_boxes: Sequence[Tensor], target_label
         best, which = iou.max(dim=1)
         out[i, torch.arange(q), labels.cpu()[which]] = best
     return out.to(codes.device)
+
+
+@torch.no_grad()
+def bag_members(codes: Tensor, target_boxes: Sequence[Tensor], matches: Sequence[tuple[Tensor, Tensor]],
+                valid: Tensor, bag_iou: float = 0.5) -> Tensor:
+    """(B, Q) index of the object whose bag each query is in, -1 for none: its best-overlapping
+    object when their BEV IoU exceeds ``bag_iou``; a Hungarian match is always in its object's."""
+    b, q, _ = codes.shape
+    out = torch.full((b, q), -1, dtype=torch.long)
+    for i, boxes in enumerate(target_boxes):
+        if len(boxes):
+            pred = codes_to_boxes(codes[i].detach().double()).cpu().numpy()
+            iou = torch.from_numpy(bev_iou(pred, boxes.detach().double().cpu().numpy()))  # (Q, M)
+            best, which = iou.max(dim=1)
+            out[i] = torch.where(best > bag_iou, which, out[i])
+        rows, cols = matches[i]
+        out[i, rows.cpu()] = cols.cpu()
+    out[~valid.cpu()] = -1
+    return out.to(codes.device)
+
+
+def noisy_or_bag_loss(logits: Tensor, bags: Tensor, target_labels: Sequence[Tensor], valid: Tensor,
+                      gamma: float = 2.0, alpha: float = 0.25) -> Tensor:
+    """Summed focal loss of each object's noisy-or bag probability, plus focal negatives for
+    every other (query, class) of the valid queries. logits (B, Q, C), bags from ``bag_members``."""
+    total = logits.new_zeros(())
+    for i, labels in enumerate(target_labels):
+        member = bags[i] >= 0
+        positive = torch.zeros_like(logits[i], dtype=torch.bool)  # (Q, C)
+        if member.any():
+            obj = bags[i][member]
+            cls = labels.to(obj.device)[obj]
+            positive[member.nonzero()[:, 0], cls] = True
+            # -log(1 - p) = softplus(l); the bag's 1 - P is exp(-sum of them)
+            miss = torch.zeros(len(labels), dtype=logits.dtype, device=logits.device).index_add(
+                0, obj, F.softplus(logits[i][member, cls]))
+            miss = miss[torch.unique(obj)].clamp_min(1e-6)
+            p_miss = torch.exp(-miss)
+            total = total + (alpha * p_miss ** gamma * -torch.log(-torch.expm1(-miss))).sum()
+        negative = valid[i][:, None] & ~positive
+        total = total + sigmoid_focal_loss(logits[i][negative], torch.zeros_like(logits[i][negative])).sum()
+    return total
 
 
 @dataclass(frozen=True)

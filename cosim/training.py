@@ -89,6 +89,9 @@ class TrainConfig:
     # Stage 2: every fused slot's focal target is its box's best BEV IoU with any object
     # (one-to-many, cocmt/losses.py), so NMS, not the co-heads, removes duplicates.
     quality_assign: bool = False
+    # Stage 2: each object's fused slots are a bag scored by the noisy-or of their scores,
+    # what the merging NMS reports (cocmt/losses.py), instead of one positive per object.
+    bag_assign: bool = False
     reg_weight: float = 0.25        # weight of the box L1 terms (reference 0.25)
     # Weight of the box L1 in the Hungarian cost (reference 0.25, against 2 on the class
     # term): larger, and of several queries on one object the best placed is its match.
@@ -108,6 +111,10 @@ class TrainConfig:
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
         if self.quality_assign and self.stage != 2:
             raise ConfigError("--option quality_assign: only stage 2 has fused slots")
+        if self.bag_assign and self.stage != 2:
+            raise ConfigError("--option bag_assign: only stage 2 has fused slots")
+        if self.bag_assign and self.quality_assign:
+            raise ConfigError("--option bag_assign and quality_assign exclude each other")
         if self.own_box_target and self.stage != 2:
             raise ConfigError("--option own_box_target: only stage 2 has fused slots")
 
@@ -145,7 +152,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         weights = dict(classification=model.config.classification, reg_weight=cfg.reg_weight,
                        match_reg_weight=cfg.match_reg_weight)
         loss_fn = SetLoss(iou_targets=cfg.iou_targets, **weights)
-        coop_loss = SetLoss(quality_assign=True, **weights) if cfg.quality_assign else None
+        coop_loss = (SetLoss(quality_assign=True, **weights) if cfg.quality_assign
+                     else SetLoss(bag_assign=True, **weights) if cfg.bag_assign else None)
     except ValueError as exc:
         raise ConfigError(f"--option: {exc}") from None
     log_rows: list[dict] = []

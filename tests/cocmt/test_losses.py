@@ -177,6 +177,30 @@ def test_quality_assign_raises_both_duplicates_where_hungarian_lowers_one():
         assert tuple(torch.sign(logits.grad.flatten()).tolist()) == signs  # - : descent raises p
 
 
+def test_bag_assign_raises_both_duplicates_and_lowers_a_query_on_no_object():
+    target = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    box = target.repeat(3, 1)
+    box[1, 0] += 0.2                                         # a near duplicate: IoU 0.9
+    box[2, 0] += 20.0                                        # on nothing
+    codes = boxes_to_codes(box)[None, None]
+    for bag_assign, signs in ((True, (-1, -1, 1)), (False, (-1, 1, 1))):
+        logits = torch.zeros(1, 1, 3, 1, requires_grad=True)
+        SetLoss(classification="focal", bag_assign=bag_assign)(codes, logits, [target]).total.backward()
+        assert tuple(torch.sign(logits.grad.flatten()).tolist()) == signs  # - : descent raises p
+
+
+def test_a_bag_is_scored_by_the_noisy_or_of_its_views():
+    from cocmt.losses import noisy_or_bag_loss
+
+    # two views at p = 0.5 and 0.75: the bag's P = 1 - 0.5 * 0.25; a third query in no bag
+    logits = torch.logit(torch.tensor([[[0.5], [0.75], [0.1]]]))
+    bags = torch.tensor([[0, 0, -1]])
+    got = noisy_or_bag_loss(logits, bags, [torch.zeros(1, dtype=torch.long)], torch.ones(1, 3, dtype=torch.bool))
+    miss = 0.5 * 0.25
+    want = 0.25 * miss ** 2 * -math.log(1 - miss) + 0.75 * 0.1 ** 2 * -math.log(0.9)
+    assert float(got) == pytest.approx(want, rel=1e-5)
+
+
 def test_quality_assign_needs_focal_classification():
     with pytest.raises(ValueError, match="quality_assign needs focal"):
         SetLoss(classification="softmax", quality_assign=True)

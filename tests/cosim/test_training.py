@@ -112,6 +112,10 @@ def test_an_unknown_cohead_init_and_quality_assign_in_stage_1_are_clear_errors()
         TrainConfig(cohead_init="ego")
     with pytest.raises(ConfigError, match="quality_assign: only stage 2"):
         TrainConfig(stage=1, quality_assign=True)
+    with pytest.raises(ConfigError, match="bag_assign: only stage 2"):
+        TrainConfig(stage=1, bag_assign=True)
+    with pytest.raises(ConfigError, match="exclude each other"):
+        TrainConfig(stage=2, bag_assign=True, quality_assign=True)
 
 
 @pytest.mark.sumo
