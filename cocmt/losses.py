@@ -143,6 +143,12 @@ def matched_iou(codes: Tensor, boxes: Tensor) -> Tensor:
     return torch.from_numpy(np.diagonal(iou).copy()).to(codes.device)
 
 
+def _best_overlap(codes: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
+    """(Q, 8) predicted codes and (M >= 1, 7) objects -> each query's best BEV IoU and its object."""
+    pred = codes_to_boxes(codes.detach().double()).cpu().numpy()
+    return torch.from_numpy(bev_iou(pred, boxes.detach().double().cpu().numpy())).max(dim=1)
+
+
 @torch.no_grad()
 def best_iou_targets(codes: Tensor, target_boxes: Sequence[Tensor], target_labels: Sequence[Tensor],
                      num_classes: int) -> Tensor:
@@ -153,9 +159,7 @@ def best_iou_targets(codes: Tensor, target_boxes: Sequence[Tensor], target_label
     for i, (boxes, labels) in enumerate(zip(target_boxes, target_labels)):
         if len(boxes) == 0:
             continue
-        pred = codes_to_boxes(codes[i].detach().double()).cpu().numpy()
-        iou = torch.from_numpy(bev_iou(pred, boxes.detach().double().cpu().numpy()))  # (Q, M)
-        best, which = iou.max(dim=1)
+        best, which = _best_overlap(codes[i], boxes)
         out[i, torch.arange(q), labels.cpu()[which]] = best
     return out.to(codes.device)
 
@@ -169,9 +173,7 @@ def bag_members(codes: Tensor, target_boxes: Sequence[Tensor], matches: Sequence
     out = torch.full((b, q), -1, dtype=torch.long)
     for i, boxes in enumerate(target_boxes):
         if len(boxes):
-            pred = codes_to_boxes(codes[i].detach().double()).cpu().numpy()
-            iou = torch.from_numpy(bev_iou(pred, boxes.detach().double().cpu().numpy()))  # (Q, M)
-            best, which = iou.max(dim=1)
+            best, which = _best_overlap(codes[i], boxes)
             out[i] = torch.where(best > bag_iou, which, out[i])
         rows, cols = matches[i]
         out[i, rows.cpu()] = cols.cpu()

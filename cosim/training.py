@@ -109,14 +109,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.cohead_init not in ("random", "detector"):
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
-        if self.quality_assign and self.stage != 2:
-            raise ConfigError("--option quality_assign: only stage 2 has fused slots")
-        if self.bag_assign and self.stage != 2:
-            raise ConfigError("--option bag_assign: only stage 2 has fused slots")
+        for name in ("quality_assign", "bag_assign", "own_box_target"):
+            if getattr(self, name) and self.stage != 2:
+                raise ConfigError(f"--option {name}: only stage 2 has fused slots")
         if self.bag_assign and self.quality_assign:
             raise ConfigError("--option bag_assign and quality_assign exclude each other")
-        if self.own_box_target and self.stage != 2:
-            raise ConfigError("--option own_box_target: only stage 2 has fused slots")
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
