@@ -18,7 +18,7 @@ from pathlib import Path
 
 from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 
-from cosim.config import load_scenario
+from cosim.core.config import load_scenario
 
 ROWS = ([("k", f"k={k}", {"model.k_max": k}) for k in (10, 20, 30, 50, 80, 120)]
         + [("masks", "all masks", {"model.k_max": 50}),

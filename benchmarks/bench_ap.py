@@ -18,7 +18,7 @@ from pathlib import Path
 from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 
 from cosim.cli import format_summary
-from cosim.config import load_scenario
+from cosim.core.config import load_scenario
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ Prints three tables:
 3. channel decisions (fragment fates) per second for ego + 4 CAVs x 50 fragments.
 
 ``--baseline`` times another codec module (e.g. an earlier version, written out with
-``git show REV:cosim/codec.py > /tmp/codec_old.py``) on the same message, interleaved
+``git show REV:cosim/wire/codec.py > /tmp/codec_old.py``) on the same message, interleaved
 with this one, and prints the ratio: on a shared machine only same-run ratios compare.
 """
 
@@ -30,11 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import checksums, codec
-from cosim.channel import (Bernoulli, Channel, GilbertElliott, Medium, NoLoss, Offer, Physical,
+from cosim.wire import checks
+
+from cosim import wire
+from cosim.link.channel import (Bernoulli, Channel, GilbertElliott, Medium, NoLoss, Offer, Physical,
                            Scene)
-from cosim.codec import QueryPacket
-from cosim.world import pose_matrix
+from cosim.wire import QueryPacket
+from cosim.scene.world import pose_matrix
 
 K, WIDTH = 50, 256
 
@@ -61,25 +63,25 @@ def best_s(fn: Callable[[], object], calls: int, rounds: int = 7) -> float:
 
 
 def sizes_table() -> None:
-    payload = K * codec.item_bytes("query", "fp32", WIDTH) * 8
-    print(f"bits per message, k = {K}, D = {WIDTH}, MTU {codec.DEFAULT_MTU_BYTES} B; "
+    payload = K * wire.item_bytes("query", "fp32", WIDTH) * 8
+    print(f"bits per message, k = {K}, D = {WIDTH}, MTU {wire.DEFAULT_MTU_BYTES} B; "
           f"payload {payload:,} bit")
     print(f"{'precision':>9} {'layout':>14} {'fragments':>9} {'bits':>9} {'payload':>9} "
           f"{'overhead':>9} {'B/packet':>8} {'max B':>6}")
     for precision in ("fp32", "fp16", "int8"):
-        body = K * codec.item_bytes("query", precision, WIDTH) * 8
+        body = K * wire.item_bytes("query", precision, WIDTH) * 8
         for layout in ("message", "whole_message", "per_fragment"):
-            packets = codec.fragment(message(), precision, layout=layout)
+            packets = wire.fragment(message(), precision, layout=layout)
             bits = 8 * sum(map(len, packets))
-            assert bits == codec.encoded_bits(K, precision=precision, layout=layout)
+            assert bits == wire.encoded_bits(K, precision=precision, layout=layout)
             print(f"{precision:>9} {layout:>14} {len(packets):>9} {bits:>9,} {body:>9,} "
                   f"{100 * (bits - body) / body:>8.2f}% {(bits - body) / 8 / len(packets):>8.1f}"
                   f" {max(map(len, packets)):>6}")
     for budget in (0.1e6, 0.2e6, 0.416e6, 0.5e6, 1e6):
         for layout in ("per_fragment", "whole_message"):
-            k, precision, bits = codec.fit_k(budget, 120, precisions=("fp32", "fp16", "int8"),
+            k, precision, bits = wire.fit_k(budget, 120, precisions=("fp32", "fp16", "int8"),
                                              layout=layout)
-            k32 = codec.fit_k(budget, 120, layout=layout)[0]
+            k32 = wire.fit_k(budget, 120, layout=layout)[0]
             print(f"  budget {budget / 1e6:.3g} Mb {layout:>13}: fp32 only k = {k32:3d}; "
                   f"fp32/fp16/int8 -> k = {k:3d} at {precision} ({bits:,} bit)")
 
@@ -91,10 +93,10 @@ def baseline_table(path: Path) -> None:
     sys.modules[spec.name] = old              # its dataclasses look their module up
     spec.loader.exec_module(old)
     msg = message()
-    new_blob, old_blob = codec.encode(msg), old.encode(msg)
+    new_blob, old_blob = wire.encode(msg), old.encode(msg)
     times = {"this": [], "baseline": []}
     for _ in range(5):
-        times["this"].append(best_s(lambda: codec.decode(codec.encode(msg)), 200, 5))
+        times["this"].append(best_s(lambda: wire.decode(wire.encode(msg)), 200, 5))
         times["baseline"].append(best_s(lambda: old.decode(old.encode(msg)), 200, 5))
     this, base = min(times["this"]), min(times["baseline"])
     print(f"\nencode + decode fp32, this codec vs {path} (alternating rounds, best)")
@@ -105,26 +107,26 @@ def baseline_table(path: Path) -> None:
 
 def speed_table() -> None:
     msg = message()
-    blob = codec.encode(msg)
+    blob = wire.encode(msg)
     mb = len(blob) / 1e6
     print(f"\ncodec speed, one {len(blob):,} B message (MB/s of encoded bytes, best round)")
     print(f"{'operation':>40} {'us/call':>9} {'MB/s':>8}")
     rows = []
     for precision in ("fp32", "fp16", "int8"):
-        enc = best_s(lambda: codec.encode(msg, precision), 200, 25)   # short rounds: the
-        data = codec.encode(msg, precision)                           # best dodges others'
-        dec = best_s(lambda: codec.decode(data), 200, 25)             # load
+        enc = best_s(lambda: wire.encode(msg, precision), 200, 25)   # short rounds: the
+        data = wire.encode(msg, precision)                           # best dodges others'
+        dec = best_s(lambda: wire.decode(data), 200, 25)             # load
         size = len(data) / 1e6
         rows += [(f"encode {precision}", enc, size), (f"decode {precision}", dec, size),
                  (f"encode + decode {precision}", enc + dec, size)]
     for layout in ("whole_message", "per_fragment"):
-        packets = codec.fragment(msg, layout=layout)
-        frag = best_s(lambda: codec.fragment(msg, layout=layout), 300)
-        back = best_s(lambda: codec.reassemble(packets), 300)
+        packets = wire.fragment(msg, layout=layout)
+        frag = best_s(lambda: wire.fragment(msg, layout=layout), 300)
+        back = best_s(lambda: wire.reassemble(packets), 300)
         rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
                  (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
     crc = best_s(lambda: zlib.crc32(blob), 200, 25)
-    fletcher = best_s(lambda: checksums.fletcher64(blob), 200, 25)
+    fletcher = best_s(lambda: checks.fletcher64(blob), 200, 25)
     rows += [("check: zlib.crc32 (version 1)", crc, mb),
              ("check: Fletcher-64 (version 2)", fletcher, mb)]
     for name, seconds, size in rows:
@@ -142,7 +144,7 @@ def channel_table() -> None:
                                 np.full(40, 4.5), np.full(40, 1.8), np.full(40, 1.6),
                                 rng.uniform(-np.pi, np.pi, 40)])
     scene = Scene(buildings, vehicles)
-    bits = np.full(K, codec.encoded_bits(1, layout="per_fragment"))   # one fp32 query each
+    bits = np.full(K, wire.encoded_bits(1, layout="per_fragment"))   # one fp32 query each
     offers = [Offer(i + 1, np.array([*rng.uniform(-60, 60, 2), 1.9]), bits, vehicle=i)
               for i in range(4)]
     print(f"\nchannel decisions, one frame: 4 senders x {K} fragments, {len(buildings)} "

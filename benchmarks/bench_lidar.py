@@ -25,7 +25,7 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cosim import lidar  # noqa: E402
-from cosim.config import LidarConfig  # noqa: E402
+from cosim.core.config import LidarConfig  # noqa: E402
 
 LANE_WIDTH_M = 3.2
 SIZES = {"car": (4.5, 1.8, 1.5), "van": (5.0, 2.0, 2.2), "truck": (8.0, 2.5, 3.5),

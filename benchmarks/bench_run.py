@@ -18,8 +18,8 @@ from pathlib import Path
 
 from common import SCENARIO
 
-from cosim.config import load_scenario
-from cosim.runner import STAGES, run
+from cosim.core.config import load_scenario
+from cosim.sim.runner import STAGES, run
 
 
 def main() -> None:

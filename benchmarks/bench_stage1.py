@@ -26,8 +26,8 @@ from cocmt.dense import centre_cells
 from cocmt.evaluate import APAccumulator
 from cocmt.heads import codes_to_boxes
 from cocmt.postprocess import postprocess
-from cosim.frames import FrameStore, stage1_sample
-from cosim.runtime import flush_denormals
+from cosim.learn.frames import FrameStore, stage1_sample
+from cosim.core.runtime import flush_denormals
 
 BANDS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 75.0))  # 75 > the corner of the 51.2 m square
 

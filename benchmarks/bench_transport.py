@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from cosim.transport import Bus
+from cosim.link.transport import Bus
 
 
 def _free_port() -> int:

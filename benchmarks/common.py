@@ -6,8 +6,8 @@ import tempfile
 from pathlib import Path
 
 from cocmt.evaluate import APAccumulator
-from cosim.config import Scenario
-from cosim.runner import run
+from cosim.core.config import Scenario
+from cosim.sim.runner import run
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "intersection.yaml"

@@ -1,7 +1,7 @@
 """Fuzz the decoder and the reassembler with random and mutated packets.
 
 Run: .venv/bin/python benchmarks/fuzz_codec.py [--inputs 100000] [--seed 0]
-Every input goes to ``codec.decode`` and into a ``Reassembler`` (with valid fragments
+Every input goes to ``wire.decode`` and into a ``Reassembler`` (with valid fragments
 mixed in, ``finish`` every batch). Anything but a decoded packet or a PacketError is
 a crash; an input that takes longer than a second is a hang. Mutations: bit flips,
 byte overwrites, truncation, extension, splices, random bytes, header fields set to
@@ -24,10 +24,12 @@ import warnings
 
 import numpy as np
 
-from cosim import checksums, codec
-from cosim.codec import BoxPacket, QueryPacket, Reassembler
-from cosim.errors import PacketError
-from cosim.world import pose_matrix
+from cosim.wire import checks
+
+from cosim import wire
+from cosim.wire import BoxPacket, QueryPacket, Reassembler
+from cosim.core.errors import PacketError
+from cosim.scene.world import pose_matrix
 
 HANG_S = 1.0
 EDGE = (0, 1, 2, 0x7F, 0x80, 0xFF, 0xFFFF, 0xFFFFFFFF)
@@ -50,30 +52,30 @@ def corpus(rng: np.random.Generator) -> tuple[list[bytes], list[bytes]]:
                                 rng.uniform(-3, 3, k)].astype(np.float32),
                           rng.random(k).astype(np.float32))
         for precision in ("fp32", "fp16", "int8"):
-            records.append(codec.encode(msg, precision, message_id=next(ids)))
+            records.append(wire.encode(msg, precision, message_id=next(ids)))
             mtu = 1398 if width > 100 else 300
-            records += codec.fragment(msg, precision, layout="per_fragment",
+            records += wire.fragment(msg, precision, layout="per_fragment",
                                       message_id=next(ids), mtu_bytes=mtu)
-            chunks += codec.fragment(msg, precision, layout="whole_message",
+            chunks += wire.fragment(msg, precision, layout="whole_message",
                                      message_id=next(ids), mtu_bytes=int(rng.choice([400, 1398])))
     boxes = np.abs(rng.standard_normal((12, 7))).astype(np.float32)
     box_msg = BoxPacket(1, 2, 0.5, np.eye(4), boxes, rng.random(12).astype(np.float32))
-    records.append(codec.encode(box_msg, message_id=next(ids)))
-    records += codec.fragment(box_msg, mtu_bytes=300, message_id=next(ids))
-    chunks += codec.fragment(box_msg, layout="whole_message", mtu_bytes=200,
+    records.append(wire.encode(box_msg, message_id=next(ids)))
+    records += wire.fragment(box_msg, mtu_bytes=300, message_id=next(ids))
+    chunks += wire.fragment(box_msg, layout="whole_message", mtu_bytes=200,
                              message_id=next(ids))
     return records, chunks
 
 
 def is_fragment(data: bytes | bytearray) -> bool:
-    return bool(data) and data[0] >> 4 == codec.FRAGMENT_TAG >> 4
+    return bool(data) and data[0] >> 4 == wire.FRAGMENT_TAG >> 4
 
 
 def resign(data: bytearray) -> bytes:
     if is_fragment(data) and len(data) >= 2:
-        struct.pack_into("<H", data, len(data) - 2, checksums.crc16(bytes(data[:-2])))
+        struct.pack_into("<H", data, len(data) - 2, checks.crc16(bytes(data[:-2])))
     elif len(data) >= 8:
-        struct.pack_into("<II", data, len(data) - 8, *checksums.fletcher64(bytes(data[:-8])))
+        struct.pack_into("<II", data, len(data) - 8, *checks.fletcher64(bytes(data[:-8])))
     return bytes(data)
 
 
@@ -111,7 +113,7 @@ def mutate(rng: np.random.Generator, records: list[bytes], chunks: list[bytes]) 
         value = int(rng.choice([v for v in EDGE if lo <= v < lo + 256 ** width]))
         struct.pack_into(fmt, base, offset, value)
         return resign(base) if op == 6 else bytes(base)
-    start = codec.FRAGMENT_HEADER_BYTES if is_fragment(base) else 24
+    start = wire.FRAGMENT_HEADER_BYTES if is_fragment(base) else 24
     if op == 7 and len(base) >= start + 12:       # float field -> NaN / inf / huge, re-signed
         offset = start + 4 * int(rng.integers(0, (len(base) - start - 8) // 4))
         struct.pack_into("<f", base, offset, float(rng.choice([np.nan, np.inf, -np.inf,
@@ -150,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.setitimer(signal.ITIMER_REAL, HANG_S)
         try:
             try:
-                codec.decode(data)
+                wire.decode(data)
                 counts["decoded"] += 1
             except PacketError as exc:
                 counts["rejected"] += 1

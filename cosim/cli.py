@@ -1,6 +1,6 @@
 """The ``cosim`` command: a thin layer that parses, loads and calls the library.
 
-Library code raises typed errors from :mod:`cosim.errors`; only ``main`` turns them
+Library code raises typed errors from :mod:`cosim.core.errors`; only ``main`` turns them
 into one line on stderr and exit status 2.
 """
 
@@ -12,9 +12,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from cosim.config import Scenario, load_scenario, parse_override
-from cosim.errors import ConfigError, CosimError
-from cosim.runtime import flush_denormals
+from cosim.core.config import Scenario, load_scenario, parse_override
+from cosim.core.errors import ConfigError, CosimError
+from cosim.core.runtime import flush_denormals
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -39,7 +39,7 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
-    from cosim.dataset import export
+    from cosim.learn.dataset import export
 
     s = _scenario(args)
     summary = export(s, Path(args.out), frames=args.frames, seed=args.seed,
@@ -67,7 +67,7 @@ def _run_overrides(args: argparse.Namespace) -> dict:
 def _run(args: argparse.Namespace) -> int:
     import time
 
-    from cosim.runner import run
+    from cosim.sim.runner import run
 
     scenario = load_scenario(args.scenario, _run_overrides(args))
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -90,9 +90,9 @@ def format_summary(summary: dict) -> str:
 
 
 def _agent(args: argparse.Namespace) -> int:
-    from cosim.agent import serve
-    from cosim.runner import load_model
-    from cosim.transport import Keys, LinkSpec
+    from cosim.sim.agent import serve
+    from cosim.sim.runner import load_model
+    from cosim.link.transport import Keys, LinkSpec
 
     overrides = dict(parse_override(t) for t in args.set or [])
     if args.bw is not None:
@@ -116,8 +116,8 @@ def _agent(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from cosim import units
-    from cosim.sweep import sweep
+    from cosim.core import units
+    from cosim.sim.sweep import sweep
 
     scenario = load_scenario(args.scenario, dict(parse_override(t) for t in args.set or []))
     budgets = [b.strip() for b in args.bw.split(",") if b.strip()]
@@ -148,7 +148,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from cosim.training import TrainConfig, train
+    from cosim.learn.training import TrainConfig, train
 
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     options = {"stage": args.stage}

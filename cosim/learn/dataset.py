@@ -1,0 +1,118 @@
+"""``cosim dataset``: frames of a scenario written for training and analysis.
+
+Layout of a dataset directory::
+
+    index.csv                 one row per frame (pandas-readable), columns below
+    frames/NNNNNN.npz         one numpy archive per frame (np.load, no pickle)
+    scenario.yaml             the resolved scenario (SI units, for the record)
+
+Arrays of ``frames/NNNNNN.npz`` (A agents, ego first; G ground-truth objects;
+V vehicles in the scene):
+
+    points_<a>     (P_a, 4) float32  x, y, z, intensity in agent a's sensor frame
+    labels_<a>     (P_a,)   int32    vehicle index hit, -1 ground, -2 building
+    poses          (A, 4, 4) float64 sensor -> world of each agent
+    agent_ids      (A,)     str      SUMO vehicle ids of the agents
+    gt_boxes       (G, 7)   float64  x, y, z, l, w, h, yaw in the ego sensor frame
+    gt_ids         (G,)     str
+    gt_classes     (G,)     str      car / van / truck / bus
+    gt_points      (G, A)   int32    LiDAR points agent a got on object g
+    world_boxes    (V, 7)   float64  every vehicle in the world frame (box centres)
+    world_ids      (V,)     str
+    world_classes  (V,)     str
+
+``index.csv`` columns: ``file, seed, frame, time_s, ego_id, agents, vehicles, gt,
+gt_visible, gt_only_cav, points`` (``points`` = total over agents). Ground truth
+follows the scenario's ``evaluation`` section; ``gt_only_cav`` counts objects the
+ego's LiDAR misses and a CAV's hits. The same scenario and seed write identical
+arrays.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from cosim.core.config import Scenario, to_dict
+from cosim.core.files import replacing, write_bytes
+from cosim.scene.sensing import sense
+from cosim.scene.traffic import Traffic
+from cosim.scene.truth import ground_truth
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DatasetSummary:
+    directory: Path
+    frames: int
+    multi_agent_frames: int     # frames with 3 or more agents
+    only_cav_objects: int       # objects over all frames seen by a CAV and not the ego
+    index: pd.DataFrame
+
+
+def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
+           progress: bool = False) -> DatasetSummary:
+    """Simulate ``frames`` frames (following a new ego when one leaves) and write them."""
+    seed = scenario.seed if seed is None else seed
+    out = Path(out)
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    write_bytes(out / "scenario.yaml", yaml.safe_dump(
+        {"format": FORMAT_VERSION, "seed": seed, "scenario": to_dict(scenario)}).encode())
+    rows = []
+    bar = _progress(frames, progress)
+    with Traffic(scenario, seed=seed) as traffic:
+        for world in traffic.frames(frames, follow_next_ego=True):
+            views = sense(world, scenario.lidar, seed)
+            truth = ground_truth(world, views[0].pose, [v.labels for v in views],
+                                 scenario.evaluation)
+            name = f"frames/{world.frame:06d}.npz"
+            arrays = {f"points_{a}": v.points for a, v in enumerate(views)}
+            arrays.update({f"labels_{a}": v.labels for a, v in enumerate(views)})
+            arrays.update(
+                poses=np.stack([v.pose for v in views]),
+                agent_ids=np.array([v.vehicle_id for v in views]),
+                gt_boxes=truth.boxes, gt_ids=np.array(truth.ids, dtype=str),
+                gt_classes=np.array(truth.classes, dtype=str), gt_points=truth.points,
+                world_boxes=world.vehicle_boxes, world_ids=np.array(world.vehicle_ids),
+                world_classes=np.array(world.vehicle_classes))
+            _atomic_npz(out / name, arrays)
+            rows.append({
+                "file": name, "seed": seed, "frame": world.frame, "time_s": world.time_s,
+                "ego_id": world.ego_id, "agents": len(views),
+                "vehicles": len(world.vehicle_ids), "gt": len(truth.ids),
+                "gt_visible": int((truth.points.sum(axis=1) > 0).sum()),
+                "gt_only_cav": int(truth.only_cav_sees.sum()),
+                "points": int(sum(len(v.points) for v in views))})
+            bar.update(1)
+    bar.close()
+    index = pd.DataFrame(rows)
+    write_bytes(out / "index.csv", index.to_csv(index=False).encode())
+    return DatasetSummary(directory=out, frames=len(index),
+                          multi_agent_frames=int((index["agents"] >= 3).sum()) if rows else 0,
+                          only_cav_objects=int(index["gt_only_cav"].sum()) if rows else 0,
+                          index=index)
+
+
+def load_frame(path: Path, keys: list[str] | None = None) -> dict[str, np.ndarray]:
+    """One frame's arrays (see the module docstring), or only ``keys`` of them."""
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in (data.files if keys is None else keys)}
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", disable=not enabled, desc="dataset")
+
+
+def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with replacing(path) as tmp:
+        np.savez_compressed(tmp, **arrays)

@@ -1,0 +1,130 @@
+"""Dataset frames as model inputs: point clouds, poses and targets per agent.
+
+Reads the format of :mod:`cosim.learn.dataset` and turns one frame into what CoCMT
+trains on: a single agent's cloud with the vehicles its LiDAR hit (stage 1), or
+every agent's cloud with the union of their objects in the ego frame (stage 2).
+Augmentation draws only from the generator it is handed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from cosim.learn.dataset import load_frame
+from cosim.scene.world import invert_pose, pose_matrix, transform_boxes, transform_points
+
+FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
+
+
+class FrameStore:
+    """All frames of one or more dataset directories, in index order."""
+
+    def __init__(self, directories: list[Path]):
+        self.files: list[Path] = []
+        self.agents: list[int] = []   # agents per frame, from the index: no archive opened
+        for directory in directories:
+            directory = Path(directory)
+            index = pd.read_csv(directory / "index.csv")
+            self.files += [directory / name for name in index["file"]]
+            self.agents += [int(a) for a in index["agents"]]
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def frame(self, i: int) -> dict[str, np.ndarray]:
+        return load_frame(self.files[i])
+
+    def agent_frame(self, i: int, agent: int) -> dict[str, np.ndarray]:
+        """Only what one agent's sample needs (a fifth of the decompression)."""
+        keys = ["poses", "agent_ids", "world_boxes", "world_ids", f"points_{agent}",
+                f"labels_{agent}"]
+        return load_frame(self.files[i], keys)
+
+
+def agent_targets(frame: dict[str, np.ndarray], agent: int, range_m: float,
+                  min_points: int = 1) -> np.ndarray:
+    """Vehicles agent ``agent`` got >= ``min_points`` LiDAR points on, in its sensor frame."""
+    counts = np.bincount(frame[f"labels_{agent}"][frame[f"labels_{agent}"] >= 0],
+                         minlength=len(frame["world_ids"]))
+    boxes = transform_boxes(frame["world_boxes"], invert_pose(frame["poses"][agent]))
+    keep = (counts >= min_points) & (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
+    return boxes[keep]
+
+
+def stage1_sample(frame: dict[str, np.ndarray], agent: int, range_m: float,
+                  rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """One agent's cloud (P, 4) and targets (M, 7), flipped/rotated/scaled when ``rng`` is given."""
+    points = frame[f"points_{agent}"].astype(np.float32, copy=True)
+    boxes = agent_targets(frame, agent, range_m * 1.1)  # margin: rotation brings some inside
+    if rng is not None:
+        if rng.random() < 0.5:
+            points[:, 1] *= -1
+            boxes = boxes.copy()
+            boxes[:, 1] *= -1
+            boxes[:, 6] *= -1
+        angle = rng.uniform(-np.pi / 4, np.pi / 4)
+        scale = rng.uniform(0.95, 1.05)
+        motion = pose_matrix(0.0, 0.0, 0.0, angle)
+        points[:, :3] = transform_points(points[:, :3], motion)[:, :3] * scale
+        boxes = transform_boxes(boxes, motion)
+        boxes[:, :6] *= scale
+    inside = (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
+    return points, boxes[inside]
+
+
+@dataclass(frozen=True)
+class FrameSample:
+    clouds: list[np.ndarray]   # per agent (P_a, 4), ego first
+    poses: list[np.ndarray]    # per agent 4x4 sensor -> world
+    targets: np.ndarray        # (G, 7) in the ego frame
+    own_box: np.ndarray        # (7,) the ego's own vehicle in its frame (never a target)
+
+
+def own_box(frame: dict[str, np.ndarray]) -> np.ndarray:
+    """The ego's (7,) box in its sensor frame, from the frame's world boxes."""
+    (index,) = np.flatnonzero(frame["world_ids"] == frame["agent_ids"][0])
+    return transform_boxes(frame["world_boxes"][index:index + 1], invert_pose(frame["poses"][0]))[0]
+
+
+def stage2_sample(frame: dict[str, np.ndarray], range_m: float, max_agents: int,
+                  targets: str = "seen") -> FrameSample:
+    """Every agent's cloud and the ego-frame targets: ``"seen"`` keeps objects some agent's
+    LiDAR hit (the union of the agents' objects), ``"all"`` the full ground truth."""
+    agents = min(len(frame["agent_ids"]), max_agents)
+    boxes, points = frame["gt_boxes"], frame["gt_points"][:, :agents]
+    keep = (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
+    if targets == "seen":
+        keep &= points.sum(axis=1) > 0
+    return FrameSample(clouds=[frame[f"points_{a}"].astype(np.float32) for a in range(agents)],
+                       poses=[frame["poses"][a] for a in range(agents)], targets=boxes[keep],
+                       own_box=own_box(frame))
+
+
+def flip_frame(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The frame's world mirrored across the ego's x-z plane, seen by every agent.
+
+    Each agent's cloud flips y in its own frame and its pose becomes M T F (M the
+    mirror in the world, F = diag(1, -1, 1)), so world points stay consistent:
+    T' p' = M T F F p = M T p.
+    """
+    ego = frame["poses"][0]
+    mirror = ego @ FLIP_Y @ invert_pose(ego)
+    out = dict(frame)
+    agents = len(frame["agent_ids"])
+    for a in range(agents):
+        pts = frame[f"points_{a}"].copy()
+        pts[:, 1] *= -1
+        out[f"points_{a}"] = pts
+    out["poses"] = np.stack([mirror @ frame["poses"][a] @ FLIP_Y for a in range(agents)])
+    gt = frame["gt_boxes"].copy()
+    gt[:, 1] *= -1
+    gt[:, 6] *= -1
+    out["gt_boxes"] = gt
+    world = transform_points(frame["world_boxes"], mirror)
+    world[:, 6] = -frame["world_boxes"][:, 6] + 2 * np.arctan2(ego[1, 0], ego[0, 0])
+    out["world_boxes"] = world
+    return out

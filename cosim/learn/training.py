@@ -1,0 +1,498 @@
+"""``cosim train``: CoCMT fitted to simulated frames, resumable at any step.
+
+Stage 1 trains the single-agent detector on every agent's own point cloud (targets:
+the vehicles that agent's LiDAR hit, in its frame) with flip / rotate / scale
+augmentation; from ``--init`` with ``refine_only`` it fits only the point refinement
+(:mod:`cocmt.refine`) added to a trained detector. Stage 2 starts from stage-1 weights
+and trains the fusion (MLN, EQFormer, co-heads) on whole frames with synergistic deep
+supervision against the union of every agent's objects in the ego frame; the detector
+is frozen by default
+(the reference allows it, and on a CPU it makes stage 2 cheap), ``freeze_detector =
+False`` trains both; with it frozen, each (frame, flip)'s stage-1 messages are kept in
+memory after their first use, so later passes cost only the fusion. AdamW with linear
+warm-up and cosine decay, gradient clipping, one seeded generator for data order and
+augmentation.
+
+A run directory holds ``last.pt`` (model, optimiser, scheduler, step, generator
+state), rewritten atomically every ``checkpoint_every_s`` seconds and at the end,
+``log.csv`` (loss, samples/s, validation AP) and ``model.pt``, the plain cocmt
+checkpoint (weights + model config + data summary). ``resume=True`` continues
+exactly where ``last.pt`` stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+import torch
+
+from cocmt.checkpoint import CheckpointError as ModelCheckpointError
+from cocmt.checkpoint import load_checkpoint, save_checkpoint
+from cocmt.config import PRESETS, ModelConfig
+from cocmt.evaluate import APAccumulator
+from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
+from cocmt.message import QueryMessage
+from cocmt.model import CoCMT, build_model
+from cocmt.postprocess import drop_own_box
+from cosim.core.errors import CheckpointError, ConfigError
+from cosim.core.files import replacing
+from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
+
+log = logging.getLogger(__name__)
+
+STATE_FORMAT = "cosim-train-state"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: Literal[1, 2] = 1
+    steps: int = 2000
+    batch: int = 4                  # clouds (stage 1) or frames (stage 2) per step
+    lr: float = 2e-4                # reference: AdamW 2e-4, weight decay 1e-2
+    weight_decay: float = 1e-2
+    warmup_steps: int = 100
+    clip_norm: float = 35.0         # reference gradient clip
+    seed: int = 0
+    augment: bool = True
+    freeze_detector: bool = True    # stage 2 only
+    # Stage 1 from --init: fit only the point refiner (cocmt/refine.py), everything before
+    # it frozen and run without gradients. ``model`` then holds the sizes the refiner adds
+    # to the --init detector's (refine_points).
+    refine_only: bool = False
+    # Stage 2: "detector" starts every co-head as a copy of the detector's last head with
+    # zero centre offsets (a box on its aligned stage-1 centre, the stage-1 size, yaw and
+    # score); "random" keeps the fusion's seeded initialisation. Measured from one stage-1
+    # model, 250 steps x 2 frames each: matched L1 of steps 176-250 2.07 vs 2.36, and
+    # validation AP@0.3/0.5/0.7 (20 frames) 0.561/0.323/0.067 vs 0.553/0.274/0.043.
+    cohead_init: Literal["random", "detector"] = "detector"
+    # Stage 2 with a frozen detector: keep each (frame, flip)'s stage-1 messages in memory
+    # (about 0.6 MB per frame of 5 agents at N = 120), so later passes run only the fusion.
+    cache_detector: bool = True
+    # Stage 2: queries per CAV message (0: the fusion's N slots, as the paper trains); the
+    # ego keeps N of its own. Training at the k a table is measured at also halves the
+    # fused sequence (EQFormer cost grows with its square and with its length).
+    cav_k: int = 0
+    # Stage 2: CAV messages carry each query's box (the default wire format); false trains
+    # for the paper's message (``channel.codec.query_boxes: false``), centres only.
+    cav_boxes: bool = True
+    # Focal targets of matched queries = their box's BEV IoU with the object (the quality
+    # focal loss, cocmt/losses.py) instead of 1, so scores rank boxes by placement.
+    iou_targets: bool = False
+    # Stage 2: every fused slot's focal target is its box's best BEV IoU with any object
+    # (one-to-many, cocmt/losses.py), so NMS, not the co-heads, removes duplicates.
+    quality_assign: bool = False
+    # Stage 2: each object's fused slots are a bag scored by the noisy-or of their scores,
+    # what the merging NMS reports (cocmt/losses.py), instead of one positive per object.
+    bag_assign: bool = False
+    reg_weight: float = 0.25        # weight of the box L1 terms (reference 0.25)
+    # Weight of the box L1 in the Hungarian cost (reference 0.25, against 2 on the class
+    # term): larger, and of several queries on one object the best placed is its match.
+    match_reg_weight: float = 0.25
+    # Stage 2: the ego's own box is one more target of the fused slots (not of the ego's
+    # decoder, which has no points on it), so the co-heads need not learn to score the
+    # CAVs' boxes of the ego down: the ego drops those anyway (evaluation.drop_self).
+    own_box_target: bool = False
+    checkpoint_every_s: float = 120.0
+    val_every: int = 250            # steps; 0 disables
+    val_frames: int = 40
+    threads: int = 0                # torch intra-op threads; 0 keeps torch's default
+    model: dict = field(default_factory=dict)  # ModelConfig overrides (on --init: additions)
+
+    def __post_init__(self) -> None:
+        if self.cohead_init not in ("random", "detector"):
+            raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
+        for name in ("quality_assign", "bag_assign", "own_box_target"):
+            if getattr(self, name) and self.stage != 2:
+                raise ConfigError(f"--option {name}: only stage 2 has fused slots")
+        if self.bag_assign and self.quality_assign:
+            raise ConfigError("--option bag_assign and quality_assign exclude each other")
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to 1, then cosine decay to 0 at ``cfg.steps``."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | None = None,
+          init: Path | None = None, resume: bool = False, progress: bool = False,
+          stop_after_s: float | None = None) -> Path:
+    """Train (or continue) one stage; returns the path of ``model.pt``."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = FrameStore(data)
+    val_store = FrameStore(val) if val else None
+    state_path = out / "last.pt"
+    if resume and state_path.exists():
+        model, opt, sched, step, gen, summary = _restore(state_path, cfg)
+        log.info("resumed at step %d", step)
+    else:
+        model = _initial_model(cfg, init)
+        opt, sched = _optimiser(model, cfg)
+        step, gen = 0, torch.Generator().manual_seed(cfg.seed)
+        summary = {"frames": len(store), "datasets": [str(p) for p in data], "samples_seen": 0,
+                   "wall_s": 0.0}
+    _set_trainable(model, cfg)
+    try:
+        weights = dict(classification=model.config.classification, reg_weight=cfg.reg_weight,
+                       match_reg_weight=cfg.match_reg_weight)
+        loss_fn = SetLoss(iou_targets=cfg.iou_targets, **weights)
+        coop_loss = (SetLoss(quality_assign=True, **weights) if cfg.quality_assign
+                     else SetLoss(bag_assign=True, **weights) if cfg.bag_assign else None)
+    except ValueError as exc:
+        raise ConfigError(f"--option: {exc}") from None
+    log_rows: list[dict] = []
+    last_save = time.monotonic()
+    started = time.monotonic()
+    bar = _progress(cfg.steps, step, progress)
+    cache = {} if cfg.stage == 2 and cfg.freeze_detector and cfg.cache_detector else None
+    val_names = {t: f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds}
+    val_columns = tuple(val_names.values()) if val_store is not None and cfg.val_every else ()
+    while step < cfg.steps:
+        t0 = time.perf_counter()
+        order = _order(len(store), cfg, step, gen)
+        model.train()
+        if cfg.stage == 2 and cfg.freeze_detector:
+            model.detector.eval()  # frozen: no dropout noise in the shared queries
+        if cfg.stage == 1 and cfg.refine_only:
+            model.detector.eval()  # frozen up to the refiner: batch norms keep their statistics
+            model.detector.refiner.train()
+        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache, coop_loss)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+        opt.step()
+        sched.step()
+        step += 1
+        dt = time.perf_counter() - t0
+        summary["samples_seen"] += samples
+        summary["wall_s"] += dt
+        row = {"step": step, "loss": float(loss.detach()), **parts, "samples_per_s": samples / dt,
+               "lr": sched.get_last_lr()[0]}
+        if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
+            aps = validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes)
+            row.update({val_names[t]: v for t, v in aps.items()})
+        log_rows.append(row)
+        bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
+        bar.update(1)
+        out_of_time = stop_after_s is not None and time.monotonic() - started > stop_after_s
+        if time.monotonic() - last_save > cfg.checkpoint_every_s or step == cfg.steps or out_of_time:
+            _save_state(state_path, model, opt, sched, step, gen, cfg, summary)
+            _append_log(out / "log.csv", log_rows, val_columns)
+            log_rows = []
+            last_save = time.monotonic()
+        if out_of_time:
+            break
+    bar.close()
+    _append_log(out / "log.csv", log_rows, val_columns)
+    final = out / "model.pt"
+    if step >= cfg.steps:
+        save_checkpoint(final, model, metadata={"stage": cfg.stage, "steps": step,
+                                                "train": asdict(cfg), "data": summary})
+    return final
+
+
+# ---------------------------------------------------------------- one step
+
+
+def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, cfg: TrainConfig,
+          gen: torch.Generator, cache: dict | None = None,
+          coop_loss: SetLoss | None = None) -> tuple[torch.Tensor, dict, int]:
+    rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+    # Dropout draws from torch's global generator: seed it from ours every step, so a
+    # resumed run repeats the uninterrupted one exactly.
+    torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+    range_m = model.config.range_xy_m
+    if cfg.stage == 1:
+        clouds, targets = [], []
+        for index in order:
+            agent = int(rng.integers(store.agents[int(index)]))
+            frame = store.agent_frame(int(index), agent)
+            points, boxes = stage1_sample(frame, agent, range_m, rng if cfg.augment else None)
+            clouds.append(torch.from_numpy(points))
+            targets.append(torch.from_numpy(boxes).float())
+        out = model.detect(clouds)
+        terms = loss_fn(out.layer_codes, out.layer_logits, targets)
+        total, parts = terms.total, {"cls": terms.cls[-1], "reg": terms.reg[-1]}
+        if out.heatmap is not None:
+            heat = heatmap_loss(out.heatmap, targets, range_xy_m=range_m)
+            dense = dense_box_loss(out.dense_codes, targets, range_xy_m=range_m)
+            total = total + model.config.heatmap_weight * heat + loss_fn.reg_weight * dense
+            parts["heatmap"] = float(heat.detach())
+            parts["dense"] = float(dense.detach())
+        return total, parts, len(clouds)
+    samples = []
+    for index in order:
+        flipped = bool(cfg.augment and rng.random() < 0.5)
+        key = (int(index), flipped)
+        sample = cache.get(key) if cache is not None else None
+        if sample is None:
+            sample = _stage2_detections(model, store, key, cfg)
+            if cache is not None:
+                cache[key] = sample
+        samples.append(sample)
+    targets = [s.targets for s in samples]
+    fused_targets = ([torch.cat([s.targets, s.own_box[None]]) for s in samples]
+                     if cfg.own_box_target else targets)
+    fused = model.fuse_batch([s.messages for s in samples])
+    ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
+    ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
+    terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused.layer_codes,
+                                  fused.layer_logits, fused.valid, targets, cooperative_loss=coop_loss,
+                                  fused_targets=fused_targets)
+    parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
+             "single": float(terms.single.total.detach())}
+    return terms.total, parts, len(samples)
+
+
+@dataclass(frozen=True)
+class _Detections:
+    """Stage 1's share of one stage-2 sample: every agent's message and the ego's layers."""
+
+    messages: list
+    ego_codes: torch.Tensor     # (decoder layers, Q, 8)
+    ego_logits: torch.Tensor    # (decoder layers, Q, C)
+    targets: torch.Tensor       # (G, 7) ego frame
+    own_box: torch.Tensor       # (7,) the ego's own vehicle, ego frame
+
+
+def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
+                       cfg: TrainConfig) -> _Detections:
+    """One frame (mirrored when ``key[1]``) through stage 1, batched over its agents only,
+    so a cached sample and a recomputed one are the same numbers."""
+    frame = store.frame(key[0])
+    if key[1]:
+        frame = flip_frame(frame)
+    sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
+    with torch.set_grad_enabled(not cfg.freeze_detector):
+        det = model.detect([torch.from_numpy(p) for p in sample.clouds])
+    messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes)
+    return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
+                       torch.from_numpy(sample.targets).float(),
+                       torch.from_numpy(sample.own_box).float())
+
+
+def _messages(model: CoCMT, det, poses: list[np.ndarray], cav_k: int,
+              cav_boxes: bool) -> list[QueryMessage]:
+    """Every agent's message of one frame, the ego's first; without ``cav_boxes`` the
+    CAVs' lack their boxes, as the paper's message does."""
+    messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=poses[a], agent_id=a,
+                              frame=0) for a in range(len(poses))]
+    if not cav_boxes:
+        messages[1:] = [replace(m, codes=None) for m in messages[1:]]
+    return messages
+
+
+def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
+    """Queries agent ``agent`` shares: the ego (0) all N slots, a CAV ``cav_k`` (0: N)."""
+    n = model.config.fusion_queries
+    return n if agent == 0 or not cav_k else min(cav_k, n)
+
+
+@torch.no_grad()
+def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
+             cav_k: int = 0, cav_boxes: bool = True) -> dict[float, float]:
+    """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV, sending
+    ``cav_k`` queries each, 0 for the fusion's N), its own box dropped as a run drops it."""
+    model.eval()
+    acc = APAccumulator()
+    count = min(frames, len(store))
+    for index in np.linspace(0, len(store) - 1, count).astype(int):
+        sample = stage2_sample(store.frame(int(index)), model.config.range_xy_m,
+                               model.config.max_agents, targets="all")
+        clouds = sample.clouds if stage == 2 else sample.clouds[:1]
+        det = model.detect([torch.from_numpy(p) for p in clouds])
+        if stage == 1:
+            boxes, scores = model.single_boxes(det, 0)
+        else:
+            messages = _messages(model, det, sample.poses[:len(clouds)], cav_k, cav_boxes)
+            boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
+        acc.add(*drop_own_box(boxes, scores, sample.own_box), sample.targets)
+    return acc.ap()
+
+
+# ---------------------------------------------------------------- state
+
+
+def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
+    if cfg.stage == 1 and init is not None:
+        return _extended_model(cfg, init, "detector.refiner.")
+    if cfg.stage == 1:
+        sizes = dict(cfg.model)
+        preset = sizes.pop("preset", "cpu")
+        try:
+            if preset not in PRESETS:
+                raise ValueError(f"unknown preset {preset!r} (accepted: {', '.join(PRESETS)})")
+            model_cfg = PRESETS[preset](**sizes)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"model settings: {exc}") from None
+        return build_model(model_cfg, generator=cfg.seed)
+    if init is None:
+        raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
+    model = _extended_model(cfg, init, "fusion.prior.") if cfg.model else _load_init(init).model
+    if cfg.cohead_init == "detector":
+        copy_detector_head(model)
+    return model
+
+
+def _load_init(init: Path):
+    """The ``--init`` checkpoint; an unreadable one is the simulator's CheckpointError."""
+    try:
+        return load_checkpoint(init)
+    except ModelCheckpointError as exc:
+        raise CheckpointError(str(exc)) from None
+
+
+def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
+    """A trained model with the ``cfg.model`` settings changed: its weights, and only the
+    parameters those settings add (names starting with ``fresh``: the point refiner in
+    stage 1, the co-heads' prior head in stage 2) start fresh (seeded)."""
+    trained = _load_init(init)
+    try:
+        model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"model settings: {exc}") from None
+    try:
+        missing, unexpected = model.load_state_dict(trained.model.state_dict(), strict=False)
+    except RuntimeError as exc:  # a changed shape
+        first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
+        raise ConfigError(f"--init {init}: the model settings change trained weights ({first})") from None
+    changed = sorted(set(unexpected) | {k for k in missing if not k.startswith(fresh)})
+    if changed:
+        raise ConfigError(f"--init {init}: the model settings change trained weights ({', '.join(changed[:3])})")
+    if missing:  # only names under ``fresh`` can be missing here
+        _START_FRESH[fresh](model)
+    return model
+
+
+# How the parameters an --init extension adds start, by their name prefix.
+_START_FRESH = {
+    "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
+    "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
+}
+
+
+def copy_detector_head(model: CoCMT) -> None:
+    """Every co-head <- the detector's head on the shared queries (its last decoder head, or
+    the point refiner's message head), centre offsets zeroed (see ``cohead_init``). With
+    residual co-heads the prior head is that head too, and every co-head output starts at
+    zero, so the co-heads start out returning the senders' boxes and scores."""
+    source = model.detector.last_head.state_dict()
+    if model.fusion.prior is not None:
+        model.fusion.prior.load_state_dict(source)
+    for head in model.fusion.eqformer.heads:
+        head.load_state_dict(source)
+        if model.fusion.prior is not None:
+            head.zero_residuals()
+        else:
+            head.zero_centre_offsets()
+
+
+def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
+    frozen = cfg.stage == 2 and cfg.freeze_detector
+    refine_only = cfg.stage == 1 and cfg.refine_only
+    for p in model.detector.parameters():
+        p.requires_grad_(not frozen and not refine_only)
+    if refine_only:
+        for p in model.detector.refiner.parameters():
+            p.requires_grad_(True)
+    model.detector.frozen_base = refine_only
+    for p in model.fusion.parameters():
+        p.requires_grad_(cfg.stage == 2)
+    if model.fusion.prior is not None:  # the sender's reading of its queries stays fixed
+        for p in model.fusion.prior.parameters():
+            p.requires_grad_(False)
+
+
+def _optimiser(model: CoCMT, cfg: TrainConfig):
+    if cfg.stage == 1 and cfg.refine_only:
+        if model.detector.refiner is None:
+            raise ConfigError("--option refine_only needs a model with a point refiner "
+                              "(--model refine_points=N with --init)")
+        params = model.detector.refiner.parameters()
+    elif cfg.stage == 2 and cfg.freeze_detector:
+        params = model.fusion.parameters()
+    else:
+        params = model.detector.parameters() if cfg.stage == 1 else model.parameters()
+    opt = torch.optim.AdamW(list(params), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
+    return opt, sched
+
+
+def _order(n: int, cfg: TrainConfig, step: int, gen: torch.Generator) -> np.ndarray:
+    """The frames of one step: a seeded permutation per epoch, so resuming repeats nothing."""
+    per_epoch = max(1, n // cfg.batch)
+    epoch, position = divmod(step, per_epoch)
+    perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+    return perm[position * cfg.batch:(position + 1) * cfg.batch]
+
+
+def _save_state(path: Path, model: CoCMT, opt, sched, step: int, gen: torch.Generator,
+                cfg: TrainConfig, summary: dict) -> None:
+    payload = {"format": STATE_FORMAT, "model_config": model.config.to_dict(),
+               "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+               "step": step, "gen": gen.get_state(), "train": asdict(cfg), "summary": summary}
+    with replacing(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def _restore(path: Path, cfg: TrainConfig):
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if payload.get("format") != STATE_FORMAT:
+            raise ValueError("not a training state")
+        model = build_model(ModelConfig.from_dict(payload["model_config"]))
+        model.load_state_dict(payload["model"])
+    except Exception as exc:  # noqa: BLE001 - any unreadable state is the same error
+        raise CheckpointError(f"{path}: cannot resume ({exc})") from None
+    if payload["train"]["stage"] != cfg.stage:
+        raise CheckpointError(f"{path}: holds stage {payload['train']['stage']}, not {cfg.stage}")
+    _set_trainable(model, cfg)
+    opt, sched = _optimiser(model, cfg)
+    opt.load_state_dict(payload["opt"])
+    sched.load_state_dict(payload["sched"])
+    gen = torch.Generator()
+    gen.set_state(payload["gen"])
+    return model, opt, sched, int(payload["step"]), gen, payload["summary"]
+
+
+def _append_log(path: Path, rows: list[dict], columns: tuple[str, ...] = ()) -> None:
+    """Append rows under the file's header; ``columns`` (the validation APs) are in the
+    header from the first write, since the rows that carry them come later.
+
+    A column the header lacks rewrites the file with a wider header; earlier rows keep
+    their values by position (rows are always written in header order).
+    """
+    if not rows:
+        return
+    frame = pd.DataFrame(rows)
+    if not path.exists():
+        header = list(frame.columns) + [c for c in columns if c not in frame.columns]
+        frame.reindex(columns=header).to_csv(path, index=False)
+        return
+    with path.open(newline="") as f:
+        old = list(csv.reader(f))
+    header = old[0]
+    wider = header + [c for c in frame.columns if c not in header]
+    if len(wider) > len(header):
+        with replacing(path) as tmp, tmp.open("w", newline="") as f:
+            csv.writer(f).writerows([wider] + [r + [""] * (len(wider) - len(r)) for r in old[1:]])
+    frame.reindex(columns=wider).to_csv(path, mode="a", header=False, index=False)
+
+
+def _progress(total: int, start: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, unit="step", disable=not enabled, desc="train")

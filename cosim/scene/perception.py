@@ -1,0 +1,218 @@
+"""Traffic -> LiDAR -> CoCMT stage 1 for every agent of every frame, cached.
+
+Nothing here depends on bandwidth, channel or transport, so the outputs are stored
+per (perception settings, seed, checkpoint, frame): a second run at another budget
+or loss rate reads them back and skips SUMO, the LiDAR and stage 1 altogether.
+The cache lives outside the repository (``$COSIM_CACHE`` or ``~/.cache/cosim``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cocmt.model import CoCMT
+from cosim.core.config import Scenario, to_dict
+from cosim.core.files import replacing
+from cosim.scene.network import cache_root
+from cosim.scene.sensing import sense
+from cosim.scene.traffic import Traffic
+from cosim.scene.truth import ground_truth
+from cosim.scene.world import invert_pose, transform_boxes
+
+log = logging.getLogger(__name__)
+
+CACHE_FORMAT = 2  # 2: the queries' box codes
+
+
+@dataclass(frozen=True)
+class AgentPerception:
+    """What one agent knows after stage 1, in its own sensor frame.
+
+    ``queries`` (Q, D), ``centres`` (Q, 3), ``scores`` (Q,) and the queries' box codes
+    ``codes`` (Q, 8; sent as boxes) are the last layer's, sorted by score (highest first);
+    ``boxes`` (n, 7) / ``box_scores`` (n,) are its post-processed detections (what late
+    fusion sends and no fusion keeps).
+    """
+
+    vehicle_id: str
+    pose: np.ndarray
+    position_m: np.ndarray
+    queries: np.ndarray
+    centres: np.ndarray
+    scores: np.ndarray
+    codes: np.ndarray
+    boxes: np.ndarray
+    box_scores: np.ndarray
+    points: int
+
+
+@dataclass(frozen=True)
+class FramePerception:
+    """One frame: agents (ego first), ground truth in the ego frame, scene geometry."""
+
+    frame: int
+    time_s: float
+    agents: list[AgentPerception]
+    agent_vehicles: np.ndarray      # (A,) indices into vehicle_boxes
+    gt_boxes: np.ndarray            # (G, 7) ego frame
+    gt_only_cav: np.ndarray         # (G,) the ego's LiDAR missed it, a CAV's hit it
+    vehicle_boxes: np.ndarray       # (V, 7) world frame
+    building_boxes: np.ndarray      # (B, 7) world frame
+    timings_s: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def own_box(self) -> np.ndarray:
+        """The ego's (7,) box in its sensor frame."""
+        world = self.vehicle_boxes[int(self.agent_vehicles[0])][None]
+        return transform_boxes(world, invert_pose(self.agents[0].pose))[0]
+
+
+def _not_computed(view, width: int) -> AgentPerception:
+    """An agent whose stage 1 runs in another process: only its pose is known here."""
+    return AgentPerception(
+        vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
+        queries=np.zeros((0, width), np.float32), centres=np.zeros((0, 3), np.float32),
+        scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
+        boxes=np.zeros((0, 7)), box_scores=np.zeros(0),
+        points=len(view.points))
+
+
+def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
+    """What stage-1 outputs depend on: scene, agents, sensor, evaluation, seed, weights."""
+    content = {k: to_dict(getattr(scenario, k)) for k in
+               ("network", "traffic", "agents", "lidar", "evaluation", "frame_rate_hz")}
+    content["evaluation"].pop("drop_self")      # what the ego reports, not what it perceives
+    content.update(seed=seed, checkpoint=checkpoint_hash, format=CACHE_FORMAT)
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def file_hash(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+class Perception:
+    """Yields FramePerception per frame, from the cache where it can."""
+
+    def __init__(self, scenario: Scenario, model: CoCMT, *, seed: int, checkpoint_hash: str,
+                 use_cache: bool = True, stage1_slots: set[int] | None = None):
+        self.scenario, self.model, self.seed = scenario, model, seed
+        # Agent slots (0 = ego) whose stage 1 runs here; None: all. A process that hosts
+        # one agent scans every agent (ground truth needs their hits; a scan costs ms)
+        # but runs the detector only for its own.
+        self.stage1_slots = stage1_slots
+        use_cache = use_cache and stage1_slots is None
+        self.directory = (cache_root() / "perception"
+                          / f"{scenario.name}-{perception_key(scenario, seed, checkpoint_hash)}")
+        self.use_cache = use_cache
+        self.cache_hits = 0
+
+    def frames(self, count: int) -> Iterator[FramePerception]:
+        available = self._cached(count) if self.use_cache else None
+        if available is not None:
+            for i in range(available):
+                t0 = time.perf_counter()
+                frame = self._load(i)
+                frame.timings_s["cache_s"] = time.perf_counter() - t0
+                self.cache_hits += 1
+                yield frame
+            return
+        produced = 0
+        with Traffic(self.scenario, seed=self.seed) as traffic:
+            t0 = time.perf_counter()
+            for world in traffic.frames(count):
+                produced += 1
+                timings = {"sumo_s": time.perf_counter() - t0}
+                t1 = time.perf_counter()
+                views = sense(world, self.scenario.lidar, self.seed)
+                timings["lidar_s"] = time.perf_counter() - t1
+                truth = ground_truth(world, views[0].pose, [v.labels for v in views],
+                                     self.scenario.evaluation)
+                t2 = time.perf_counter()
+                agents = self._stage1(views)
+                timings["stage1_s"] = time.perf_counter() - t2
+                frame = FramePerception(
+                    frame=world.frame, time_s=world.time_s, agents=agents,
+                    agent_vehicles=np.array(world.agents), gt_boxes=truth.boxes,
+                    gt_only_cav=truth.only_cav_sees, vehicle_boxes=world.vehicle_boxes,
+                    building_boxes=world.building_boxes, timings_s=timings)
+                if self.use_cache:
+                    self._store(frame)
+                yield frame
+                t0 = time.perf_counter()
+        if self.use_cache and produced < count:  # the ego left: the scene has no more frames
+            (self.directory / "end.json").write_text(json.dumps({"frames": produced}))
+
+    @torch.no_grad()
+    def _stage1(self, views) -> list[AgentPerception]:
+        model = self.model
+        slots = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
+        det = model.detect([torch.from_numpy(views[i].points) for i in slots])  # one batched forward
+        agents = []
+        for i, view in enumerate(views):
+            if i not in slots:
+                agents.append(_not_computed(view, model.config.width))
+                continue
+            row = slots.index(i)
+            order = torch.argsort(det.scores[row], descending=True)
+            boxes, scores = model.single_boxes(det, row)
+            agents.append(AgentPerception(
+                vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
+                queries=det.queries[row, order].numpy(), centres=det.centres[row, order].numpy(),
+                scores=det.scores[row, order].numpy(), codes=det.layer_codes[-1, row, order].numpy(),
+                boxes=boxes, box_scores=scores,
+                points=len(view.points)))
+        return agents
+
+    # ------------------------------------------------------------ cache files
+
+    def _path(self, i: int) -> Path:
+        return self.directory / f"{i:06d}.npz"
+
+    def _cached(self, count: int) -> int | None:
+        """Frames the cache can serve for a request of ``count``, or None on a miss."""
+        end = self.directory / "end.json"
+        if end.exists():
+            count = min(count, json.loads(end.read_text())["frames"])
+        return count if all(self._path(i).exists() for i in range(count)) else None
+
+    def _store(self, frame: FramePerception) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        arrays = {"frame": np.array(frame.frame), "time_s": np.array(frame.time_s),
+                  "agent_vehicles": frame.agent_vehicles, "gt_boxes": frame.gt_boxes,
+                  "gt_only_cav": frame.gt_only_cav, "vehicle_boxes": frame.vehicle_boxes,
+                  "building_boxes": frame.building_boxes,
+                  "agent_ids": np.array([a.vehicle_id for a in frame.agents])}
+        for i, a in enumerate(frame.agents):
+            for name in ("pose", "queries", "centres", "scores", "codes", "boxes", "box_scores"):
+                arrays[f"{name}_{i}"] = getattr(a, name)
+            arrays[f"points_{i}"] = np.array(a.points)
+        path = self._path(frame.frame)
+        with replacing(path) as tmp:
+            np.savez(tmp, **arrays)
+
+    def _load(self, i: int) -> FramePerception:
+        with np.load(self._path(i), allow_pickle=False) as d:
+            agents = [AgentPerception(
+                vehicle_id=str(vid), pose=d[f"pose_{a}"], position_m=d[f"pose_{a}"][:3, 3].copy(),
+                queries=d[f"queries_{a}"], centres=d[f"centres_{a}"], scores=d[f"scores_{a}"],
+                codes=d[f"codes_{a}"],
+                boxes=d[f"boxes_{a}"], box_scores=d[f"box_scores_{a}"],
+                points=int(d[f"points_{a}"])) for a, vid in enumerate(d["agent_ids"])]
+            return FramePerception(
+                frame=int(d["frame"]), time_s=float(d["time_s"]), agents=agents,
+                agent_vehicles=d["agent_vehicles"], gt_boxes=d["gt_boxes"],
+                gt_only_cav=d["gt_only_cav"], vehicle_boxes=d["vehicle_boxes"],
+                building_boxes=d["building_boxes"])

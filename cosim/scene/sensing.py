@@ -1,0 +1,45 @@
+"""Every agent's LiDAR view of one frame: the step between traffic and perception."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cosim.scene import lidar
+from cosim.core.config import LidarConfig
+from cosim.core.seeding import stream
+from cosim.scene.world import WorldState
+
+GROUND = -1     # label of a ground return
+BUILDING = -2   # label of a building return
+
+
+@dataclass(frozen=True)
+class AgentView:
+    """One agent's scan: ``points`` (P, 4) x, y, z, intensity in its sensor frame,
+    ``labels`` (P,) the vehicle index hit (or GROUND / BUILDING), ``pose`` 4x4
+    sensor -> world."""
+
+    vehicle: int
+    vehicle_id: str
+    pose: np.ndarray
+    points: np.ndarray
+    labels: np.ndarray
+
+
+def sense(world: WorldState, cfg: LidarConfig, seed: int) -> list[AgentView]:
+    """Scan from the ego and each CAV (ego first); noise streams keyed by (frame, vehicle id)."""
+    vehicles = len(world.vehicle_ids)
+    boxes = np.concatenate([world.vehicle_boxes, world.building_boxes], axis=0)
+    reflectivity = lidar.materials(vehicles, len(world.building_boxes))
+    views = []
+    for agent in world.agents:
+        pose = lidar.sensor_pose(world.vehicle_boxes[agent], cfg.mount_height_m)
+        rng = stream(seed, "lidar", world.frame, world.vehicle_ids[agent])
+        scan = lidar.scan(boxes, pose, cfg, rng, exclude=agent, reflectivity=reflectivity)
+        labels = scan.labels.astype(np.int32, copy=True)
+        labels[labels >= vehicles] = BUILDING
+        views.append(AgentView(vehicle=agent, vehicle_id=world.vehicle_ids[agent], pose=pose,
+                               points=scan.points, labels=labels))
+    return views

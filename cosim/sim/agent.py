@@ -1,0 +1,69 @@
+"""One CAV slot in its own process: sensing, stage 1 and sending, through Zenoh only.
+
+The process runs its own copy of the scenario's SUMO simulation (a run is a pure
+function of scenario and seed, so every process sees the same world), scans every
+agent for the ground truth, runs stage 1 for its slot alone, and publishes every
+method's offered fragments on its own key. The ego applies the channel to what
+arrived. ``cosim run --agents spawn`` starts one per slot on this machine;
+``cosim agent`` joins a run hosted elsewhere (``--agents external``).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+
+from cocmt.model import CoCMT
+from cosim.core.config import Scenario
+from cosim.sim.methods import build_methods
+from cosim.scene.perception import Perception
+from cosim.link.transport import AgentLink, LinkSpec
+
+log = logging.getLogger(__name__)
+
+
+def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: int,
+          budget_bits: float, model: CoCMT) -> int:
+    """Publish slot ``slot``'s messages for every frame; returns the frames sent."""
+    methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
+                            k_max=scenario.model.k_max, range_m=scenario.evaluation.range_m)
+    perception = Perception(scenario, model, seed=seed, checkpoint_hash="-", use_cache=False,
+                            stage1_slots={slot})
+    sent = 0
+    with AgentLink(spec) as link, link.publisher(slot) as sender:
+        sender.wait_for_receiver()
+        for fp in perception.frames(frames):
+            for mi, method in enumerate(methods):
+                transport_frame = fp.frame * len(methods) + mi
+                if slot < len(fp.agents):
+                    offer = method.offer(fp.agents[slot], slot, fp.frame, fp.time_s,
+                                         budget_bits, message_id=transport_frame & 0xFFFFFFFF)
+                    sender.send(transport_frame, offer.fragments)
+                else:
+                    sender.send(transport_frame, [])
+            sent += 1
+    log.info("slot %d sent %d frames", slot, sent)
+    return sent
+
+
+def spawn(scenario: Scenario, slots: list[int], spec: LinkSpec, *, seed: int, frames: int,
+          budget_bits: float, model: CoCMT) -> list[multiprocessing.Process]:
+    """One process per slot (spawn: Zenoh does not survive fork)."""
+    context = multiprocessing.get_context("spawn")
+    processes = []
+    for slot in slots:
+        p = context.Process(target=_entry, name=f"cosim-agent-{slot}", daemon=True,
+                            args=(scenario, slot, spec, seed, frames, budget_bits, model))
+        p.start()
+        processes.append(p)
+    return processes
+
+
+def _entry(scenario, slot, spec, seed, frames, budget_bits, model) -> None:
+    import torch
+
+    from cosim.core.runtime import flush_denormals
+
+    flush_denormals()
+    torch.set_num_threads(1)  # L-1 of these share the machine with the ego
+    serve(scenario, slot, spec, seed=seed, frames=frames, budget_bits=budget_bits, model=model)

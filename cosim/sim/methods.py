@@ -1,0 +1,191 @@
+"""The cooperation methods a run compares, each in one place.
+
+A method says what a CAV sends for a per-message budget (``offer``: real packets
+from :mod:`cosim.wire.codec`) and what the ego makes of whatever arrived (``fuse``).
+Every method sees the same frames and the same channel realisation.
+
+* ``no_fusion``: the ego's own detections; sends nothing.
+* ``late``: each CAV's post-processed boxes (highest scores first, as many as fit),
+  merged in the ego frame with rotated NMS.
+* ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
+  budget allows), per-fragment layout, so every arrived fragment is fused;
+  ``cocmt_whole``: the same queries in the whole-message layout, where one lost
+  fragment loses the message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from cocmt.heads import boxes_to_codes, codes_to_boxes
+from cocmt.late import AgentDetections, late_fusion
+from cocmt.message import QueryMessage
+from cocmt.model import CoCMT
+from cocmt.postprocess import drop_own_box
+from cosim import wire
+from cosim.core.config import CodecConfig
+from cosim.scene.perception import AgentPerception, FramePerception
+from cosim.scene.world import relative_pose
+
+
+@dataclass(frozen=True)
+class Offered:
+    """What one CAV puts on the air for one frame."""
+
+    fragments: list[bytes]
+    bits: int              # exactly the bits of the fragments
+    items: int             # queries or boxes in the message
+    precision: str
+
+
+@dataclass(frozen=True)
+class Fused:
+    boxes: np.ndarray      # (K, 7) ego frame
+    scores: np.ndarray     # (K,)
+    items_fused: int       # queries (or boxes) from CAVs that entered the fusion
+
+
+NOTHING = Offered(fragments=[], bits=0, items=0, precision="fp32")
+DEFAULT_MERGE_IOU = 0.5  # late_merged's IoU when CoCMT's NMS is plain NMS
+
+
+class Method(Protocol):
+    name: str
+
+    def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
+              budget_bits: float, message_id: int) -> Offered: ...
+
+    def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused: ...
+
+
+class NoFusion:
+    name = "no_fusion"
+
+    def __init__(self, range_m: float):
+        self.range_m = range_m
+
+    def offer(self, agent, agent_id, frame, time_s, budget_bits, message_id) -> Offered:
+        return NOTHING
+
+    def fuse(self, frame: FramePerception, received) -> Fused:
+        ego = frame.agents[0]
+        return Fused(ego.boxes, ego.box_scores, 0)
+
+
+class LateFusion:
+    """The paper's late fusion; with ``merge_iou`` its NMS merges duplicates instead."""
+
+    def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256, *,
+                 merge_iou: float | None = None, name: str = "late"):
+        self.codec, self.range_m, self.max_boxes = codec_cfg, range_m, max_boxes
+        self.merge_iou, self.name = merge_iou, name
+
+    def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
+              budget_bits: float, message_id: int) -> Offered:
+        n_max = min(len(agent.box_scores), self.max_boxes)
+        n, _, bits = wire.fit_k(budget_bits, n_max, kind="box", layout=self.codec.layout,
+                                 mtu_bytes=self.codec.mtu_bytes)
+        if bits == 0:
+            return NOTHING
+        packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
+                                 agent.boxes[:n].astype(np.float32),
+                                 agent.box_scores[:n].astype(np.float32))
+        fragments = wire.fragment(packet, "fp32", mtu_bytes=self.codec.mtu_bytes,
+                                   layout=self.codec.layout, message_id=message_id)
+        return Offered(fragments, 8 * sum(map(len, fragments)), n, "fp32")
+
+    def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
+        ego = frame.agents[0]
+        messages, items = [], 0
+        for parts in received.values():
+            for r in parts:
+                if r.packet is None or not isinstance(r.packet, wire.BoxPacket):
+                    continue
+                to_ego = relative_pose(r.packet.pose, ego.pose)
+                messages.append(AgentDetections(r.packet.boxes.astype(np.float64),
+                                                r.packet.scores.astype(np.float64), to_ego))
+                items += r.packet.k
+        boxes, scores = late_fusion(ego.boxes, ego.box_scores, messages, range_m=self.range_m,
+                                    merge_iou=self.merge_iou)
+        return Fused(boxes, scores, items)
+
+
+class CoCMTFusion:
+    """CoCMT with a given packet layout; the ego fuses every query that arrived."""
+
+    def __init__(self, model: CoCMT, codec_cfg: CodecConfig, *, layout: str, k_max: int,
+                 name: str):
+        self.model, self.codec, self.layout, self.name = model, codec_cfg, layout, name
+        self.k_max = min(k_max, model.config.fusion_queries)
+
+    def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
+              budget_bits: float, message_id: int) -> Offered:
+        width = agent.queries.shape[1]
+        k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
+        k, precision, bits = wire.fit_k(budget_bits, k_max, precisions=self.codec.precisions,
+                                         kind=self.codec.query_kind, width=width, layout=self.layout,
+                                         mtu_bytes=self.codec.mtu_bytes)
+        if bits == 0 or k == 0:
+            return NOTHING
+        if self.codec.query_boxes:
+            boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
+        else:
+            boxes = agent.centres[:k]                    # the paper's message
+        packet = wire.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
+                                   boxes, agent.scores[:k], precision)
+        fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
+                                   layout=self.layout, message_id=message_id)
+        return Offered(fragments, 8 * sum(map(len, fragments)), k, precision)
+
+    @torch.no_grad()
+    def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
+        ego = frame.agents[0]
+        n = self.model.config.fusion_queries
+        own = QueryMessage(torch.from_numpy(ego.queries[:n]), torch.from_numpy(ego.centres[:n]),
+                           torch.from_numpy(ego.scores[:n]), ego.pose, agent_id=0, frame=frame.frame,
+                           codes=torch.from_numpy(ego.codes[:n]))
+        messages, items = [], 0
+        for agent_id in sorted(received):
+            packets = [r.packet for r in received[agent_id]
+                       if r.packet is not None and isinstance(r.packet, wire.QueryPacket)]
+            if not packets:
+                continue
+            p = packets[0]
+            queries = np.concatenate([q.queries for q in packets]).astype(np.float32)
+            boxes = torch.from_numpy(np.concatenate([q.boxes for q in packets]).astype(np.float32))
+            scores = np.concatenate([q.scores for q in packets]).astype(np.float32)
+            codes = boxes_to_codes(boxes) if boxes.shape[1] == 7 else None   # centres only: None
+            messages.append(QueryMessage(torch.from_numpy(queries), boxes[:, :3].contiguous(),
+                                         torch.from_numpy(scores), p.pose, agent_id=agent_id,
+                                         frame=frame.frame, codes=codes))
+            items += len(scores)
+        messages = messages[: self.model.config.max_agents - 1]
+        boxes, scores = self.model.boxes(self.model.fuse(own, messages))
+        return Fused(boxes, scores, items)
+
+
+def without_own_box(fused: Fused, frame: FramePerception) -> Fused:
+    """The ego's report: ``fused`` less the boxes on its own footprint, which CAVs that
+    see the ego send back to it (``evaluation.drop_self``)."""
+    boxes, scores = drop_own_box(fused.boxes, fused.scores, frame.own_box)
+    return Fused(boxes, scores, fused.items_fused)
+
+
+def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, *, k_max: int,
+                  range_m: float) -> list[Method]:
+    """The methods of a run, in the order given."""
+    makers = {
+        "no_fusion": lambda: NoFusion(range_m),
+        "late": lambda: LateFusion(codec_cfg, range_m),
+        "late_merged": lambda: LateFusion(codec_cfg, range_m, name="late_merged",
+                                          merge_iou=model.config.merge_iou or DEFAULT_MERGE_IOU),
+        "cocmt": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout, k_max=k_max,
+                                     name="cocmt"),
+        "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,
+                                           name="cocmt_whole"),
+    }
+    return [makers[n]() for n in names]

@@ -1,0 +1,165 @@
+"""Figures of a run and of a sweep (matplotlib, written as PNG)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from cocmt.boxes import corners_bev, transform_boxes  # noqa: E402
+from cosim.core.files import replacing  # noqa: E402
+
+STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", "late fusion"),
+         "late_merged": ("tab:cyan", "v", "late fusion (merged)"),
+         "cocmt": ("tab:red", "o", "CoCMT (per-fragment)"),
+         "cocmt_whole": ("tab:orange", "D", "CoCMT (whole message)")}
+
+
+def _style(name: str) -> tuple[str, str, str]:
+    return STYLE.get(name, ("black", "x", name))
+
+
+def _save(fig, path: Path) -> None:
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_run(result, scenario) -> None:
+    out = result.directory
+    ap_vs_bandwidth(pd.DataFrame([{"method": m, "budget_bits": result.summary["budget_bits"], **v}
+                                  for m, v in result.summary["methods"].items()]),
+                    out / "ap_vs_bandwidth.png",
+                    title=f"{scenario.name}: AP vs bandwidth (budget "
+                          f"{result.summary['budget_bits'] / 1e6:g} Mb)")
+    bits_per_frame(result.links, result.summary["budget_bits"], out / "bits_per_frame.png")
+    if result.bev:
+        bird_eye(result.bev, scenario.agents.comm_range_m, scenario.evaluation.range_m,
+                 out / "bev.png")
+
+
+def ap_vs_bandwidth(points: pd.DataFrame, path: Path, *, title: str) -> None:
+    """AP@0.5 and AP@0.7 of each method at the Mb per message it actually sent."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, key in zip(axes, ("ap50", "ap70")):
+        for method, rows in points.groupby("method", sort=False):
+            colour, marker, label = _style(method)
+            rows = rows.sort_values("mb_sent_per_message")
+            x = np.maximum(rows["mb_sent_per_message"].to_numpy(), 1e-4)  # no fusion sends 0
+            ax.plot(x, rows[key], marker=marker, color=colour, label=label, lw=1.5, ms=7)
+        ax.set_xscale("log")
+        ax.set_xlabel("bits sent per CAV message [Mb] (log; no fusion drawn at 1e-4)")
+        ax.set_ylabel(f"AP@{int(key[2:]) / 100:.1f}")
+        ax.set_ylim(0, 1)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    _save(fig, path)
+
+
+def bits_per_frame(links: pd.DataFrame, budget_bits: float, path: Path) -> None:
+    """Mean bits per CAV message per frame, each method against the budget."""
+    fig, ax = plt.subplots(figsize=(9, 4))
+    if len(links):
+        for method, rows in links[links.fragments > 0].groupby("method", sort=False):
+            colour, _, label = _style(method)
+            per_frame = rows.groupby("frame")[["bits_sent", "bits_delivered"]].mean() / 1e6
+            ax.plot(per_frame.index, per_frame.bits_sent, color=colour, label=f"{label}: sent")
+            ax.plot(per_frame.index, per_frame.bits_delivered, color=colour, ls=":",
+                    label=f"{label}: delivered")
+    ax.axhline(budget_bits / 1e6, color="black", ls="--", lw=1, label="budget")
+    ax.set_xlabel("frame (10 Hz)")
+    ax.set_ylabel("bits per CAV message [Mb]")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("message size per frame against the budget")
+    _save(fig, path)
+
+
+def bird_eye(bev: dict, comm_range_m: float, eval_range_m: float, path: Path,
+             method: str = "cocmt") -> None:
+    """One frame from above, ego frame: ground truth green, CoCMT red, CAVs, the comm-range
+    circle and the buildings."""
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    ego_inv = np.linalg.inv(bev["agents"][0])
+    buildings = bev.get("buildings", np.zeros((0, 7)))
+    for corners in corners_bev(transform_boxes(buildings, ego_inv)) if len(buildings) else []:
+        ax.fill(*corners.T, color="0.85", ec="0.6", lw=0.8)
+    for corners in corners_bev(bev["gt_boxes"]):
+        ax.fill(*corners.T, fill=False, ec="tab:green", lw=1.6)
+    boxes, _ = bev["detections"].get(method, next(iter(bev["detections"].values())))
+    for corners in corners_bev(boxes):
+        ax.fill(*corners.T, fill=False, ec="tab:red", lw=1.0)
+    for i, pose in enumerate(bev["agents"]):
+        x, y = (ego_inv @ pose)[:2, 3]
+        ax.plot(x, y, marker="*" if i == 0 else "P", ms=14, color="black" if i == 0 else "tab:purple")
+    ax.add_patch(plt.Circle((0, 0), comm_range_m, fill=False, ls="--", color="tab:purple"))
+    ax.add_patch(plt.Rectangle((-eval_range_m, -eval_range_m), 2 * eval_range_m, 2 * eval_range_m,
+                               fill=False, ls=":", color="gray"))
+    handles = [plt.Line2D([], [], color="tab:green", label="ground truth"),
+               plt.Line2D([], [], color="tab:red", label=f"{_style(method)[2]}"),
+               plt.Line2D([], [], marker="*", ls="", color="black", ms=12, label="ego"),
+               plt.Line2D([], [], marker="P", ls="", color="tab:purple", ms=10, label="CAV"),
+               plt.Line2D([], [], ls="--", color="tab:purple", label=f"{comm_range_m:g} m comm range"),
+               plt.Line2D([], [], ls=":", color="gray", label="evaluation range"),
+               plt.Rectangle((0, 0), 1, 1, color="0.85", label="building")]
+    ax.legend(handles=handles, loc="upper right", fontsize=8)
+    lim = max(comm_range_m, eval_range_m) * 1.05
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x, ego frame [m]")
+    ax.set_ylabel("y, ego frame [m]")
+    ax.set_title(f"frame {bev['frame']}: {bev['gt_only_cav']} objects only a CAV sees")
+    _save(fig, path)
+
+
+def _families(ax, points: pd.DataFrame, *, x: str, shade: str, key: str, x_scale: float,
+              alpha: tuple[float, float], label) -> None:
+    """One curve per (method, value of ``shade``), ``key`` against ``x``; shade by value."""
+    values = sorted(points[shade].unique())
+    lo, hi = alpha
+    for method, rows in points.groupby("method", sort=False):
+        colour, marker, name = _style(method)
+        for j, value in enumerate(values):
+            r = rows[rows[shade] == value].sort_values(x)
+            ax.plot(r[x] / x_scale, r[key], color=colour, marker=marker,
+                    alpha=lo + (hi - lo) * j / max(1, len(values) - 1), label=label(name, value))
+
+
+def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
+    """AP-vs-bandwidth (one curve per method and loss) and AP-vs-loss (per method and budget)."""
+    paths = []
+    for key in ("ap50", "ap70"):
+        fig, ax = plt.subplots(figsize=(8, 5))
+        _families(ax, points, x="budget_bits", shade="loss", key=key, x_scale=1e6,
+                  alpha=(1.0, 0.4), label=lambda name, loss: f"{name}, loss {loss:g}")
+        ax.set_xscale("log")
+        ax.set_xlabel("bandwidth budget per CAV message [Mb] (log)")
+        ax.set_ylabel(f"AP@{int(key[2:]) / 100:.1f}")
+        ax.set_ylim(0, 1)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=6, ncol=2)
+        ax.set_title(f"AP@{int(key[2:]) / 100:.1f} vs bandwidth (fragment loss rates shaded)")
+        path = out / f"sweep_ap_vs_bandwidth_{key}.png"
+        _save(fig, path)
+        paths.append(path)
+    fig, ax = plt.subplots(figsize=(8, 5))
+    _families(ax, points, x="loss", shade="budget_bits", key="ap50", x_scale=1.0,
+              alpha=(0.4, 1.0), label=lambda name, budget: f"{name}, {budget / 1e6:g} Mb")
+    ax.set_xlabel("fragment loss probability (Bernoulli)")
+    ax.set_ylabel("AP@0.5")
+    ax.set_ylim(0, 1)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    ax.set_title("AP@0.5 vs fragment loss (budgets shaded)")
+    path = out / "sweep_ap_vs_loss.png"
+    _save(fig, path)
+    paths.append(path)
+    return paths

@@ -1,0 +1,343 @@
+"""The frame loop: perception -> per-method packets -> channel -> Zenoh -> fusion -> AP.
+
+Per frame, every method is run on the same perception and the same channel
+realisation (the channel's streams are keyed by seed, frame and link only). The
+CAV slots 1..L-1 of the frame (nearest CAV first) are the transport's agents: each
+publishes its surviving fragments and an end-of-frame marker on its own Zenoh key,
+and the ego fuses exactly what it collected from the session. Results tables hold
+only sim-time quantities, so one seed gives identical tables; wall-clock stage
+times go to a table of their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from cocmt.checkpoint import CheckpointError as ModelCheckpointError
+from cocmt.checkpoint import load_checkpoint
+from cocmt.evaluate import APAccumulator, match_frame
+from cocmt.model import CoCMT, build_model
+from cosim import wire
+from cosim.link.channel import Fate, Offer, Scene, build_channel
+from cosim.core.config import Scenario, to_dict
+from cosim.core.errors import CheckpointError, PacketError
+from cosim.core.files import write_text
+from cosim.sim.methods import Fused, Method, build_methods, without_own_box
+from cosim.scene.perception import FramePerception, Perception, file_hash
+from cosim.sim.agent import spawn
+from cosim.link.transport import build_bus
+
+log = logging.getLogger(__name__)
+
+AGENT_WAIT_S = 120.0  # longest wait for an agent process's frame before it counts as missing
+
+STAGES = ("sumo_s", "lidar_s", "stage1_s", "cache_s", "codec_s", "channel_s", "zenoh_s",
+          "fusion_s", "scoring_s")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    directory: Path
+    summary: dict
+    frames: pd.DataFrame      # one row per (frame, method): deterministic
+    links: pd.DataFrame       # one row per (frame, method, CAV slot): deterministic
+    timings: pd.DataFrame     # one row per frame: wall-clock seconds per stage
+    bev: dict                 # the frame kept for the bird's-eye plot
+    accumulators: dict        # method name -> APAccumulator: runs over several seeds pool these
+
+
+def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
+    """The scenario's checkpoint with its inference-time switches; (model, weights hash)."""
+    path = Path(scenario.model.checkpoint)
+    if not path.is_absolute():
+        path = Path(scenario.source).resolve().parent / path
+    try:
+        checkpoint = load_checkpoint(path)
+    except ModelCheckpointError as exc:
+        raise CheckpointError(f"model.checkpoint: {exc}") from None
+    m = scenario.model
+    changes = {"use_validity_mask": m.use_validity_mask, "use_proximity_mask": m.use_proximity_mask,
+               "use_score_mask": m.use_score_mask,
+               "merge_iou": None if m.merge_iou >= 1.0 else m.merge_iou}  # 1: plain NMS
+    if m.proximity_m is not None:
+        changes["proximity_m"] = m.proximity_m
+    if m.score_threshold is not None:
+        changes["score_threshold"] = m.score_threshold
+    if m.detection_threshold is not None:
+        changes["detection_threshold"] = m.detection_threshold
+    config = dataclasses.replace(checkpoint.config, **changes)
+    model = build_model(config)
+    model.load_state_dict(checkpoint.model.state_dict())  # masks hold no weights
+    model.eval()
+    digest = file_hash(path)
+    return model, digest
+
+
+def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
+        frames: int | None = None, seed: int | None = None, model: CoCMT | None = None,
+        checkpoint_hash: str | None = None, progress: bool = False,
+        use_cache: bool = True, agents: str = "inline") -> RunResult:
+    """Simulate, communicate, fuse and score; writes the run directory ``out``.
+
+    ``agents``: ``"inline"`` simulates the CAVs in this process; ``"spawn"`` starts one
+    ``cosim agent`` process per CAV slot; ``"external"`` waits for agents started
+    elsewhere (``cosim agent``) on the scenario's transport endpoints.
+    """
+    if agents not in ("inline", "spawn", "external"):
+        raise ValueError(f"agents must be inline, spawn or external, got {agents!r}")
+    seed = scenario.seed if seed is None else seed
+    budget = scenario.run.budget_bits if budget_bits is None else budget_bits
+    count = scenario.run.frames if frames is None else frames
+    if model is None:
+        model, checkpoint_hash = load_model(scenario)
+    range_m = scenario.evaluation.range_m
+    methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
+                            k_max=scenario.model.k_max, range_m=range_m)
+    perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
+                            use_cache=use_cache,
+                            stage1_slots=None if agents == "inline" else {0})
+    channel = build_channel(scenario.channel, seed)
+    thresholds = scenario.evaluation.iou_thresholds
+    accumulators = {m.name: APAccumulator(thresholds) for m in methods}
+    frame_rows, link_rows, timing_rows = [], [], []
+    bev: dict = {}
+    slots = list(range(1, scenario.agents.max_agents))
+    bar = _progress(count, progress)
+    processes = []
+    with build_bus(scenario.transport) as bus:
+        if agents == "inline":
+            senders = {s: bus.publisher(s) for s in slots}
+            for sender in senders.values():
+                sender.wait_for_receiver()
+        else:
+            senders = None
+            if agents == "spawn":
+                processes = spawn(scenario, slots, bus.spec, seed=seed, frames=count,
+                                  budget_bits=budget, model=model)
+            alive = bus.receiver.wait_alive(slots, scenario.transport.sender_timeout_s + 60.0)
+            if alive != set(slots):
+                log.warning("agents %s did not join", sorted(set(slots) - alive))
+        try:
+            for fp in perception.frames(count):
+                timings = {k: 0.0 for k in STAGES}
+                timings.update(fp.timings_s)
+                fused_boxes = {}
+                for mi, method in enumerate(methods):
+                    transport_frame = fp.frame * len(methods) + mi
+                    fused, rows = _one_method(fp, method, budget, channel, bus, senders, slots,
+                                              transport_frame, timings)
+                    if scenario.evaluation.drop_self:
+                        fused = without_own_box(fused, fp)
+                    t0 = time.perf_counter()
+                    match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
+                    accumulators[method.name].add_match(match)
+                    timings["scoring_s"] += time.perf_counter() - t0
+                    frame_rows.append({"frame": fp.frame, "time_s": fp.time_s, "method": method.name,
+                                       "agents": len(fp.agents), "budget_bits": budget,
+                                       **_frame_totals(rows), "queries_fused": fused.items_fused,
+                                       "detections": len(fused.scores), "gt": len(fp.gt_boxes),
+                                       "gt_only_cav": int(fp.gt_only_cav.sum()),
+                                       **{f"tp{int(t * 100)}": int(match.tp[t].sum()) for t in thresholds}})
+                    link_rows += rows
+                    fused_boxes[method.name] = (fused.boxes, fused.scores)
+                if not bev or int(fp.gt_only_cav.sum()) > bev["gt_only_cav"]:
+                    bev = {"frame": fp.frame, "gt_only_cav": int(fp.gt_only_cav.sum()),
+                           "gt_boxes": fp.gt_boxes, "detections": fused_boxes,
+                           "agents": [a.pose for a in fp.agents],
+                           "buildings": fp.building_boxes}
+                timing_rows.append({"frame": fp.frame, **timings})
+                bar.update(1)
+        finally:
+            _stop(processes)
+    bar.close()
+    frames_df, links_df = pd.DataFrame(frame_rows), pd.DataFrame(link_rows)
+    summary = _summary(scenario, seed, budget, methods, accumulators, frames_df, links_df,
+                       perception)
+    result = RunResult(Path(out), summary, frames_df, links_df, pd.DataFrame(timing_rows), bev,
+                       accumulators)
+    write_run(result, scenario)
+    return result
+
+
+def _one_method(fp: FramePerception, method: Method, budget: float, channel, bus,
+                senders: dict | None, slots: list[int], transport_frame: int, timings: dict
+                ) -> tuple[Fused, list[dict]]:
+    """One method on one frame. With ``senders`` the CAVs live in this process: the
+    channel decides first and only surviving fragments are published. Without, the
+    CAVs are ``cosim agent`` processes that publish everything they offer; the channel
+    then decides on what crossed Zenoh. Both give the same decisions: the channel is a
+    pure function of the offers, the geometry and the seed."""
+    offered: dict[int, list[bytes]] = {}
+    items: dict[int, tuple[int, str]] = {}
+    if senders is not None:
+        t0 = time.perf_counter()
+        for slot, agent in enumerate(fp.agents[1:], start=1):
+            o = method.offer(agent, slot, fp.frame, fp.time_s, budget,
+                             message_id=transport_frame & 0xFFFFFFFF)
+            offered[slot], items[slot] = o.fragments, (o.items, o.precision)
+        timings["codec_s"] += time.perf_counter() - t0
+        fates = _channel(fp, channel, offered, timings)
+        t0 = time.perf_counter()
+        for slot in slots:
+            keep = np.flatnonzero(fates[slot].fate == Fate.DELIVERED) if slot in offered else []
+            senders[slot].send(transport_frame, [offered[slot][i] for i in keep],
+                               [float(fates[slot].arrival_s[i]) for i in keep])
+        delivery = bus.receiver.collect(transport_frame, slots)
+        timings["zenoh_s"] += time.perf_counter() - t0
+        arrived = {slot: list(delivery.fragments.get(slot, ())) for slot in offered}
+    else:
+        t0 = time.perf_counter()
+        # Agent processes compute their own frame (SUMO, LiDAR, stage 1) before sending,
+        # and their first frame waits on start-up; a crashed agent is noticed through its
+        # liveliness token at once, so a long wait costs nothing in a healthy run.
+        delivery = bus.receiver.collect(transport_frame, slots, timeout_s=AGENT_WAIT_S)
+        timings["zenoh_s"] += time.perf_counter() - t0
+        for slot in range(1, len(fp.agents)):
+            if slot in delivery.missing:
+                continue
+            offered[slot] = list(delivery.fragments.get(slot, ()))
+            held = wire.reassemble(offered[slot], sender=slot)[0]
+            items[slot] = (max([r.k or 0 for r in held], default=0),
+                           next((r.packet.precision for r in held
+                                 if isinstance(r.packet, wire.QueryPacket)), "fp32"))
+        fates = _channel(fp, channel, offered, timings)
+        arrived = {slot: [f for f, fate in zip(offered[slot], fates[slot].fate)
+                          if fate == Fate.DELIVERED] for slot in offered}
+
+    t0 = time.perf_counter()
+    reassembler, malformed = wire.Reassembler(), defaultdict(int)
+    for slot, fragments in arrived.items():
+        for data in fragments:
+            try:
+                reassembler.add(data, slot)
+            except PacketError:
+                malformed[slot] += 1
+    received: dict[int, list[wire.Received]] = defaultdict(list)
+    for r in reassembler.finish():
+        received[r.sender].append(r)
+    timings["codec_s"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    fused = method.fuse(fp, received)
+    timings["fusion_s"] += time.perf_counter() - t0
+
+    rows = []
+    for slot in range(1, len(fp.agents)):
+        missing = slot not in offered
+        fate = fates.get(slot)
+        ok = fate.fate == Fate.DELIVERED if fate is not None else np.zeros(0, bool)
+        latency = (fate.arrival_s[ok] - fp.time_s) * 1e3 if ok.any() else np.array([np.nan])
+        held = sum(len(r.indices) for r in received.get(slot, []) if r.packet is not None)
+        n_items, precision = items.get(slot, (0, "fp32"))
+        fragments = offered.get(slot, [])
+        rows.append({"frame": fp.frame, "method": method.name, "slot": slot,
+                     "vehicle": fp.agents[slot].vehicle_id,
+                     "distance_m": round(fate.link.distance_m, 6) if fate else np.nan,
+                     "condition": fate.link.condition if fate else "",
+                     "items": n_items, "precision": precision,
+                     "bits_sent": 8 * sum(map(len, fragments)), "fragments": len(fragments),
+                     "lost": int((fate.fate == Fate.LOST).sum()) if fate else 0,
+                     "late": int((fate.fate == Fate.LATE).sum()) if fate else 0,
+                     "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
+                     "malformed": malformed.get(slot, 0), "items_held": held,
+                     "latency_ms": float(np.mean(latency)), "missing": missing})
+    return fused, rows
+
+
+def _channel(fp: FramePerception, channel, offered: dict[int, list[bytes]], timings: dict) -> dict:
+    """The channel's decision on every offered fragment, per CAV slot."""
+    t0 = time.perf_counter()
+    ego = fp.agents[0]
+    # The channel keys its random streams and shadowing by sender: use the vehicle's
+    # stable number, not the slot, which changes as CAVs come and go.
+    link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offered}
+    channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
+                            fragment_bits=np.array([8 * len(f) for f in fragments], float),
+                            vehicle=int(fp.agent_vehicles[slot]))
+                      for slot, fragments in offered.items()]
+    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
+                                receiver=vehicle_number(ego.vehicle_id),
+                                receiver_position_m=ego.position_m, offers=channel_offers,
+                                scene=Scene(fp.building_boxes, fp.vehicle_boxes),
+                                receiver_vehicle=int(fp.agent_vehicles[0]))
+    by_link = {o.sender: o for o in outcomes}
+    timings["channel_s"] += time.perf_counter() - t0
+    return {slot: by_link[link_ids[slot]] for slot in offered}
+
+
+def vehicle_number(vehicle_id: str) -> int:
+    """A stable 32-bit number for a SUMO vehicle id (the channel's link key)."""
+    return int.from_bytes(hashlib.blake2b(vehicle_id.encode(), digest_size=4).digest(), "little")
+
+
+def _stop(processes) -> None:
+    """Agents end after their last frame; one that hangs is ended by its PID."""
+    for p in processes:
+        p.join(timeout=30)
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=5)
+
+
+def _frame_totals(rows: list[dict]) -> dict:
+    latencies = [r["latency_ms"] for r in rows if not np.isnan(r["latency_ms"])]
+    totals = {k: int(sum(r[k] for r in rows))
+              for k in ("bits_sent", "bits_delivered", "fragments", "lost", "late")}
+    return {"cavs": len(rows), **totals,
+            "latency_ms": float(np.mean(latencies)) if latencies else np.nan}
+
+
+def _summary(scenario: Scenario, seed: int, budget: float, methods: list[Method],
+             accumulators: dict, frames: pd.DataFrame, links: pd.DataFrame,
+             perception: Perception) -> dict:
+    per_method = {}
+    for m in methods:
+        ap = accumulators[m.name].ap()
+        mine = links[links.method == m.name] if len(links) else links
+        messages = mine[mine.fragments > 0] if len(mine) else mine
+        sent = int(mine.fragments.sum()) if len(mine) else 0
+        per_method[m.name] = {
+            **{f"ap{int(t * 100)}": ap[t] for t in ap},
+            "mb_sent_per_message": float(messages.bits_sent.mean() / 1e6) if len(messages) else 0.0,
+            "mb_delivered_per_message":
+                float(messages.bits_delivered.mean() / 1e6) if len(messages) else 0.0,
+            "items_per_message": float(messages["items"].mean()) if len(messages) else 0.0,
+            "loss_share": float(mine.lost.sum() / sent) if sent else 0.0,
+            "late_share": float(mine.late.sum() / sent) if sent else 0.0,
+            "queries_fused_per_frame":
+                float(frames[frames.method == m.name].queries_fused.mean()) if len(frames) else 0.0,
+        }
+    return {"scenario": scenario.name, "seed": seed, "budget_bits": budget,
+            "frames": int(frames.frame.nunique()) if len(frames) else 0,
+            "perception_cache_hits": perception.cache_hits, "methods": per_method}
+
+
+def write_run(result: RunResult, scenario: Scenario) -> None:
+    """The run directory, every file written atomically."""
+    from cosim.sim.plots import plot_run
+
+    out = result.directory
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "config.yaml", yaml.safe_dump(to_dict(scenario), sort_keys=False))
+    write_text(out / "frames.csv", result.frames.to_csv(index=False))
+    write_text(out / "links.csv", result.links.to_csv(index=False))
+    write_text(out / "timings.csv", result.timings.to_csv(index=False))
+    write_text(out / "summary.json", json.dumps(result.summary, indent=2, allow_nan=True))
+    plot_run(result, scenario)
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", disable=not enabled, desc="run")

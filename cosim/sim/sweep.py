@@ -1,0 +1,141 @@
+"""``cosim sweep``: a grid of budgets x loss rates, each point its own ``cosim run``.
+
+Every point runs as a subprocess (libsumo allows one simulation per process and
+Zenoh does not survive fork), on a local process pool or a Dask cluster. A point's
+summary rows are appended to ``results.csv`` atomically (rewrite + rename under a
+lock) as soon as it finishes, so a killed sweep loses no finished point and a rerun
+skips them. Points after the first reuse the perception cache: only codec, channel,
+transport and fusion run again.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import itertools
+import json
+import logging
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import pandas as pd
+
+from cosim.core.errors import CosimError
+from cosim.core.files import write_text
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Point:
+    budget: str        # as the user wrote it, e.g. "0.5Mb"
+    loss: float
+
+    @property
+    def name(self) -> str:
+        return f"bw{self.budget}-loss{self.loss:g}"
+
+
+def grid(budgets: Sequence[str], losses: Sequence[float]) -> list[Point]:
+    return [Point(b, l) for b, l in itertools.product(budgets, losses)]
+
+
+def run_point(scenario: str, point: Point, out: str, extra: Sequence[str]) -> dict:
+    """One sweep point in a fresh interpreter; returns its summary (raises on failure)."""
+    directory = Path(out) / "points" / point.name
+    argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
+            "--loss", str(point.loss), "--out", str(directory), "--quiet", *extra]
+    done = subprocess.run(argv, capture_output=True, text=True)
+    if done.returncode != 0:
+        lines = (done.stderr or done.stdout).strip().splitlines()
+        raise CosimError(f"sweep point {point.name} failed: {lines[-1] if lines else done.returncode}")
+    return json.loads((directory / "summary.json").read_text())
+
+
+def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: Path, *,
+          workers: int = 1, executor: str = "local", extra: Sequence[str] = (),
+          on_point: Callable[[Point], None] | None = None) -> pd.DataFrame:
+    """Run every point not yet in ``out/results.csv``; returns all rows."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    points = grid(budgets, losses)
+    todo = [p for p in points if p.name not in done_points(out)]
+    log.info("%d of %d points to run", len(todo), len(points))
+    if todo:
+        # The first point fills the perception cache; the others then only re-run the
+        # bandwidth-dependent part.
+        first, rest = todo[0], todo[1:]
+        _record(out, first, run_point(scenario, first, str(out), extra))
+        if on_point:
+            on_point(first)
+        with _executor(executor, workers) as pool:
+            futures = {pool.submit(run_point, scenario, p, str(out), list(extra)): p for p in rest}
+            for future in as_completed(futures):
+                point = futures[future]
+                _record(out, point, future.result())
+                if on_point:
+                    on_point(point)
+    results = load_results(out)
+    from cosim.sim.plots import sweep_curves
+
+    sweep_curves(results, out)
+    return results
+
+
+def done_points(out: Path) -> set[str]:
+    results = out / "results.csv"
+    if not results.exists():
+        return set()
+    return set(pd.read_csv(results)["point"])
+
+
+def load_results(out: Path) -> pd.DataFrame:
+    return pd.read_csv(out / "results.csv")
+
+
+def _record(out: Path, point: Point, summary: dict) -> None:
+    rows = [{"point": point.name, "budget": point.budget, "budget_bits": summary["budget_bits"],
+             "loss": point.loss, "frames": summary["frames"], "method": method, **values}
+            for method, values in summary["methods"].items()]
+    with _lock(out / ".results.lock"):
+        path = out / "results.csv"
+        old = pd.read_csv(path) if path.exists() else pd.DataFrame()
+        new = pd.concat([old, pd.DataFrame(rows)], ignore_index=True)
+        write_text(path, new.to_csv(index=False))
+
+
+@contextmanager
+def _lock(path: Path):
+    with open(path, "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+@contextmanager
+def _executor(kind: str, workers: int):
+    if kind == "local":
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            yield pool
+        return
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise CosimError("--executor dask needs the dask extra: pip install 'cosim[dask]'") from None
+    address = os.environ.get("DASK_SCHEDULER_ADDRESS")
+    if address:
+        with Client(address) as client:
+            yield client.get_executor()
+        return
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None, host="127.0.0.1") as cluster, Client(cluster) as client:
+        executor: Executor = client.get_executor()
+        yield executor

@@ -1,0 +1,242 @@
+"""Reassembly: the packets of many messages, in any order, with duplicates and gaps.
+
+The byte layouts live in cosim/wire/codec.py; this module only keeps what arrived of each
+message and, in ``finish``, hands over what the ego can fuse: every compact fragment
+that passed its checks (``per_fragment``), or a whole message when every chunk came
+(``whole_message``), or an unfragmented record (``message``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from cosim.wire.codec import (Header, Packet, _as_view, body_arrays, body_of, decode_record,
+                         packet_of, packet_type, read_chunk, read_header)
+from cosim.core.errors import PacketError
+
+
+@dataclass(frozen=True, eq=False)
+class Received:
+    """What the ego holds of one message after a frame's fragments arrived.
+
+    ``packet`` is None when nothing of it can be fused (a whole message with a chunk
+    missing, or bytes that failed their checks: ``error`` says which). ``indices``
+    (n,) gives each held item's position in the sender's message, so the ego knows
+    which of the sender's top-k it holds. ``k`` and ``expected`` (fragments the
+    sender sent) are None where the arrived bytes do not tell. ``rejected`` counts
+    fragments whose header and check value passed but whose values did not (NaN, a
+    score outside [0, 1]): dropped here, not in ``add``. ``message_id`` is the
+    sender's id modulo 65,536 for ``per_fragment`` messages (what a compact fragment
+    carries), the full id otherwise.
+    """
+
+    sender: int
+    message_id: int
+    layout: Literal["per_fragment", "whole_message", "message"]
+    packet: Packet | None
+    indices: np.ndarray
+    k: int | None
+    fragments: int
+    expected: int | None
+    duplicates: int
+    rejected: int = 0
+    error: str | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.packet is not None and self.k == len(self.indices)
+
+
+class _Chunks:
+    def __init__(self, count: int):
+        self.count = count
+        self.parts: dict[int, bytes] = {}
+        self.bytes = 0
+        self.duplicates = 0
+
+
+class _Pieces:
+    def __init__(self, header: Header):
+        self.header = header
+        self.held = bytearray(header.k)                  # 1 at item positions received
+        self.records: dict[int, tuple[Header, memoryview]] = {}
+        self.duplicates = 0
+
+
+_NO_ITEMS = np.zeros(0, dtype=np.int64)
+
+
+class Reassembler:
+    """Collects the packets of many messages in any order, with duplicates and gaps.
+
+    Messages are told apart by (sender, message id); ``sender`` comes from the
+    transport (the key a packet arrived on). ``add`` raises PacketError for a packet
+    that is malformed or contradicts what already arrived of its message, and keeps
+    what it had; ``finish`` decodes and hands over every open message and starts
+    afresh. Memory is bounded by the limits, never by a length field in the input.
+    """
+
+    def __init__(self, *, max_items: int = 1024, max_width: int = 1024,
+                 max_messages: int = 1024, max_fragments: int = 4096,
+                 max_message_bytes: int = 8_000_000):
+        self.max_items = max_items
+        self.max_width = max_width
+        self.max_messages = max_messages
+        self.max_fragments = max_fragments
+        self.max_message_bytes = max_message_bytes
+        self._open: dict[tuple[int, int], _Chunks | _Pieces | tuple[Header, memoryview]] = {}
+
+    def add(self, data: bytes | bytearray | memoryview, sender: int = 0) -> None:
+        view = _as_view(data)
+        if packet_type(view) == "chunk":
+            self._add_chunk(view, sender)
+        else:
+            view = _as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
+            self._add_record(read_header(view, max_items=self.max_items,
+                                         max_width=self.max_width), view, sender)
+
+    def _slot(self, key: tuple[int, int]) -> None:
+        if key not in self._open and len(self._open) >= self.max_messages:
+            raise PacketError(f"more than {self.max_messages} messages open at once")
+
+    def _add_chunk(self, view: memoryview, sender: int) -> None:
+        mid, index, count, part = read_chunk(view)
+        if count > self.max_fragments:
+            raise PacketError(f"a message of {count} chunks exceeds {self.max_fragments}")
+        key = (sender, mid)
+        self._slot(key)
+        state = self._open.setdefault(key, _Chunks(count))
+        if not isinstance(state, _Chunks) or state.count != count:
+            raise PacketError(f"chunk {index}/{count} contradicts message {mid} of sender "
+                              f"{sender}")
+        if index in state.parts:
+            if state.parts[index] != part:
+                raise PacketError(f"chunk {index} of message {mid} arrived twice, different")
+            state.duplicates += 1
+            return
+        if state.bytes + len(part) > self.max_message_bytes:
+            raise PacketError(f"message {mid} grows past {self.max_message_bytes} B")
+        state.parts[index] = part
+        state.bytes += len(part)
+
+    def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
+        key = (sender, header.message_id)
+        self._slot(key)
+        known = self._open.get(key)
+        if header.is_message:
+            if known is None:
+                self._open[key] = (header, view)
+            elif not (isinstance(known, tuple) and known[1] == view):
+                raise PacketError(f"message {header.message_id} of sender {sender} arrived "
+                                  f"twice, different")
+            return
+        state = known if known is not None else self._open.setdefault(key, _Pieces(header))
+        if not isinstance(state, _Pieces) or state.header.context != header.context:
+            raise PacketError(f"fragment of message {header.message_id} contradicts its "
+                              f"earlier fragments")
+        if header.first in state.records and state.records[header.first][0].n == header.n:
+            state.duplicates += 1
+            return
+        first, stop = header.first, header.first + header.n
+        if any(state.held[first:stop]):
+            raise PacketError(f"fragment items [{first}, {stop}) overlap items already held")
+        state.held[first:stop] = b"\x01" * header.n
+        state.records[header.first] = (header, view)
+
+    def finish(self) -> list[Received]:
+        """Every open message, ordered by (sender, message id); the reassembler empties."""
+        out = [self._result(key, state) for key, state in sorted(self._open.items(),
+                                                                  key=lambda kv: kv[0])]
+        self._open.clear()
+        return out
+
+    def _result(self, key: tuple[int, int], state) -> Received:
+        sender, mid = key
+        if isinstance(state, tuple):
+            try:
+                header, packet = decode_record(state[1], max_items=self.max_items,
+                                               max_width=self.max_width)
+            except PacketError as exc:
+                return Received(sender, mid, "message", None, _NO_ITEMS, state[0].k, 1, 1, 0,
+                                1, str(exc))
+            return Received(sender, mid, "message", packet, np.arange(header.k), header.k, 1, 1, 0)
+        if isinstance(state, _Chunks):
+            return self._whole(sender, mid, state)
+        return self._pieces(sender, mid, state)
+
+    def _whole(self, sender: int, mid: int, state: _Chunks) -> Received:
+        got = len(state.parts)
+        if got < state.count:
+            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
+                            state.count, state.duplicates)
+        blob = b"".join(state.parts[i] for i in range(state.count))
+        try:
+            header, packet = decode_record(blob, max_items=self.max_items,
+                                           max_width=self.max_width)
+            if not header.is_message or header.message_id != mid:
+                raise PacketError("the chunks do not carry their message")
+        except PacketError as exc:
+            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
+                            state.count, state.duplicates, 0, str(exc))
+        return Received(sender, mid, "whole_message", packet, np.arange(header.k), header.k,
+                        got, state.count, state.duplicates)
+
+    def _pieces(self, sender: int, mid: int, state: _Pieces) -> Received:
+        records = [state.records[first] for first in sorted(state.records)]
+        try:
+            arrays = _joined(records)
+            kept = records
+            rejected = 0
+        except PacketError:          # some record's values are bad: find and drop it
+            kept = []
+            for header, view in records:
+                try:
+                    body_arrays(header, [body_of(header, view)])
+                    kept.append((header, view))
+                except PacketError:
+                    pass
+            rejected = len(records) - len(kept)
+            if not kept:
+                return Received(sender, mid, "per_fragment", None, _NO_ITEMS, state.header.k,
+                                len(records), None, state.duplicates, rejected,
+                                "no fragment passed its checks")
+            try:
+                arrays = _joined(kept)
+            except PacketError as exc:     # cannot happen: every check is per item
+                return Received(sender, mid, "per_fragment", None, _NO_ITEMS, state.header.k,
+                                len(records), None, state.duplicates, rejected, str(exc))
+        indices = np.concatenate([np.arange(h.first, h.first + h.n) for h, _ in kept])
+        return Received(sender, mid, "per_fragment", packet_of(state.header, arrays), indices,
+                        state.header.k, len(records), None, state.duplicates, rejected)
+
+
+def _joined(records: list[tuple[Header, memoryview]]) -> list[np.ndarray]:
+    """Item arrays of a message's records in rank order: runs of equal n stack at once."""
+    parts: list[list[np.ndarray]] = []
+    start = 0
+    while start < len(records):
+        stop = start
+        n = records[start][0].n
+        while stop < len(records) and records[stop][0].n == n:
+            stop += 1
+        header = records[start][0]
+        parts.append(body_arrays(header, [body_of(h, v) for h, v in records[start:stop]]))
+        start = stop
+    if len(parts) == 1:
+        return parts[0]
+    return [np.concatenate(column) for column in zip(*parts)]
+
+
+def reassemble(packets, *, sender: int = 0, **limits) -> tuple[list[Received], int]:
+    """Reassemble one sender's packets; returns (messages, packets rejected as malformed)."""
+    reassembler = Reassembler(**limits)
+    rejected = 0
+    for data in packets:
+        try:
+            reassembler.add(data, sender)
+        except PacketError:
+            rejected += 1
+    return reassembler.finish(), rejected

@@ -1,0 +1,61 @@
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cosim.cli import main
+from cosim.core.config import load_scenario
+from cosim.learn.dataset import export, load_frame
+from cosim.scene.world import invert_pose, transform_boxes
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+SMALL = {"lidar.beams": 8, "traffic.warmup": "30s"}  # a fast scan; same scene
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    return export(load_scenario(SCENARIO, SMALL), out, frames=6, seed=5), out
+
+
+@pytest.mark.sumo
+def test_layout_and_index_agree(dataset):
+    summary, out = dataset
+    index = pd.read_csv(out / "index.csv")
+    assert len(index) == summary.frames == 6
+    for row in index.itertuples():
+        arrays = load_frame(out / row.file)
+        agents = len(arrays["agent_ids"])
+        assert agents == row.agents >= 1
+        assert arrays["poses"].shape == (agents, 4, 4)
+        assert arrays["gt_boxes"].shape == (row.gt, 7)
+        assert arrays["gt_points"].shape == (row.gt, agents)
+        assert sum(len(arrays[f"points_{a}"]) for a in range(agents)) == row.points
+        assert arrays["points_0"].dtype == np.float32 and arrays["points_0"].shape[1] == 4
+        # Ground truth is the world's vehicles moved into the ego sensor frame.
+        world = transform_boxes(arrays["world_boxes"], invert_pose(arrays["poses"][0]))
+        ids = list(arrays["world_ids"])
+        for gid, box in zip(arrays["gt_ids"], arrays["gt_boxes"]):
+            np.testing.assert_allclose(box, world[ids.index(gid)], atol=1e-9)
+        assert arrays["agent_ids"][0] not in set(arrays["gt_ids"])
+
+
+@pytest.mark.sumo
+def test_same_seed_writes_identical_arrays(dataset, tmp_path):
+    _, out = dataset
+    export(load_scenario(SCENARIO, SMALL), tmp_path, frames=2, seed=5)
+    for name in ("frames/000000.npz", "frames/000001.npz"):
+        a, b = load_frame(out / name), load_frame(tmp_path / name)
+        assert a.keys() == b.keys()
+        for key in a:
+            assert np.array_equal(a[key], b[key]), key
+
+
+@pytest.mark.sumo
+def test_cli_writes_a_dataset(tmp_path, capsys):
+    code = main(["dataset", str(SCENARIO), "--frames", "2", "--out", str(tmp_path), "--quiet",
+                 "--set", "lidar.beams=4"])
+    assert code == 0
+    assert "wrote 2 frames" in capsys.readouterr().out
+    assert len(pd.read_csv(tmp_path / "index.csv")) == 2

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from cosim.learn.frames import agent_targets, flip_frame, stage1_sample, stage2_sample
+from cosim.scene.world import pose_matrix, transform_points
+
+
+def _frame():
+    rng = np.random.default_rng(0)
+    poses = np.stack([pose_matrix(5.0, -2.0, 1.8, 0.3), pose_matrix(30.0, 10.0, 1.8, 2.0)])
+    world_boxes = np.array([[5.0, -2.0, 0.75, 4.6, 1.8, 1.5, 0.3],
+                            [30.0, 10.0, 0.75, 4.6, 1.8, 1.5, 2.0],
+                            [15.0, 3.0, 0.75, 4.6, 1.8, 1.5, -1.0],
+                            [80.0, 3.0, 0.75, 4.6, 1.8, 1.5, 0.0]])
+    pts = [rng.normal(size=(50, 4)).astype(np.float32) for _ in range(2)]
+    labels = [np.array([2] * 10 + [-1] * 40, np.int32), np.array([2] * 3 + [0] * 5 + [-2] * 42, np.int32)]
+    ego_inv = np.linalg.inv(poses[0])
+    gt = world_boxes[1:3].copy()
+    gt[:, :3] = transform_points(gt[:, :3], ego_inv)[:, :3]
+    gt[:, 6] -= 0.3
+    return {"points_0": pts[0], "points_1": pts[1], "labels_0": labels[0], "labels_1": labels[1],
+            "poses": poses, "agent_ids": np.array(["a", "b"]), "gt_boxes": gt,
+            "gt_points": np.array([[0, 0], [10, 3]], np.int32), "world_boxes": world_boxes,
+            "world_ids": np.array(["a", "b", "c", "d"]), "world_classes": np.array(["car"] * 4)}
+
+
+def test_agent_targets_are_the_vehicles_it_hit_in_its_frame():
+    frame = _frame()
+    boxes = agent_targets(frame, 1, 51.2)
+    assert len(boxes) == 2  # vehicle 2 (3 points) and the ego vehicle 0 (5 points)
+    world = transform_points(boxes[:, :3], frame["poses"][1])
+    np.testing.assert_allclose(sorted(world[:, 0]), [5.0, 15.0], atol=1e-9)
+    assert len(agent_targets(frame, 1, 51.2, min_points=4)) == 1
+
+
+def test_flip_keeps_every_agent_consistent_with_the_mirrored_world():
+    frame = _frame()
+    flipped = flip_frame(frame)
+    ego = frame["poses"][0]
+    mirror = ego @ np.diag([1.0, -1, 1, 1]) @ np.linalg.inv(ego)
+    for a in range(2):
+        before = transform_points(frame[f"points_{a}"][:, :3].astype(np.float64), frame["poses"][a])
+        after = transform_points(flipped[f"points_{a}"][:, :3].astype(np.float64), flipped["poses"][a])
+        np.testing.assert_allclose(after[:, :3], transform_points(before[:, :3], mirror)[:, :3], atol=1e-4)
+        assert np.linalg.det(flipped["poses"][a][:3, :3]) == pytest.approx(1.0)
+    # The ego-frame ground truth equals the mirrored world boxes seen from the new ego pose.
+    np.testing.assert_allclose(flipped["gt_boxes"][:, 1], -frame["gt_boxes"][:, 1])
+    heading = np.array([np.cos(flipped["world_boxes"][2, 6]), np.sin(flipped["world_boxes"][2, 6])])
+    original = np.array([np.cos(-1.0), np.sin(-1.0), 0.0])
+    np.testing.assert_allclose(heading, (mirror[:3, :3] @ original)[:2], atol=1e-9)
+
+
+def test_stage1_augmentation_moves_points_and_boxes_together():
+    frame = _frame()
+    plain_pts, plain_boxes = stage1_sample(frame, 0, 51.2, None)
+    pts, boxes = stage1_sample(frame, 0, 51.2, np.random.default_rng(3))
+    assert len(boxes) == len(plain_boxes) == 1
+    # Distances from the sensor scale the same way for points and box centres.
+    ratio_pts = np.linalg.norm(pts[:, :3], axis=1) / np.linalg.norm(plain_pts[:, :3], axis=1)
+    ratio_box = np.linalg.norm(boxes[0, :3]) / np.linalg.norm(plain_boxes[0, :3])
+    np.testing.assert_allclose(ratio_pts, ratio_box, rtol=1e-5)
+    assert boxes[0, 3] / plain_boxes[0, 3] == pytest.approx(ratio_box)
+
+
+def test_stage2_targets_union_of_what_agents_saw():
+    frame = _frame()
+    seen = stage2_sample(frame, 51.2, 5)
+    assert len(seen.clouds) == 2 and len(seen.targets) == 1
+    assert len(stage2_sample(frame, 51.2, 5, targets="all").targets) == 2
+    assert len(stage2_sample(frame, 51.2, 1).clouds) == 1
+
+
+def test_stage2_own_box_is_the_ego_vehicle_in_its_frame_flipped_or_not():
+    frame = _frame()
+    own = stage2_sample(frame, 51.2, 5).own_box
+    np.testing.assert_allclose(own[:2], [0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(own[3:6], [4.6, 1.8, 1.5])
+    assert own[6] == pytest.approx(0.0, abs=1e-9)
+    assert own[2] == pytest.approx(0.75 - 1.8)        # the box centre below the sensor
+    frame["world_ids"] = np.array(["c", "b", "a", "d"])  # the ego is now vehicle 2
+    assert stage2_sample(frame, 51.2, 5).own_box[0] == pytest.approx(
+        transform_points(frame["world_boxes"][2:3, :3], np.linalg.inv(frame["poses"][0]))[0, 0])
+    frame = _frame()
+    frame["world_boxes"][0, 6] += 0.2                  # the body yawed against the sensor
+    flipped = stage2_sample(flip_frame(frame), 51.2, 5).own_box
+    assert stage2_sample(frame, 51.2, 5).own_box[6] == pytest.approx(0.2)
+    assert flipped[6] == pytest.approx(-0.2) and flipped[1] == pytest.approx(0.0, abs=1e-9)

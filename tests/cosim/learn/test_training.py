@@ -1,0 +1,246 @@
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from cocmt.checkpoint import load_checkpoint
+from cosim.core.config import load_scenario
+from cosim.learn.dataset import export
+from cosim.core.errors import CheckpointError
+from cosim.learn.training import TrainConfig, lr_factor, train
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+TINY = {"preset": "tiny", "max_agents": 5, "fusion_queries": 12, "range_xy_m": 25.6}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train-data")
+    export(load_scenario(SCENARIO, {"lidar.beams": 8, "traffic.warmup": "30s"}), out, frames=6, seed=1)
+    return out
+
+
+def _cfg(**kw):
+    base = dict(stage=1, steps=4, batch=2, warmup_steps=1, val_every=0, model=TINY, seed=3)
+    if kw.get("stage") == 2:
+        base["model"] = {}  # stage 2 takes its sizes from --init; settings here add weights
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_warmup_then_cosine():
+    cfg = TrainConfig(steps=100, warmup_steps=10)
+    assert lr_factor(0, cfg) == pytest.approx(0.1)
+    assert lr_factor(9, cfg) == pytest.approx(1.0)
+    assert lr_factor(55, cfg) == pytest.approx(0.5)
+    assert lr_factor(100, cfg) == pytest.approx(0.0)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_resume_continues_exactly(data, tmp_path):
+    straight = train(_cfg(), [data], tmp_path / "a")
+    train(_cfg(), [data], tmp_path / "b", stop_after_s=0.0)          # stops after one step
+    log = pd.read_csv(tmp_path / "b" / "log.csv")
+    assert list(log.step) == [1] and not (tmp_path / "b" / "model.pt").exists()
+    resumed = train(_cfg(), [data], tmp_path / "b", resume=True)
+    a, b = load_checkpoint(straight).model.state_dict(), load_checkpoint(resumed).model.state_dict()
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert list(pd.read_csv(tmp_path / "b" / "log.csv").step) == [1, 2, 3, 4]
+    meta = load_checkpoint(resumed).metadata
+    assert meta["steps"] == 4 and meta["data"]["frames"] == 6 and meta["data"]["samples_seen"] == 8
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_trains_fusion_only_from_stage1(data, tmp_path):
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    stage2 = train(_cfg(stage=2, steps=3, val_every=3, val_frames=2), [data], tmp_path / "s2",
+                   init=stage1, val=[data])
+    before, after = load_checkpoint(stage1).model, load_checkpoint(stage2).model
+    det_b, det_a = before.detector.state_dict(), after.detector.state_dict()
+    assert all(torch.equal(det_b[k], det_a[k]) for k in det_b)          # frozen detector
+    fus_b, fus_a = before.fusion.state_dict(), after.fusion.state_dict()
+    assert any(not torch.equal(fus_b[k], fus_a[k]) for k in fus_b)      # fusion learned
+    log = pd.read_csv(tmp_path / "s2" / "log.csv")
+    assert {"single", "val_ap50"} <= set(log.columns) and log.val_ap50.notna().sum() == 1
+
+
+def test_bad_state_and_missing_init_are_clear_errors(data, tmp_path):
+    (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="cannot resume"):
+        train(_cfg(), [data], tmp_path, resume=True)
+    with pytest.raises(Exception, match="--init"):
+        train(_cfg(stage=2), [data], tmp_path / "x")
+
+
+def test_detector_head_warm_start_puts_fused_boxes_on_the_stage1_centres():
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.learn.training import copy_detector_head
+
+    model = build_model(ModelConfig.tiny(), 4).eval()
+    with torch.no_grad():  # a trained-looking head: non-zero centre offsets to be dropped
+        for p in model.detector.heads[-1].parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+    copy_detector_head(model)
+    source = model.detector.heads[-1].state_dict()
+    for head in model.fusion.eqformer.heads:
+        for key, value in head.state_dict().items():
+            if key.startswith(("center.2", "height.2")):
+                assert not value.any(), key
+            else:
+                assert torch.equal(value, source[key]), key
+    rng = np.random.default_rng(0)
+    cloud = (rng.random((400, 4)) * [20, 20, 3, 1] - [10, 10, 2.5, 0]).astype(np.float32)
+    with torch.no_grad():
+        det = model.detect([cloud])
+        msg = model.message(det, 0, pose=np.eye(4), agent_id=0, frame=0, k=6)
+        fused = model.fuse(msg)
+    got = fused.layer_codes[:, 0, fused.valid[0], :3]           # (layers, 6, 3)
+    assert torch.allclose(got, msg.centres.expand_as(got), atol=1e-3)
+
+
+def test_an_unknown_cohead_init_and_quality_assign_in_stage_1_are_clear_errors():
+    from cosim.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cohead_init"):
+        TrainConfig(cohead_init="ego")
+    with pytest.raises(ConfigError, match="quality_assign: only stage 2"):
+        TrainConfig(stage=1, quality_assign=True)
+    with pytest.raises(ConfigError, match="bag_assign: only stage 2"):
+        TrainConfig(stage=1, bag_assign=True)
+    with pytest.raises(ConfigError, match="exclude each other"):
+        TrainConfig(stage=2, bag_assign=True, quality_assign=True)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_log_keeps_one_header_when_validation_rows_come_later(data, tmp_path):
+    cfg = _cfg(steps=3, val_every=3, val_frames=1)
+    train(cfg, [data], tmp_path, val=[data], stop_after_s=0.0)      # step 1: no validation yet
+    train(cfg, [data], tmp_path, val=[data], resume=True)           # steps 2-3, validation at 3
+    log = pd.read_csv(tmp_path / "log.csv")
+    assert list(log.step) == [1, 2, 3]
+    assert log.val_ap30.isna().tolist() == [True, True, False]
+    assert log.loss.notna().all()
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_detector_cache_changes_nothing_but_time(data, tmp_path):
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    runs = {flag: train(_cfg(stage=2, steps=9, cache_detector=flag), [data], tmp_path / f"s2-{flag}",
+                        init=stage1) for flag in (True, False)}   # 3 passes over 6 frames
+    a, b = (load_checkpoint(runs[f]).model.state_dict() for f in (True, False))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    logs = [pd.read_csv(tmp_path / f"s2-{f}" / "log.csv") for f in (True, False)]
+    assert logs[0].loss.tolist() == logs[1].loss.tolist()
+
+
+def test_cav_messages_carry_cav_k_queries_and_the_ego_keeps_all_its_slots(data):
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _stage2_detections
+
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store = FrameStore([data])
+    for cav_k, want in ((0, 12), (5, 5), (40, 12)):
+        sample = _stage2_detections(model, store, (0, False), _cfg(stage=2, cav_k=cav_k))
+        assert len(sample.messages) >= 2
+        assert [m.k for m in sample.messages] == [12] + [want] * (len(sample.messages) - 1)
+        # every message carries its queries' boxes, as the wire format sends them
+        assert all(m.codes is not None and m.codes.shape == (m.k, 8) for m in sample.messages)
+    paper = _stage2_detections(model, store, (0, False), _cfg(stage=2, cav_boxes=False))
+    assert paper.messages[0].codes is not None                 # the ego knows its own boxes
+    assert all(m.codes is None for m in paper.messages[1:])     # the paper's message: centres
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_refine_only_extends_a_trained_detector_and_trains_the_refiner_alone(data, tmp_path):
+    from cosim.core.errors import ConfigError
+
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    refined = train(_cfg(refine_only=True, steps=3, model={"refine_points": 8}), [data], tmp_path / "r",
+                    init=stage1)
+    before, after = load_checkpoint(stage1).model, load_checkpoint(refined).model
+    assert before.detector.refiner is None and after.config.refine_points == 8
+    old, new = before.state_dict(), after.state_dict()
+    assert all(torch.equal(old[k], new[k]) for k in old)                 # every trained weight kept
+    added = {k: v for k, v in new.items() if k not in old}
+    assert added and all(k.startswith("detector.refiner.") for k in added)
+    start = train(_cfg(refine_only=True, steps=1, lr=0.0, model={"refine_points": 8}), [data],
+                  tmp_path / "r0", init=stage1)                         # lr 0: the starting weights
+    start_state = load_checkpoint(start).model.state_dict()
+    assert any(not torch.equal(start_state[k], added[k]) for k in added)  # the refiner learned
+    with pytest.raises(ConfigError, match="change trained weights"):
+        train(_cfg(refine_only=True, model={"refine_points": 8, "head_hidden": 8}), [data],
+              tmp_path / "bad", init=stage1)
+    with pytest.raises(ConfigError, match="point refiner"):
+        train(_cfg(refine_only=True), [data], tmp_path / "none")
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_with_residual_coheads_extends_a_model_and_keeps_the_prior_head_fixed(data, tmp_path):
+    from cosim.core.errors import ConfigError
+
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    stage2 = train(_cfg(stage=2, steps=3, model={"cohead_residual": True}), [data], tmp_path / "s2",
+                   init=stage1)
+    before, after = load_checkpoint(stage1).model, load_checkpoint(stage2).model
+    assert after.config.cohead_residual and not before.config.cohead_residual
+    head = after.detector.last_head.state_dict()
+    prior = after.fusion.prior.state_dict()
+    assert all(torch.equal(head[k], prior[k]) for k in head)           # the sender's head, fixed
+    det_b, det_a = before.detector.state_dict(), after.detector.state_dict()
+    assert all(torch.equal(det_b[k], det_a[k]) for k in det_b)
+    size = after.fusion.eqformer.heads[-1].size[-1].weight
+    assert size.abs().sum() > 0                                          # residuals learned from 0
+    with pytest.raises(ConfigError, match="change trained weights"):
+        train(_cfg(stage=2, model={"cohead_residual": True, "head_hidden": 8}), [data],
+              tmp_path / "bad", init=stage1)
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_reg_weight_scales_the_box_term_of_the_logged_loss(data, tmp_path):
+    logs = {}
+    for w in (0.25, 1.0):
+        train(_cfg(steps=1, lr=0.0, reg_weight=w), [data], tmp_path / str(w))
+        logs[w] = pd.read_csv(tmp_path / str(w) / "log.csv").iloc[0]
+    a, b = logs[0.25], logs[1.0]
+    assert a.reg == pytest.approx(b.reg) and a.cls == pytest.approx(b.cls)   # same step
+    assert b.loss > a.loss
+
+
+def test_own_box_target_adds_the_ego_to_the_fused_targets_only(data):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.losses import SetLoss
+    from cocmt.model import build_model
+    from cosim.core.errors import ConfigError
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _stage2_detections, _step
+
+    with pytest.raises(ConfigError, match="own_box_target: only stage 2"):
+        TrainConfig(stage=1, own_box_target=True)
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store = FrameStore([data])
+    own = _stage2_detections(model, store, (0, False), _cfg(stage=2)).own_box
+    assert own[:2].abs().max() < 1.0 and own[3] > 3.0    # the roof's vehicle, under the sensor
+    parts = {}
+    for flag in (False, True):
+        cfg = _cfg(stage=2, own_box_target=flag)
+        loss = SetLoss(classification=model.config.classification)
+        _, parts[flag], _ = _step(model, loss, store, np.array([0, 1]), cfg,
+                                  torch.Generator().manual_seed(0))
+    assert parts[True]["single"] == pytest.approx(parts[False]["single"])   # the ego's decoder
+    assert parts[True]["cls"] != pytest.approx(parts[False]["cls"])         # the fused slots

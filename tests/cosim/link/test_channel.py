@@ -1,0 +1,392 @@
+"""The channel model: medium timing, loss statistics, physics, common random numbers,
+and the ``channel:`` section of the scenario files."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hypothesis import given, settings, strategies as st
+
+from cosim.link import channel as ch
+from cosim.link.channel import (Bernoulli, Channel, Fate, GilbertElliott, Latency, Link, Medium,
+                           NoLoss, Offer, Physical, Scene)
+from cosim.core.config import ChannelConfig, load_scenario, parse_override, to_dict
+from cosim.core.errors import ConfigError
+
+ORIGIN = np.array([0.0, 0.0, 1.9])
+NO_DELAY = Latency(0.0, 0.0)
+
+
+def offer(sender: int, bits, x: float = 50.0) -> Offer:
+    return Offer(sender, np.array([x, 0.0, 1.9]), np.asarray(bits, dtype=np.int64))
+
+
+def send(chan: Channel, offers, frame: int = 0, scene=None, capture_s: float = 0.0):
+    return chan.transmit(frame=frame, capture_s=capture_s, receiver=0,
+                         receiver_position_m=ORIGIN, offers=offers, scene=scene)
+
+
+# ---------------------------------------------------------------- medium
+
+
+def test_airtime_and_queueing_by_hand():
+    """Two senders, 6 Mbps, interleaved: A0, B0, A1 in turn, each after the one before."""
+    a = 40e-6 + (8000 + 240) / 6e6          # 1,000 B fragment: 1.413333 ms
+    b = 40e-6 + (4000 + 240) / 6e6          # 500 B fragment:   0.746667 ms
+    chan = Channel(seed=1, medium=Medium(6e6, order="sender_id"), latency=NO_DELAY,
+                   deadline_s=10.0)
+    out_a, out_b = send(chan, [offer(1, [8000, 8000]), offer(2, [4000])])
+    prop = 50.0 / ch.SPEED_OF_LIGHT_MPS
+    np.testing.assert_allclose(out_a.arrival_s, [a + prop, a + b + a + prop], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out_b.arrival_s, [a + b + prop], rtol=0, atol=1e-12)
+    # sequential turns: all of A, then B
+    seq = Channel(seed=1, medium=Medium(6e6, scheduling="sequential", order="sender_id"),
+                  latency=NO_DELAY, deadline_s=10.0)
+    out_a, out_b = send(seq, [offer(1, [8000, 8000]), offer(2, [4000])])
+    np.testing.assert_allclose(out_b.arrival_s, [2 * a + b + prop], rtol=0, atol=1e-12)
+
+
+def test_round_robin_rotates_who_goes_first():
+    medium = Medium(order="round_robin")
+    assert [medium.turn_order([7, 3, 5], f) for f in range(3)] == [[1, 2, 0], [2, 0, 1],
+                                                                   [0, 1, 2]]
+
+
+def test_fragments_past_the_deadline_are_late():
+    # 50 fp32 fragments of 1,124 B at 6 Mbps: 1.5787 ms each; 20 ms fixed, no jitter
+    each = 40e-6 + (1124 * 8 + 240) / 6e6
+    room = 0.1 - 0.020 - 50 / ch.SPEED_OF_LIGHT_MPS        # 80 ms of air before the deadline
+    chan = Channel(seed=0, latency=Latency(0.020, 0.0), deadline_s=0.1)
+    (alone,) = send(chan, [offer(1, [1124 * 8] * 50)])
+    assert 50 * each < room and (alone.fate == Fate.DELIVERED).all()
+    two = send(chan, [offer(1, [1124 * 8] * 50), offer(2, [1124 * 8] * 50)])
+    on_time = int(room // each)                            # 50 of the 100 interleaved
+    late = np.concatenate([o.fate for o in two]) == Fate.LATE
+    assert late.sum() == 100 - on_time
+    # interleaved turns share the loss of air fairly: each sender keeps its first 25
+    assert [int((o.fate == Fate.DELIVERED).sum()) for o in two] == [25, 25]
+    assert (two[0].fate[:25] == Fate.DELIVERED).all()
+
+
+def test_load_grows_queueing():
+    chan = Channel(seed=0, latency=NO_DELAY, deadline_s=10.0)
+    alone = send(chan, [offer(1, [8000] * 10)])[0].arrival_s[-1]
+    shared = send(chan, [offer(1, [8000] * 10), offer(2, [8000] * 10)])[0].arrival_s[-1]
+    assert shared > alone
+
+
+@settings(max_examples=60, deadline=None)
+@given(sizes=st.lists(st.lists(st.integers(0, 12_000), min_size=1, max_size=8), min_size=1,
+                      max_size=4),
+       growth=st.data(), scheduling=st.sampled_from(["interleave", "sequential"]),
+       frame=st.integers(0, 10))
+def test_delay_never_falls_as_payload_grows(sizes, growth, scheduling, frame):
+    chan = Channel(seed=3, medium=Medium(scheduling=scheduling), latency=Latency(0.01, 0.005),
+                   deadline_s=10.0)
+    bigger = [[b + growth.draw(st.integers(0, 5000)) for b in bits] for bits in sizes]
+    base = send(chan, [offer(i, bits) for i, bits in enumerate(sizes)], frame)
+    grown = send(chan, [offer(i, bits) for i, bits in enumerate(bigger)], frame)
+    for small, large in zip(base, grown):
+        assert (large.arrival_s >= small.arrival_s).all()
+
+
+# ---------------------------------------------------------------- loss statistics
+
+N = 100_000
+
+
+def one_long_frame(loss) -> np.ndarray:
+    chan = Channel(seed=2024, loss=loss, latency=NO_DELAY, deadline_s=1e9)
+    (out,) = send(chan, [offer(1, np.full(N, 8000))])
+    return out.fate == Fate.LOST
+
+
+def bursts(lost: np.ndarray) -> np.ndarray:
+    edges = np.diff(np.concatenate([[0], lost.astype(np.int8), [0]]))
+    return np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+
+
+def test_bernoulli_loss_rate_within_sampling_error():
+    p = 0.1
+    lost = one_long_frame(Bernoulli(p))
+    assert abs(lost.mean() - p) < 4 * math.sqrt(p * (1 - p) / N)
+    # independent: burst lengths are geometric with mean 1 / (1 - p)
+    runs = bursts(lost)
+    assert abs(runs.mean() - 1 / (1 - p)) < 4 * math.sqrt(p) / (1 - p) / math.sqrt(len(runs))
+
+
+def test_gilbert_elliott_loss_rate_and_burst_length():
+    ge = GilbertElliott.from_loss(0.10, 4.0)
+    assert ge.p == pytest.approx(0.25 * 0.1 / 0.9) and ge.r == 0.25  # CHANNEL.md: 0.0278
+    lost = one_long_frame(ge)
+    loss, rho = 0.1, 1 - ge.p - ge.r          # lag-1 correlation of the state chain
+    sd = math.sqrt(loss * (1 - loss) / N * (1 + rho) / (1 - rho))
+    assert abs(lost.mean() - loss) < 4 * sd
+    runs = bursts(lost)
+    assert abs(runs.mean() - 4.0) < 4 * math.sqrt(1 - ge.r) / ge.r / math.sqrt(len(runs))
+    # and the good runs between bursts have mean 1 / p
+    gaps = bursts(~lost)
+    assert abs(gaps.mean() - 1 / ge.p) < 4 * math.sqrt(1 - ge.p) / ge.p / math.sqrt(len(gaps))
+
+
+def test_no_loss_loses_nothing():
+    assert not one_long_frame(NoLoss())[:1000].any()
+
+
+# ---------------------------------------------------------------- common random numbers
+
+
+@pytest.mark.parametrize("loss", [Bernoulli(0.3), GilbertElliott.from_loss(0.3, 3.0)])
+def test_same_pattern_for_same_count_and_a_prefix_for_fewer(loss):
+    chan = Channel(seed=9, loss=loss, latency=NO_DELAY, deadline_s=10.0)
+    big = send(chan, [offer(1, [9000] * 40), offer(2, [9000] * 40)], frame=5)
+    small = send(chan, [offer(1, [2000] * 40), offer(2, [500] * 12)], frame=5)
+    assert (big[0].fate == Fate.LOST).tolist() == (small[0].fate == Fate.LOST).tolist()
+    assert (big[1].fate == Fate.LOST)[:12].tolist() == (small[1].fate == Fate.LOST).tolist()
+    # another frame, sender or seed is another realisation
+    other = send(chan, [offer(1, [9000] * 40)], frame=6)[0].fate
+    assert other.tolist() != big[0].fate.tolist()
+    alone = send(chan, [offer(1, [9000] * 40)], frame=5)[0].fate  # other senders do not matter
+    assert (alone == Fate.LOST).tolist() == (big[0].fate == Fate.LOST).tolist()
+
+
+def test_duplicate_senders_are_refused():
+    with pytest.raises(ValueError):
+        send(Channel(seed=0), [offer(1, [10]), offer(1, [10])])
+
+
+# ---------------------------------------------------------------- physics
+
+
+def link(d: float, condition="LOS", blocker=0.0, shadow=0.0, block=0.0) -> Link:
+    return Link(d, condition, 1.9, 1.9, blocker, shadow, block)
+
+
+def test_path_loss_matches_the_3gpp_formula():
+    assert float(ch.path_loss_db(70.0, "LOS")) == pytest.approx(
+        38.77 + 16.7 * math.log10(70) + 18.2 * math.log10(5.9))
+    assert float(ch.path_loss_db(100.0, "NLOS")) == pytest.approx(
+        36.85 + 30 * 2 + 18.9 * math.log10(5.9))
+    assert float(ch.path_loss_db(100.0, "LOS", "highway")) == pytest.approx(
+        32.4 + 40 + 20 * math.log10(5.9))
+
+
+def test_per_table_points_and_log_interpolation():
+    np.testing.assert_allclose(ch.per_from_snr(ch.PER_TABLE_SNR_DB), ch.PER_TABLE)
+    assert ch.per_from_snr(12.5) == pytest.approx(math.sqrt(0.4 * 1.5e-2))
+    assert ch.per_from_snr(-10) == 1.0 and ch.per_from_snr(60) == pytest.approx(1e-3)
+
+
+def test_per_rises_with_distance():
+    phy = Physical(shadowing=False)
+    for condition in ("LOS", "NLOSv", "NLOS"):
+        pers = [phy.error_rate(link(d, condition, blocker=3.0)) for d in np.linspace(5, 1500, 300)]
+        assert (np.diff(pers) >= 0).all()
+        assert pers[-1] > pers[0]
+
+
+def test_per_rises_with_blockage():
+    phy = Physical(shadowing=False)
+    for d in (30.0, 70.0, 150.0, 300.0):
+        los = phy.error_rate(link(d))
+        car = phy.error_rate(link(d, "NLOSv", blocker=1.6))   # antennas above a car: 0 dB
+        truck = phy.error_rate(link(d, "NLOSv", blocker=3.0))
+        building = phy.error_rate(link(d, "NLOS"))
+        assert los == car <= truck <= building
+    assert phy.error_rate(link(300.0, "NLOSv", 3.0)) > phy.error_rate(link(300.0))
+    assert phy.error_rate(link(70.0, "NLOS")) > 50 * phy.error_rate(link(70.0))
+
+
+def test_blockage_loss_by_antenna_height():
+    assert ch.blockage_db(50, 2.0, 2.0, 1.6, 0.0) == 0.0
+    assert ch.blockage_db(50, 1.5, 1.5, 3.0, 0.0) == 9.0          # both below: mu 9 dB
+    assert ch.blockage_db(50, 3.5, 1.5, 3.0, 1.0) == 5.0 + 4.0     # one below: mu 5, sigma 4
+    assert ch.blockage_db(50, 1.5, 1.5, 3.0, -5.0) == 0.0          # clipped at 0
+    assert ch.blockage_db(1000, 1.5, 1.5, 3.0, 0.0) == pytest.approx(9 + 15 * 3 - 41)
+
+
+def box(x, y, z, l, w, h, yaw=0.0):
+    return np.array([[x, y, z, l, w, h, yaw]], dtype=float)
+
+
+def test_segment_against_oriented_boxes():
+    a, b = np.array([0.0, 0.0, 1.0]), np.array([10.0, 0.0, 1.0])
+    assert ch.segment_hits_boxes(a, b, box(5, 0, 1, 1, 1, 2))[0]
+    assert not ch.segment_hits_boxes(a, b, box(5, 3, 1, 1, 1, 2))[0]          # beside
+    assert not ch.segment_hits_boxes(a, b, box(5, 0, 0.25, 1, 1, 0.5))[0]     # below the line
+    assert not ch.segment_hits_boxes(a, b, box(12, 0, 1, 1, 1, 2))[0]         # beyond the end
+    # a long thin box 1.2 m beside the line: missed when aligned, hit when turned across
+    assert not ch.segment_hits_boxes(a, b, box(5, 1.2, 1, 4, 0.5, 2, 0.0))[0]
+    assert ch.segment_hits_boxes(a, b, box(5, 1.2, 1, 4, 0.5, 2, math.pi / 2))[0]
+    assert ch.segment_hits_boxes(a, a + [0, 0, 0], box(0, 0, 1, 1, 1, 1))[0]  # a point inside
+    assert ch.segment_hits_boxes(a, b, np.zeros((0, 7))).shape == (0,)
+
+
+@settings(max_examples=100, deadline=None)
+@given(t=st.floats(0.05, 0.95), yaw=st.floats(-math.pi, math.pi),
+       ends=st.lists(st.floats(-50, 50), min_size=4, max_size=4))
+def test_a_box_around_a_point_of_the_segment_is_hit(t, yaw, ends):
+    a = np.array([ends[0], ends[1], 1.0])
+    b = np.array([ends[2], ends[3], 2.0])
+    p = a + t * (b - a)
+    assert ch.segment_hits_boxes(a, b, box(*p, 0.2, 0.2, 0.2, yaw))[0]
+    assert ch.segment_hits_boxes(b, a, box(*p, 0.2, 0.2, 0.2, yaw))[0]
+
+
+def test_scene_geometry_decides_the_link_condition():
+    tx, rx = np.array([60.0, 0.0, 1.9]), ORIGIN
+    truck = box(30, 0, 1.5, 8, 2.5, 3.0)
+    building = box(30, 0, 7.5, 20, 20, 15)
+    car = box(30, 0, 0.75, 4.5, 1.8, 1.5)
+    empty = np.zeros((0, 7))
+    assert ch.link_condition(tx, rx, Scene(empty, truck)) == ("NLOSv", 3.0)
+    assert ch.link_condition(tx, rx, Scene(building, truck))[0] == "NLOS"
+    assert ch.link_condition(tx, rx, Scene(empty, truck), exclude=[0]) == ("LOS", 0.0)
+    phy = Physical(shadowing=False)
+    chan = Channel(seed=0, loss=phy, latency=NO_DELAY, deadline_s=1.0)
+    per = {name: chan.transmit(frame=0, capture_s=0.0, receiver=0, receiver_position_m=rx,
+                               offers=[Offer(1, tx, np.array([8000]))],
+                               scene=Scene(b, v))[0].error_rate
+           for name, b, v in (("los", empty, car), ("truck", empty, truck),
+                              ("building", building, empty))}
+    assert per["los"] < per["truck"] < per["building"]
+
+
+def test_without_geometry_the_los_probability_decides():
+    chan = Channel(seed=4, loss=Physical(), latency=NO_DELAY, use_geometry=False)
+    near = [send(chan, [offer(1, [10], x=5.0)], frame=f)[0].link.condition for f in range(200)]
+    far = [send(chan, [offer(1, [10], x=300.0)], frame=f)[0].link.condition for f in range(200)]
+    assert near.count("LOS") > 180 and far.count("LOS") < 20   # 1.05 e^-0.057, e^-3.42
+
+
+def test_jitter_mean_is_the_configured_mean():
+    chan = Channel(seed=5, latency=Latency(0.01, 0.02), deadline_s=10.0)
+    delays = [send(chan, [offer(1, [0], x=0.0)], frame=f)[0].arrival_s[0] for f in range(4000)]
+    excess = np.array(delays) - 0.01 - (40e-6 + 240 / 6e6)
+    assert excess.min() >= 0
+    assert abs(excess.mean() - 0.02) < 4 * 0.02 / math.sqrt(2) / math.sqrt(4000)
+
+
+# ---------------------------------------------------------------- config
+
+
+def test_intersection_names_the_defaults():
+    scenario = load_scenario("scenarios/intersection.yaml")
+    # equal up to decimal parsing ("40us" is 3.9999999999999996e-05 s)
+    got, want = flat(scenario.channel), flat(ChannelConfig())
+    assert got.keys() == want.keys()
+    for key, value in want.items():
+        assert got[key] == (pytest.approx(value, rel=1e-12) if isinstance(value, float)
+                            else value), key
+    assert scenario.channel.medium.rate_bps == 6e6 and scenario.channel.deadline_s == 0.1
+    assert scenario.channel.codec.mtu_bytes == 1398
+    built = ch.build_channel(scenario.channel, scenario.seed)
+    assert isinstance(built.loss, Physical) and built.medium.mac_header_bits == 240
+
+
+def flat(cfg) -> dict:
+    out = {}
+
+    def walk(node, prefix):
+        for key, value in node.items():
+            if isinstance(value, dict):
+                walk(value, f"{prefix}{key}.")
+            else:
+                out[prefix + key] = value
+    walk(to_dict(cfg), "")
+    return out
+
+
+def overridden(*pairs: str) -> ChannelConfig:
+    return load_scenario("scenarios/intersection.yaml",
+                         dict(parse_override(p) for p in pairs)).channel
+
+
+def test_overrides_select_each_loss_model():
+    ge = overridden("channel.loss.model=gilbert_elliott", "channel.loss.probability=0.1",
+                    "channel.loss.burst_length=4")
+    model = ch.build_channel(ge, 0).loss
+    assert isinstance(model, GilbertElliott) and model.r == 0.25
+    explicit = overridden("channel.loss.model=gilbert_elliott", "channel.loss.p_good_bad=0.05",
+                          "channel.loss.p_bad_good=0.5")
+    assert ch.build_channel(explicit, 0).loss == GilbertElliott(0.05, 0.5)
+    bern = overridden("channel.loss.model=bernoulli", "channel.loss.probability=0.2")
+    assert ch.build_channel(bern, 0).loss == Bernoulli(0.2)
+    fast = overridden("channel.medium.rate=27Mbps", "channel.latency.fixed=2ms")
+    assert fast.medium.rate_bps == 27e6 and fast.latency.fixed_s == pytest.approx(0.002)
+
+
+@pytest.mark.parametrize("pair, path", [
+    ("channel.medium.rate=5Mbps", "channel.medium.rate"),
+    ("channel.medium.rate=6", "channel.medium.rate"),
+    ("channel.medium.rate=30Mbps", "channel.medium.rate"),
+    ("channel.loss.model=rayleigh", "channel.loss.model"),
+    ("channel.loss.probability=1.5", "channel.loss.probability"),
+    ("channel.loss.p_good_bad=0.1", "channel.loss.p_good_bad"),
+    ("channel.deadline=0s", "channel.deadline"),
+    ("channel.latency.fixed=-1ms", "channel.latency.fixed"),
+    ("channel.physical.tx_power=23dB", "channel.physical.tx_power"),
+    ("channel.codec.precisions=[fp8]", "channel.codec.precisions[0]"),
+    ("channel.codec.precisions=[]", "channel.codec.precisions"),
+    ("channel.codec.mtu_bytes=300", "channel.codec.mtu_bytes"),
+    ("channel.codec.layout=zip", "channel.codec.layout"),
+    ("channel.medium.rates=6Mbps", "channel.medium.rates"),
+])
+def test_bad_channel_values_name_their_key(pair, path):
+    with pytest.raises(ConfigError) as info:
+        overridden(pair)
+    assert info.value.path == path
+
+
+def test_gilbert_elliott_needs_a_reachable_mean_loss():
+    with pytest.raises(ConfigError) as info:
+        overridden("channel.loss.model=gilbert_elliott", "channel.loss.probability=0.9",
+                   "channel.loss.burst_length=2")
+    assert info.value.path == "channel.loss.burst_length"
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**16), segments=st.integers(1, 6))
+def test_batched_segment_test_equals_one_at_a_time(seed, segments):
+    rng = np.random.default_rng(seed)
+    starts = rng.uniform(-30, 30, (segments, 3))
+    ends = rng.uniform(-30, 30, (segments, 3))
+    boxes = np.column_stack([rng.uniform(-30, 30, (20, 3)), rng.uniform(0.5, 10, (20, 3)),
+                             rng.uniform(-np.pi, np.pi, 20)])
+    batched = ch.segment_hits_boxes(starts, ends, boxes)
+    assert batched.shape == (segments, 20)
+    for s in range(segments):
+        np.testing.assert_array_equal(batched[s], ch.segment_hits_boxes(starts[s], ends[s], boxes))
+        # an independent reference: points along the segment found inside a box mean a hit
+        points = starts[s] + np.linspace(0, 1, 2001)[:, None] * (ends[s] - starts[s])
+        d = points[:, None, :] - boxes[None, :, :3]                       # (P, N, 3)
+        c, sn = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+        local = np.stack([c * d[..., 0] + sn * d[..., 1], c * d[..., 1] - sn * d[..., 0],
+                          d[..., 2]], axis=-1)
+        inside = (np.abs(local) <= boxes[:, 3:6] / 2).all(axis=-1).any(axis=0)
+        assert not (inside & ~batched[s]).any()
+
+
+def test_shadowing_is_a_spatially_correlated_standard_normal():
+    """Over many links: unit variance, the same value in place, exp(-d / 10 m) correlation
+    when both ends move d, and the same fade in both directions of a link."""
+    a, b = np.array([3.0, 4.0, 1.9]), np.array([60.0, -20.0, 1.9])
+    links = range(3000)
+    at = np.array([ch.shadow_z(7, i, 10_000, a, b, 10.0) for i in links])
+    assert abs(at.mean()) < 4 / math.sqrt(3000) and abs(at.var() - 1) < 0.12
+    assert ch.shadow_z(7, 5, 9, a, b, 10.0) == ch.shadow_z(7, 9, 5, b, a, 10.0)
+    for d in (2.0, 10.0, 30.0):
+        shift = np.array([d, 0.0, 0.0])
+        moved = np.array([ch.shadow_z(7, i, 10_000, a + shift, b + shift, 10.0) for i in links])
+        assert abs(np.corrcoef(at, moved)[0, 1] - math.exp(-d / 10.0)) < 0.07
+
+
+def test_shadowing_follows_the_vehicles_not_the_frame():
+    chan = Channel(seed=3, loss=Physical(), latency=NO_DELAY)
+    same = {send(chan, [offer(1, [10])], frame=f)[0].link.shadow_z for f in range(5)}
+    assert len(same) == 1                                   # parked: one fade every frame
+    far = send(chan, [offer(1, [10], x=150.0)], frame=0)[0].link.shadow_z
+    assert far not in same

@@ -1,0 +1,119 @@
+"""What CoCMT's sender puts in its packets and what the ego fuses of them."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from cocmt.boxes import transform_boxes
+from cocmt.config import ModelConfig
+from cocmt.heads import boxes_to_codes
+from cocmt.model import build_model
+from cosim import wire
+from cosim.core.config import CodecConfig
+from cosim.sim.methods import CoCMTFusion, LateFusion, build_methods, without_own_box
+from cosim.scene.perception import AgentPerception, FramePerception
+from cosim.scene.world import pose_matrix, relative_pose
+
+
+def agent(pose: np.ndarray, boxes: np.ndarray, width: int, seed: int) -> AgentPerception:
+    rng = np.random.default_rng(seed)
+    k = len(boxes)
+    codes = boxes_to_codes(torch.from_numpy(boxes).float()).numpy()
+    return AgentPerception(
+        vehicle_id=f"v{seed}", pose=pose, position_m=pose[:3, 3].copy(),
+        queries=rng.standard_normal((k, width)).astype(np.float32),
+        centres=codes[:, :3].copy(), scores=np.linspace(0.9, 0.5, k).astype(np.float32),
+        codes=codes, boxes=np.zeros((0, 7)), box_scores=np.zeros(0), points=100)
+
+
+def test_a_cav_sends_its_refined_boxes_and_the_ego_fuses_from_them():
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    with torch.no_grad():
+        for head in model.fusion.eqformer.heads:
+            head.zero_residuals()          # the fused boxes are then the senders' own
+    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
+    sent = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4],
+                     [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5],
+                     [5.0, -6.0, -1.0, 3.9, 1.7, 1.5, 3.0]])
+    ego = agent(ego_pose, np.zeros((0, 7)), model.config.width, 0)
+    cav = agent(cav_pose, sent, model.config.width, 1)
+
+    offered = method.offer(cav, 1, 0, 0.0, 1e6, 0)
+    (received,), rejected = wire.reassemble(offered.fragments, sender=1)
+    assert rejected == 0 and offered.items == 3
+    np.testing.assert_allclose(received.packet.boxes, sent, atol=1e-5)   # size and yaw travel
+
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.zeros(2, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    fused = method.fuse(frame, {1: [received]})
+    want = transform_boxes(sent, relative_pose(cav_pose, ego_pose))
+    got = fused.boxes[np.argsort(-fused.scores)]
+    assert fused.items_fused == 3 and len(got) == 3
+    np.testing.assert_allclose(got[:, :6], want[:, :6], atol=1e-3)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got[:, 6] - want[:, 6]))), 0.0, atol=1e-3)
+
+
+def test_the_papers_message_carries_centres_only():
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    boxed = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    paper = CoCMTFusion(model, CodecConfig(query_boxes=False), layout="per_fragment", k_max=8,
+                        name="cocmt")
+    sent = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4], [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5]])
+    cav = agent(pose_matrix(4.0, -3.0, 1.9, 1.6), sent, model.config.width, 1)
+    a, b = boxed.offer(cav, 1, 0, 0.0, 1e6, 0), paper.offer(cav, 1, 0, 0.0, 1e6, 0)
+    assert a.bits - b.bits == 2 * 16 * 8                    # 4 float32 per query fewer
+    (got,), _ = wire.reassemble(b.fragments, sender=1)
+    np.testing.assert_allclose(got.packet.boxes, sent[:, :3], atol=1e-5)
+
+
+def test_the_ego_drops_a_cavs_box_of_itself_and_keeps_the_others():
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(112.0, 47.0, 1.9, 2.9)
+    # world boxes: a car beside the ego, the ego's body (centred below its sensor), the CAV
+    world = np.array([[100.0 - 3.5 * np.sin(0.3), 50.0 + 3.5 * np.cos(0.3), 0.75, 4.6, 1.8, 1.5, 0.3],
+                      [100.0, 50.0, 0.75, 4.6, 1.8, 1.5, 0.3],
+                      [112.0, 47.0, 0.75, 4.6, 1.8, 1.5, 2.9]])
+    to_cav = np.linalg.inv(cav_pose)
+    seen = transform_boxes(world[:2], to_cav) + np.array([0.2, -0.1, 0, 0.1, 0, 0, 0.02])  # its errors
+    cav = AgentPerception(vehicle_id="v1", pose=cav_pose, position_m=cav_pose[:3, 3].copy(),
+                          queries=np.zeros((0, 8), np.float32), centres=np.zeros((0, 3), np.float32),
+                          scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
+                          boxes=seen, box_scores=np.array([0.9, 0.8]), points=100)
+    ego = replace(cav, vehicle_id="v0", pose=ego_pose, position_m=ego_pose[:3, 3].copy(),
+                  boxes=np.zeros((0, 7)), box_scores=np.zeros(0))
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.array([1, 2]),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=world, building_boxes=np.zeros((0, 7)))
+    np.testing.assert_allclose(frame.own_box[[0, 1, 3, 4, 5, 6]], [0, 0, 4.6, 1.8, 1.5, 0], atol=1e-9)
+    late = LateFusion(CodecConfig(), range_m=51.2)
+    (received,), _ = wire.reassemble(late.offer(cav, 1, 0, 0.0, 1e6, 0).fragments, sender=1)
+    fused = late.fuse(frame, {1: [received]})
+    assert sorted(fused.scores.round(3)) == [0.8, 0.9]          # the ego among the CAV's boxes
+    report = without_own_box(fused, frame)
+    assert report.scores.round(3).tolist() == [0.9] and report.items_fused == 2
+    assert abs(report.boxes[0, 0]) < 0.5 and abs(report.boxes[0, 1] - 3.5) < 0.5   # the car beside
+
+
+def test_merged_late_fusion_counts_the_ego_and_a_cav_seeing_one_car():
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(112.0, 47.0, 1.9, 2.9)
+    car = np.array([[100.0 - 3.5 * np.sin(0.3), 50.0 + 3.5 * np.cos(0.3), 0.75, 4.6, 1.8, 1.5, 0.3]])
+    seen = transform_boxes(car, np.linalg.inv(cav_pose)) + np.array([0.2, -0.1, 0, 0.1, 0, 0, 0.02])
+    cav = AgentPerception(vehicle_id="v1", pose=cav_pose, position_m=cav_pose[:3, 3].copy(),
+                          queries=np.zeros((0, 8), np.float32), centres=np.zeros((0, 3), np.float32),
+                          scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
+                          boxes=seen, box_scores=np.array([0.8]), points=100)
+    ego = replace(cav, vehicle_id="v0", pose=ego_pose, position_m=ego_pose[:3, 3].copy(),
+                  boxes=transform_boxes(car, np.linalg.inv(ego_pose)), box_scores=np.array([0.6]))
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.array([1, 2]),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=car, building_boxes=np.zeros((0, 7)))
+    model = build_model(ModelConfig.tiny(), 0)
+    late, merged = build_methods(("late", "late_merged"), model, CodecConfig(), k_max=8, range_m=51.2)
+    (received,), _ = wire.reassemble(late.offer(cav, 1, 0, 0.0, 1e6, 0).fragments, sender=1)
+    assert late.fuse(frame, {1: [received]}).scores == pytest.approx([0.8])       # the best view
+    fused = merged.fuse(frame, {1: [received]})
+    assert merged.name == "late_merged" and fused.scores == pytest.approx([1 - 0.2 * 0.4])
+    assert abs(fused.boxes[0, 1] - 3.5) < 0.2                   # between the two views

@@ -1,0 +1,183 @@
+"""End to end: real SUMO, LiDAR, a tiny real CoCMT, codec, channel and Zenoh sessions."""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from cocmt.config import ModelConfig
+from cocmt.model import build_model
+from cosim.core.config import load_scenario
+from cosim.sim.runner import load_model, run
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m",
+        "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
+        "channel.loss.probability": 0.2, "channel.deadline": "1s"}
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    # residual co-heads, as the shipped weights: the ego's own box codes go through the cache
+    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
+                                   detection_threshold=0.0, cohead_residual=True), 0).eval()
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def _run(model, out, **kw):
+    scenario = load_scenario(SCENARIO, {**FAST, **kw.pop("overrides", {})})
+    return run(scenario, out=out, model=model, checkpoint_hash="tiny", frames=4,
+               budget_bits=kw.pop("budget_bits", 0.15e6), **kw)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_bytes_cross_zenoh_and_ap_is_scored(model, cache, tmp_path):
+    result = _run(model, tmp_path / "a")
+    links, frames = result.links, result.frames
+    cocmt = links[links.method == "cocmt"]
+    assert (cocmt.bits_sent <= 0.15e6).all() and cocmt.bits_sent.sum() > 0
+    # What arrived through Zenoh is what the channel let through: never more than sent,
+    # nothing for fully lost messages, and some bytes in total.
+    assert (links.bits_delivered <= links.bits_sent).all()
+    assert links.bits_delivered.sum() > 0
+    assert ((links.lost == links.fragments) <= (links.bits_delivered == 0)).all()
+    for m in ("no_fusion", "late", "cocmt", "cocmt_whole"):
+        s = result.summary["methods"][m]
+        assert 0.0 <= s["ap50"] <= 1.0 or np.isnan(s["ap50"])
+    assert set(frames.method) == {"no_fusion", "late", "cocmt", "cocmt_whole"}
+    assert (frames[frames.method == "no_fusion"].bits_sent == 0).all()
+    for name in ("frames.csv", "links.csv", "summary.json", "ap_vs_bandwidth.png",
+                 "bits_per_frame.png", "bev.png", "config.yaml", "timings.csv"):
+        assert (result.directory / name).stat().st_size > 0
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_per_fragment_keeps_more_queries_than_whole_message_under_loss(model, cache, tmp_path):
+    links = _run(model, tmp_path / "a", overrides={"channel.loss.probability": 0.5}).links
+    held = links.groupby("method").items_held.sum()
+    sent = links.groupby("method")["items"].sum()
+    frags = links[links.method == "cocmt_whole"].fragments
+    assert frags.min() >= 3  # the tiny model's 64-wide queries: ~4 fragments per message
+    # 50 % fragment loss: per-fragment decoding keeps ~50 % of the queries, a whole
+    # message survives only when all of its fragments do (0.5^4 ~ 6 %).
+    assert held["cocmt"] > 0.35 * sent["cocmt"]
+    assert held["cocmt"] > 3 * held["cocmt_whole"]
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_one_seed_gives_identical_tables_from_scratch_and_from_the_cache(model, cache, tmp_path):
+    first = _run(model, tmp_path / "a", use_cache=True)      # fills the perception cache
+    again = _run(model, tmp_path / "b", use_cache=True)      # reads it back
+    fresh = _run(model, tmp_path / "c", use_cache=False)     # recomputes everything
+    assert again.summary["perception_cache_hits"] == 4 and first.summary["perception_cache_hits"] == 0
+    for name in ("frames.csv", "links.csv"):
+        a = (tmp_path / "a" / name).read_bytes()
+        assert a == (tmp_path / "b" / name).read_bytes() == (tmp_path / "c" / name).read_bytes()
+    other = _run(model, tmp_path / "d", seed=9)
+    assert not other.frames.equals(first.frames)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_budget_shapes_what_is_sent(model, cache, tmp_path):
+    small = _run(model, tmp_path / "a", budget_bits=0.03e6).links
+    large = _run(model, tmp_path / "b", budget_bits=0.12e6).links
+    for links, budget in ((small, 0.03e6), (large, 0.12e6)):
+        assert (links.bits_sent <= budget).all()
+    k_small = small[small.method == "cocmt"]["items"].max()
+    k_large = large[large.method == "cocmt"]["items"].max()
+    assert 0 < k_small < k_large <= 16
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_path):
+    inline = _run(model, tmp_path / "a", use_cache=False)
+    spawned = _run(model, tmp_path / "b", agents="spawn")
+    columns = ["frame", "method", "slot", "vehicle", "items", "bits_sent", "fragments", "lost",
+               "late", "bits_delivered", "items_held"]
+    pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
+    assert spawned.links.bits_delivered.sum() > 0
+    for name, values in inline.summary["methods"].items():
+        for key in ("ap30", "ap50", "ap70"):
+            assert values[key] == pytest.approx(spawned.summary["methods"][name][key], abs=1e-9,
+                                                nan_ok=True)
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_ego_goes_on_when_an_agent_process_stops(model, cache, tmp_path):
+    import multiprocessing
+
+    from cosim.sim.agent import _entry
+    from cosim.link.transport import Keys, LinkSpec
+
+    socket = f"unixsock-stream/{tmp_path}/hub.sock"
+    overrides = {"transport.listen": [socket], "transport.run_id": "stoptest",
+                 "transport.sender_timeout": "3s", "transport.connect_timeout": "60s"}
+    scenario = load_scenario(SCENARIO, {**FAST, **overrides})
+    spec = LinkSpec((socket,), "client", Keys("cosim", "stoptest"), 60.0, 60.0)
+    context = multiprocessing.get_context("spawn")
+    # Slot 1 leaves after two frames; slots 2-4 stay for all four.
+    agents = [context.Process(target=_entry, args=(scenario, slot, spec, 0, 2 if slot == 1 else 4,
+                                                   0.15e6, model), daemon=True)
+              for slot in (1, 2, 3, 4)]
+    for p in agents:
+        p.start()
+    try:
+        result = run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=4,
+                     budget_bits=0.15e6, agents="external")
+    finally:
+        for p in agents:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    links = result.links
+    gone = links[(links.slot == 1) & (links.frame >= 2)]
+    assert len(gone) > 0 and gone.missing.all() and (gone.bits_sent == 0).all()
+    stayed = links[(links.slot != 1) | (links.frame < 2)]
+    assert not stayed.missing.any()
+    assert result.summary["frames"] == 4
+
+
+def test_scenario_switches_rebuild_the_shipped_model_with_its_weights():
+    plain, _ = load_model(load_scenario(SCENARIO))
+    switched, _ = load_model(load_scenario(SCENARIO, {"model.detection_threshold": 0.3,
+                                                      "model.score_threshold": 0.4,
+                                                      "model.proximity": "20m"}))
+    assert (switched.config.detection_threshold, switched.config.score_threshold) == (0.3, 0.4)
+    assert switched.config.proximity_m == 20.0 and plain.config.proximity_m == 10.0
+    a, b = plain.state_dict(), switched.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    plain_nms, _ = load_model(load_scenario(SCENARIO, {"model.merge_iou": 1.0}))
+    assert plain.config.merge_iou == 0.5 and plain_nms.config.merge_iou is None
+
+
+def test_the_perception_cache_key_ignores_what_the_ego_reports_but_not_what_it_sees():
+    from cosim.scene.perception import perception_key
+    base = load_scenario(SCENARIO)
+    keep = load_scenario(SCENARIO, {"evaluation.drop_self": False})
+    wider = load_scenario(SCENARIO, {"evaluation.range": "60m"})
+    assert keep.evaluation.drop_self is False and base.evaluation.drop_self is True
+    assert perception_key(base, 0, "w") == perception_key(keep, 0, "w")
+    assert perception_key(base, 0, "w") != perception_key(wider, 0, "w")
+    assert perception_key(base, 0, "w") != perception_key(base, 1, "w")

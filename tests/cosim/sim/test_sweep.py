@@ -1,0 +1,58 @@
+"""A real sweep: each point a `cosim run` subprocess with a tiny real checkpoint."""
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from cocmt.config import ModelConfig
+from cocmt.checkpoint import save_checkpoint
+from cocmt.model import build_model
+from cosim.cli import main
+from cosim.sim.sweep import done_points, sweep
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+
+
+@pytest.fixture
+def setup(tmp_path, monkeypatch):
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16), 0))
+    extra = [f"--set=model.checkpoint={ckpt}", "--set=lidar.beams=8", "--set=traffic.warmup=30s",
+             "--set=evaluation.range=12.8m", "--frames", "2"]
+    return tmp_path, extra
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_sweep_runs_every_point_once_and_resumes(setup):
+    tmp_path, extra = setup
+    out = tmp_path / "sweep"
+    seen = []
+    results = sweep(str(SCENARIO), ["0.02Mb", "0.1Mb"], [0.0, 0.5], out, workers=2, extra=extra,
+                    on_point=seen.append)
+    assert len(seen) == 4 and len(done_points(out)) == 4
+    assert len(results) == 4 * 4  # 4 points x 4 methods
+    cocmt = results[results.method == "cocmt"].set_index(["budget_bits", "loss"])
+    assert cocmt.loc[(0.1e6, 0.0), "mb_sent_per_message"] > cocmt.loc[(0.02e6, 0.0), "mb_sent_per_message"]
+    assert cocmt.loc[(0.1e6, 0.5), "loss_share"] > 0.2 and cocmt.loc[(0.1e6, 0.0), "loss_share"] == 0
+    for name in ("sweep_ap_vs_bandwidth_ap50.png", "sweep_ap_vs_loss.png"):
+        assert (out / name).stat().st_size > 0
+    # A sweep that was stopped: drop one finished point from the table, run again.
+    table = pd.read_csv(out / "results.csv")
+    table[table.point != "bw0.1Mb-loss0.5"].to_csv(out / "results.csv", index=False)
+    again = []
+    resumed = sweep(str(SCENARIO), ["0.02Mb", "0.1Mb"], [0.0, 0.5], out, extra=extra,
+                    on_point=again.append)
+    assert [p.name for p in again] == ["bw0.1Mb-loss0.5"]
+    assert sorted(resumed.point.unique()) == sorted(results.point.unique())
+    assert len(resumed) == len(results)
+
+
+def test_bad_budget_is_rejected_before_any_point(tmp_path, capsys):
+    assert main(["sweep", str(SCENARIO), "--bw", "0.1Mb,3 parsecs", "--out", str(tmp_path)]) == 2
+    assert "3 parsecs" in capsys.readouterr().err
+    assert not (tmp_path / "results.csv").exists()
