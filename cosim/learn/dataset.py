@@ -30,6 +30,7 @@ arrays.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,6 +100,19 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
                           multi_agent_frames=int((index["agents"] >= 3).sum()) if rows else 0,
                           only_cav_objects=int(index["gt_only_cav"].sum()) if rows else 0,
                           index=index)
+
+
+def describe(directory: Path) -> dict:
+    """What a dataset is, by what made it, never by where it lies: the scenario's name,
+    the seed, the frame count and a hash of the resolved scenario, which tells two
+    datasets of one name apart when their scenario files differ."""
+    directory = Path(directory)
+    meta = yaml.safe_load((directory / "scenario.yaml").read_text())
+    scenario = meta["scenario"]
+    digest = hashlib.sha256(yaml.safe_dump(scenario, sort_keys=True).encode()).hexdigest()
+    frames = len(pd.read_csv(directory / "index.csv"))
+    return {"scenario": scenario.get("name"), "seed": meta.get("seed"), "frames": frames,
+            "scenario_sha256": digest[:16]}
 
 
 def load_frame(path: Path, keys: list[str] | None = None) -> dict[str, np.ndarray]:

@@ -44,6 +44,7 @@ from cocmt.model import CoCMT, build_model
 from cocmt.postprocess import drop_own_box
 from cosim.core.errors import CheckpointError, ConfigError
 from cosim.core.files import replacing
+from cosim.learn.dataset import describe
 from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
 
 log = logging.getLogger(__name__)
@@ -142,7 +143,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         model = _initial_model(cfg, init)
         opt, sched = _optimiser(model, cfg)
         step, gen = 0, torch.Generator().manual_seed(cfg.seed)
-        summary = {"frames": len(store), "datasets": [str(p) for p in data], "samples_seen": 0,
+        summary = {"frames": len(store), "datasets": [describe(p) for p in data], "samples_seen": 0,
                    "wall_s": 0.0}
     _set_trainable(model, cfg)
     try:

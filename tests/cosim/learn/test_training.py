@@ -51,6 +51,10 @@ def test_resume_continues_exactly(data, tmp_path):
     assert list(pd.read_csv(tmp_path / "b" / "log.csv").step) == [1, 2, 3, 4]
     meta = load_checkpoint(resumed).metadata
     assert meta["steps"] == 4 and meta["data"]["frames"] == 6 and meta["data"]["samples_seen"] == 8
+    # the data are named by what made them, never by where they lay on the machine
+    (described,) = meta["data"]["datasets"]
+    assert described["scenario"] == "intersection" and described["seed"] == 1
+    assert described["frames"] == 6 and str(data) not in repr(meta)
 
 
 @pytest.mark.sumo
