@@ -8,6 +8,7 @@ seeds (five egos' drives); AP pools their frames, and each seed's own AP follows
 
     .venv/bin/python benchmarks/bench_ap.py [--frames 200] [--seeds 200-204] [--checkpoint PATH]
         [--scenario scenarios/highway.yaml]   # another scene than the one trained on
+        [--set model.merge_iou=1 ...]         # any scenario setting, as `cosim run --set`
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 
 from cosim.cli import format_summary
-from cosim.core.config import load_scenario
+from cosim.core.config import load_scenario, parse_override
 
 
 def main() -> None:
@@ -28,9 +29,12 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=50)
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--scenario", default=str(SCENARIO))
+    parser.add_argument("--set", action="append", default=[], type=parse_override,
+                        metavar="KEY.PATH=VALUE", help="a scenario setting (repeatable)")
     args = parser.parse_args()
     overrides = {**IDEAL_CHANNEL, "model.k_max": args.k,
                  "run.methods": ["no_fusion", "late", "late_merged", "cocmt", "cocmt_whole"]}
+    overrides.update(args.set)
     if args.checkpoint:
         overrides["model.checkpoint"] = str(Path(args.checkpoint).resolve())
     scenario = load_scenario(args.scenario, overrides)
