@@ -1,6 +1,6 @@
 """Wire format and channel: speed, and the exact bits a CoCMT message costs.
 
-Run: .venv/bin/python benchmarks/bench_codec.py [--baseline OLD_CODEC.py]
+Run: .venv/bin/python benchmarks/bench_codec.py
 Prints three tables:
 1. bits per message for 50 queries (D = 256) at each precision and layout, with the
    fragment count and the overhead over the payload (50 x 1,056 B = 422,400 bit at
@@ -9,34 +9,31 @@ Prints three tables:
    for a few budgets;
 2. codec throughput (best of several runs of many calls) for the 52 KB message
    (goal: encode + decode >= 1 GB/s, fp32, unfragmented), beside the check values
-   alone: zlib.crc32 (version 1's check, computed on encode and on decode) and
-   Fletcher-64 (version 2's), timed in the same run since the machine is shared;
+   alone: zlib.crc32 (version 1's check, computed on encode and on decode), hardware
+   CRC-32C where the ``crc32c`` package is installed, and XXH3-64 (version 4's),
+   timed in the same run since the machine is shared;
 3. channel decisions (fragment fates) per second for ego + 4 CAVs x 50 fragments.
 
-``--baseline`` times another codec module (e.g. an earlier version, written out with
-``git show REV:cosim/wire/codec.py > /tmp/codec_old.py``) on the same message, interleaved
-with this one, and prints the ratio: on a shared machine only same-run ratios compare.
+To compare with an earlier version, run this script in a worktree of that commit
+(``git worktree add /tmp/old REV``; ``PYTHONPATH=/tmp/old .venv/bin/python
+/tmp/old/benchmarks/bench_codec.py``) right before or after this one: on a shared
+machine only figures of one session compare.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
 import time
 import zlib
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-from cosim.wire import checks
-
 from cosim import wire
-from cosim.link.channel import (Bernoulli, Channel, GilbertElliott, Medium, NoLoss, Offer, Physical,
-                           Scene)
-from cosim.wire import QueryPacket
+from cosim.link.channel import (Bernoulli, Channel, GilbertElliott, Medium, NoLoss, Offer,
+                                Physical, Scene)
 from cosim.scene.world import pose_matrix
+from cosim.wire import QueryPacket, checks
 
 K, WIDTH = 50, 256
 
@@ -86,25 +83,6 @@ def sizes_table() -> None:
                   f"fp32/fp16/int8 -> k = {k:3d} at {precision} ({bits:,} bit)")
 
 
-def baseline_table(path: Path) -> None:
-    """Encode + decode of this codec and of the one at ``path``, alternating rounds."""
-    spec = importlib.util.spec_from_file_location("codec_baseline", path)
-    old = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = old              # its dataclasses look their module up
-    spec.loader.exec_module(old)
-    msg = message()
-    new_blob, old_blob = wire.encode(msg), old.encode(msg)
-    times = {"this": [], "baseline": []}
-    for _ in range(5):
-        times["this"].append(best_s(lambda: wire.decode(wire.encode(msg)), 200, 5))
-        times["baseline"].append(best_s(lambda: old.decode(old.encode(msg)), 200, 5))
-    this, base = min(times["this"]), min(times["baseline"])
-    print(f"\nencode + decode fp32, this codec vs {path} (alternating rounds, best)")
-    print(f"  this:     {this * 1e6:7.1f} us  {len(new_blob) / this / 1e6:6.0f} MB/s")
-    print(f"  baseline: {base * 1e6:7.1f} us  {len(old_blob) / base / 1e6:6.0f} MB/s")
-    print(f"  speed-up: {base / this:.2f}x")
-
-
 def speed_table() -> None:
     msg = message()
     blob = wire.encode(msg)
@@ -126,15 +104,21 @@ def speed_table() -> None:
         rows += [(f"fragment fp32 {layout}", frag, mb), (f"reassemble fp32 {layout}", back, mb),
                  (f"fragment + reassemble fp32 {layout}", frag + back, mb)]
     crc = best_s(lambda: zlib.crc32(blob), 200, 25)
-    fletcher = best_s(lambda: checks.fletcher64(blob), 200, 25)
-    rows += [("check: zlib.crc32 (version 1)", crc, mb),
-             ("check: Fletcher-64 (version 2)", fletcher, mb)]
+    xxh3 = best_s(lambda: checks.check_value(blob), 200, 25)
+    rows.append(("check: zlib.crc32 (version 1)", crc, mb))
+    try:
+        import crc32c           # optional: only to compare with hardware CRC-32C
+        rows.append(("check: CRC-32C (crc32c package)",
+                     best_s(lambda: crc32c.crc32c(blob), 200, 25), mb))
+    except ImportError:
+        pass
+    rows.append(("check: XXH3-64 (version 4)", xxh3, mb))
     for name, seconds, size in rows:
         print(f"{name:>40} {seconds * 1e6:>9.1f} {size / seconds:>8.0f}")
     both = rows[2][1]
     print(f"  encode + decode fp32: {mb / both:,.0f} MB/s (goal >= 1,000); the same machine "
           f"checksums at {mb / crc:,.0f} MB/s with crc32, so version 1's two crc32 passes alone "
-          f"capped it at {mb / crc / 2:,.0f} MB/s; Fletcher-64 is {crc / fletcher:.1f}x crc32")
+          f"capped it at {mb / crc / 2:,.0f} MB/s; XXH3-64 is {crc / xxh3:.1f}x crc32")
 
 
 def channel_table() -> None:
@@ -162,11 +146,7 @@ def channel_table() -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--baseline", type=Path, help="another codec module to time against")
-    args = parser.parse_args()
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
     sizes_table()
     speed_table()
-    if args.baseline:
-        baseline_table(args.baseline)
     channel_table()

@@ -5,9 +5,12 @@ Every input goes to ``wire.decode`` and into a ``Reassembler`` (with valid fragm
 mixed in, ``finish`` every batch). Anything but a decoded packet or a PacketError is
 a crash; an input that takes longer than a second is a hang. Mutations: bit flips,
 byte overwrites, truncation, extension, splices, random bytes, header fields set to
-edge values, and the same with the check value re-signed (Fletcher-64 of a full
-record, CRC-16 of a compact fragment) so that the checks behind it are reached.
-Prints the counts; exits 1 on any crash or hang.
+edge values, a 32-bit word of 0x00000000 turned into 0xFFFFFFFF or back (Fletcher-64,
+version 3's check, could not tell them apart), float values set out of bounds, and the
+same with the check value re-signed (XXH3-64 of a full record, CRC-16 of a compact
+fragment) so that the checks behind it are reached. The word swaps that are not
+re-signed must all fail the check value: one whose header passes is counted as
+"swaps accepted", a failure like a crash. Prints the counts; exits 1 on any crash, hang or accepted swap.
 """
 
 from __future__ import annotations
@@ -24,12 +27,11 @@ import warnings
 
 import numpy as np
 
-from cosim.wire import checks
-
 from cosim import wire
-from cosim.wire import BoxPacket, QueryPacket, Reassembler
 from cosim.core.errors import PacketError
 from cosim.scene.world import pose_matrix
+from cosim.wire import BoxPacket, QueryPacket, Reassembler, checks
+from cosim.wire.format import HEADER_BYTES
 
 HANG_S = 1.0
 EDGE = (0, 1, 2, 0x7F, 0x80, 0xFF, 0xFFFF, 0xFFFFFFFF)
@@ -75,8 +77,19 @@ def resign(data: bytearray) -> bytes:
     if is_fragment(data) and len(data) >= 2:
         struct.pack_into("<H", data, len(data) - 2, checks.crc16(bytes(data[:-2])))
     elif len(data) >= 8:
-        struct.pack_into("<II", data, len(data) - 8, *checks.fletcher64(bytes(data[:-8])))
+        struct.pack_into("<Q", data, len(data) - 8, checks.check_value(bytes(data[:-8])))
     return bytes(data)
+
+
+def word_swap(rng: np.random.Generator, base: bytearray) -> bytes | None:
+    """``base`` with one 32-bit word of 0x00000000 turned into 0xFFFFFFFF or back (any
+    byte offset: fragment fields are not word-aligned); None when it has no such word."""
+    spots = [i for i in range(len(base) - 3) if base[i:i + 4] in (b"\0" * 4, b"\xff" * 4)]
+    if not spots:
+        return None
+    at = spots[int(rng.integers(len(spots)))]
+    base[at:at + 4] = bytes(0xFF - b for b in base[at:at + 4])
+    return bytes(base)
 
 
 # (offset, format) of the header fields of a full record / chunk and of a compact fragment
@@ -86,10 +99,27 @@ FRAGMENT_FIELDS = [(0, "<B"), (1, "<H"), (3, "<B"), (4, "<H"), (6, "<I"), (10, "
                    (10, "<H"), (12, "<B"), (13, "<B"), (23, "<h"), (25, "<h")]
 
 
-def mutate(rng: np.random.Generator, records: list[bytes], chunks: list[bytes]) -> bytes:
+def mutate(rng: np.random.Generator, records: list[bytes], chunks: list[bytes]
+           ) -> tuple[bytes, bool]:
+    """(a mutated packet, whether it is a word swap of a record that was not re-signed,
+    which its check value must catch)."""
     seeds = records if rng.random() < 0.75 else chunks
     base = bytearray(seeds[int(rng.integers(len(seeds)))])
-    op = int(rng.integers(9))
+    op = int(rng.integers(11))
+    if op == 9 and seeds is records:              # 0x00000000 <-> 0xFFFFFFFF, not re-signed
+        swapped = word_swap(rng, base)
+        if swapped is not None:
+            return swapped, True
+    start = wire.FRAGMENT_HEADER_BYTES if is_fragment(base) else HEADER_BYTES
+    if op == 10 and len(base) >= start + 12:      # a float beyond the bounds, re-signed
+        offset = start + 4 * int(rng.integers(0, (len(base) - start - 8) // 4))
+        struct.pack_into("<f", base, offset, float(rng.choice([1e30, -1e30, 1e4, 300.0,
+                                                                -50.0, 1e6])))
+        return resign(base), False
+    return _mutate(rng, seeds, base, op), False
+
+
+def _mutate(rng: np.random.Generator, seeds: list[bytes], base: bytearray, op: int) -> bytes:
     if op == 0:                                   # random bytes
         return rng.bytes(int(rng.integers(0, 2000)))
     if op == 1 and base:                          # bit flips
@@ -140,14 +170,17 @@ def main(argv: list[str] | None = None) -> int:
     records, chunks = corpus(rng)
     seeds = records + chunks
     signal.signal(signal.SIGALRM, on_alarm)
-    counts = {"decoded": 0, "rejected": 0, "crashes": 0, "hangs": 0,
-              "reassembler accepted": 0, "reassembler rejected": 0, "messages finished": 0}
+    counts = {"decoded": 0, "rejected": 0, "crashes": 0, "hangs": 0, "word swaps": 0,
+              "swaps accepted": 0, "reassembler accepted": 0, "reassembler rejected": 0,
+              "messages finished": 0}
     slowest = 0.0
     reasons: dict[str, int] = {}
     start = time.perf_counter()
-    reassembler = Reassembler(max_messages=64)
+    mtu = max(map(len, seeds))        # every valid seed is accepted: the checks behind are reached
+    reassembler = Reassembler(max_messages=64, mtu_bytes=mtu)
     for i in range(args.inputs):
-        data = mutate(rng, records, chunks)
+        data, swap = mutate(rng, records, chunks)
+        counts["word swaps"] += swap
         t0 = time.perf_counter()
         signal.setitimer(signal.ITIMER_REAL, HANG_S)
         try:
@@ -158,6 +191,12 @@ def main(argv: list[str] | None = None) -> int:
                 counts["rejected"] += 1
                 reason = re.sub(r"[-+]?\d[\w.]*", "#", str(exc))[:60]
                 reasons[reason] = reasons.get(reason, 0) + 1
+            if swap:                      # the header's check alone must catch it
+                try:
+                    wire.read_header(data)
+                    counts["swaps accepted"] += 1
+                except PacketError:
+                    pass
             for piece in (data, seeds[int(rng.integers(len(seeds)))]):
                 try:
                     reassembler.add(piece, sender=int(rng.integers(3)))
@@ -173,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
             if counts["crashes"] <= 3:
                 traceback.print_exc()
                 print(f"input {i}: {data[:64].hex()}", file=sys.stderr)
-            reassembler = Reassembler(max_messages=64)
+            reassembler = Reassembler(max_messages=64, mtu_bytes=mtu)
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0)
         slowest = max(slowest, time.perf_counter() - t0)
@@ -188,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     for reason, n in sorted(reasons.items(), key=lambda kv: -kv[1])[:15]:
         print(f"    {n:>7,}  {reason}")
     print(f"  {'peak RSS':>22}: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
-    return 1 if counts["crashes"] or counts["hangs"] else 0
+    return 1 if counts["crashes"] or counts["hangs"] or counts["swaps accepted"] else 0
 
 
 if __name__ == "__main__":

@@ -23,7 +23,10 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 
 
 def _validate(args: argparse.Namespace) -> int:
+    from cosim import wire
+
     s = _scenario(args)
+    wire.check_codec(s.channel.codec)     # at the default width: the model is not loaded
     net, traffic, agents, lidar = s.network, s.traffic, s.agents, s.lidar
     mix = ", ".join(f"{k} {v:g}" for k, v in traffic.mix.items())
     print(f"{s.name}: {net.kind}, {net.lanes} lane(s) each way, "

@@ -238,16 +238,13 @@ class CodecConfig:
         return "query" if self.query_boxes else "query_centre"
 
     def problem(self) -> tuple[str, str] | None:
-        from cosim.wire.codec import items_per_fragment   # the codec owns the byte sizes
-
+        # Whether the MTU carries one query is the wire's to say (cosim.wire.check_codec,
+        # called by `cosim validate` and when a run builds its methods): this layer
+        # knows no byte layout.
         if not self.precisions:
             return "precisions", "name at least one of fp32, fp16, int8"
         if len(set(self.precisions)) != len(self.precisions):
             return "precisions", "each precision at most once"
-        if self.layout == "per_fragment":
-            for p in self.precisions:
-                if items_per_fragment(self.query_kind, p, 256, self.mtu_bytes) == 0:
-                    return "mtu_bytes", f"{self.mtu_bytes} B cannot carry one 256-wide {p} query"
         return None
 
 

@@ -177,7 +177,9 @@ def without_own_box(fused: Fused, frame: FramePerception) -> Fused:
 
 def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, *, k_max: int,
                   range_m: float) -> list[Method]:
-    """The methods of a run, in the order given."""
+    """The methods of a run, in the order given; ConfigError when the scenario's MTU
+    cannot carry one of the model's queries."""
+    wire.check_codec(codec_cfg, width=model.config.width)
     makers = {
         "no_fusion": lambda: NoFusion(range_m),
         "late": lambda: LateFusion(codec_cfg, range_m),

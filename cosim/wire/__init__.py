@@ -4,16 +4,27 @@ The public API: build packets with :func:`fragment` (or :func:`encode` for one
 unfragmented record), size them with :func:`encoded_bits` and :func:`fit_k`, and read
 them back with a :class:`Reassembler` (or :func:`decode`). Everything raises only
 :class:`cosim.core.errors.PacketError` on bad input.
+
+Modules: ``format`` (the byte layout, its constants, the packets and the bounds of
+their values), ``sizes`` (exact bits, the largest k within a budget), ``pose``
+(compact and full poses), ``checks`` (check values and value scans), ``encode``,
+``decode``, ``reassembly``.
 """
 
 from cosim.core.errors import PacketError
-from cosim.wire.codec import (DEFAULT_MTU_BYTES, FRAGMENT_HEADER_BYTES, FRAGMENT_TAG, MAGIC,
-                              MAX_FRAGMENTED_K, VERSION, BoxPacket, Packet, QueryPacket,
-                              decode, encode, encoded_bits, fit_k, fragment, fragment_count,
-                              item_bytes, items_per_fragment, read_header)
+from cosim.wire.decode import decode, read_header
+from cosim.wire.encode import encode, fragment
+from cosim.wire.format import (DEFAULT_MTU_BYTES, FRAGMENT_HEADER_BYTES, FRAGMENT_TAG, MAGIC,
+                               MAX_BOX_SIZE_M, MAX_CENTRE_M, MAX_FEATURE_ABS, MAX_FRAGMENTED_K,
+                               MAX_POSITION_M, MAX_TIMESTAMP_S, MAX_YAW_RAD, VERSION, BoxPacket,
+                               Expected, Packet, QueryPacket)
 from cosim.wire.reassembly import Reassembler, Received, reassemble
+from cosim.wire.sizes import (check_codec, encoded_bits, fit_k, fragment_count, item_bytes,
+                              items_per_fragment)
 
-__all__ = ["BoxPacket", "DEFAULT_MTU_BYTES", "FRAGMENT_HEADER_BYTES", "FRAGMENT_TAG", "MAGIC",
-           "MAX_FRAGMENTED_K", "Packet", "PacketError", "QueryPacket", "Reassembler",
-           "Received", "VERSION", "decode", "encode", "encoded_bits", "fit_k", "fragment",
-           "fragment_count", "item_bytes", "items_per_fragment", "reassemble", "read_header"]
+__all__ = ["BoxPacket", "DEFAULT_MTU_BYTES", "Expected", "FRAGMENT_HEADER_BYTES",
+           "FRAGMENT_TAG", "MAGIC", "MAX_BOX_SIZE_M", "MAX_CENTRE_M", "MAX_FEATURE_ABS",
+           "MAX_FRAGMENTED_K", "MAX_POSITION_M", "MAX_TIMESTAMP_S", "MAX_YAW_RAD", "Packet",
+           "PacketError", "QueryPacket", "Reassembler", "Received", "VERSION", "check_codec",
+           "decode", "encode", "encoded_bits", "fit_k", "fragment", "fragment_count",
+           "item_bytes", "items_per_fragment", "reassemble", "read_header"]

@@ -1,87 +1,101 @@
-"""Check values of the wire format: Fletcher-64, CRC-16/CCITT-FALSE and value scans.
+"""Check values of the wire format and the scans of its values.
 
-Numba kernels, compiled once and cached on disk. Fletcher-64 protects a full record
-(the same pass tells whether its float32 words are finite and its scores
-probabilities); CRC-16 protects a compact fragment. Both are defined over bytes and
-know nothing of the record layout, which lives in :mod:`cosim.wire.codec`.
+XXH3-64 (the ``xxhash`` package) protects a full record, CRC-16/CCITT-FALSE a compact
+fragment (why these two: :mod:`cosim.wire.format`). Both are defined over bytes and
+know nothing of the record layout. The value scans are numba kernels, compiled once
+and cached on disk: one tells whether float32 words are within a power-of-two bound
+from their exponent bits alone, the other whether boxes and scores are plausible.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import xxhash
+
 from numba import njit
 
-_U4 = np.dtype("<u4")
-
-_M32 = np.uint64(0xFFFFFFFF)
-_BLOCK_WORDS = 1 << 15       # per block the u64 sums stay below 2^63
+from cosim.core.errors import PacketError
+from cosim.wire.format import F4, MAX_BOX_SIZE_M, MAX_CENTRE_M, MAX_FEATURE_ABS, MAX_YAW_RAD, U4
 
 
-@njit(cache=True, nogil=True)
-def fletcher_words(words):                # pragma: no cover - compiled
-    """Fletcher-64 sums (mod 2^32 - 1) of uint32 words, blockwise.
+def check_value(data: bytes | bytearray | memoryview) -> int:
+    """XXH3-64, seed 0, of ``data``: the full record's check value."""
+    return xxhash.xxh3_64_intdigest(data)
 
-    Over a block of L words, sum2 gains L x sum1 (before the block) plus
-    sum_j (L - j) w_j = L x sum_j w_j - sum_j j w_j: two plain reductions, which the
-    compiler vectorises, rather than the serial running sum of the definition.
-    """
-    u = np.uint64
-    sum1, sum2 = u(0), u(0)
-    for i in range(0, len(words), _BLOCK_WORDS):
-        block = words[i:i + _BLOCK_WORDS]
-        size = u(len(block))
-        total, weighted = u(0), u(0)
-        for j in range(len(block)):
-            w = u(block[j])
-            total += w
-            weighted += u(np.uint32(j)) * w      # j < 2^15: a 32 x 32-bit multiply
-        sum2 = (sum2 + size * sum1 + size * total - weighted) % _M32
-        sum1 = (sum1 + total) % _M32
-    return sum1, sum2
+
+def _exponent_limit(bound: float) -> int:
+    """What :func:`words_below` adds to a word's exponent bits so that it carries into
+    bit 31 exactly when |x| >= ``bound`` (a power of two) or x is not finite."""
+    exponent = math.frexp(bound)[1] - 1
+    if bound != 2.0 ** exponent or not 0 < exponent + 127 < 255:
+        raise ValueError(f"a word bound must be a power of two in float32's range, got {bound}")
+    return 0x80000000 - ((exponent + 127) << 23)
+
+
+FEATURE_LIMIT = _exponent_limit(MAX_FEATURE_ABS)
+FINITE_LIMIT = 0x00800000        # carries for the all-ones exponent alone: NaN and infinities
 
 
 @njit(cache=True, nogil=True)
-def finite_words(words):                  # pragma: no cover - compiled
-    """True when no float32 bit pattern among ``words`` is NaN or infinite: adding
-    2^23 to the exponent bits carries into bit 31 exactly when they are all set."""
-    flags = np.uint32(0)
-    for j in range(len(words)):
-        flags |= (words[j] & np.uint32(0x7F800000)) + np.uint32(0x00800000)
-    return (flags & np.uint32(0x80000000)) == 0
+def words_below(words, limit):            # pragma: no cover - compiled
+    """True when every float32 bit pattern among ``words`` is a number whose exponent
+    bits plus ``limit`` stay below bit 31: |x| < bound for ``_exponent_limit(bound)``,
+    finite for FINITE_LIMIT. Two words at a time in a 64-bit lane, which the compiler
+    vectorises; neither lane can carry into the other (the sum is below 2^32)."""
+    pairs = len(words) // 2
+    wide = words[:2 * pairs].view(np.uint64)
+    add = np.uint64(limit) | (np.uint64(limit) << np.uint64(32))
+    mask = np.uint64(0x7F8000007F800000)
+    flags = np.uint64(0)
+    for j in range(pairs):
+        flags |= (wide[j] & mask) + add
+    if len(words) % 2:
+        flags |= np.uint64((words[-1] & np.uint32(0x7F800000)) + np.uint32(limit))
+    return (flags & np.uint64(0x8000000080000000)) == 0
 
 
 @njit(cache=True, nogil=True)
-def probability_words(words):             # pragma: no cover - compiled
-    """True when every float32 bit pattern is a number in [0, 1] (-0.0 included)."""
-    ok = True
-    for j in range(len(words)):
-        ok &= (words[j] <= np.uint32(0x3F800000)) | (words[j] == np.uint32(0x80000000))
-    return ok
+def items_problem(boxes, scores, max_centre, max_size, max_yaw):   # pragma: no cover
+    """0 when every row of ``boxes`` (n, 7), or of centres (n, 3), lies within the bounds
+    (|centre| <= max_centre per axis, 0 <= size <= max_size, |yaw| <= max_yaw) and every
+    score is in [0, 1]; 1 for a bad box, 2 for a bad score. NaN fails every comparison."""
+    n, dim = boxes.shape
+    for i in range(n):
+        for j in range(3):
+            if not abs(boxes[i, j]) <= max_centre:
+                return 1
+        if dim == 7:
+            for j in range(3, 6):
+                if not 0.0 <= boxes[i, j] <= max_size:
+                    return 1
+            if not abs(boxes[i, 6]) <= max_yaw:
+                return 1
+    for i in range(len(scores)):
+        if not 0.0 <= scores[i] <= 1.0:
+            return 2
+    return 0
 
 
-@njit(cache=True, nogil=True)
-def scan_words(words, float_lo, float_hi, score_lo, score_hi):   # pragma: no cover
-    """One call per full record: Fletcher-64 of every word, whether the float32 words
-    [float_lo, float_hi) are finite and the scores [score_lo, score_hi) probabilities."""
-    sum1, sum2 = fletcher_words(words)
-    return (sum1, sum2, finite_words(words[float_lo:float_hi]),
-            probability_words(words[score_lo:score_hi]))
+def check_features(features: np.ndarray) -> None:
+    """PacketError unless every value of a float32 array is finite with |x| < MAX_FEATURE_ABS."""
+    flat = features.reshape(-1)
+    if not (flat.dtype == F4 and flat.flags.c_contiguous):
+        flat = np.ascontiguousarray(flat, F4)
+    if not words_below(flat.view(U4), FEATURE_LIMIT):
+        raise PacketError(f"a query feature is not finite or not below {MAX_FEATURE_ABS:g}")
 
 
-def fletcher_tail(sums: tuple[int, int], view: memoryview) -> tuple[int, int]:
-    """Fold the zero-padded last partial word of ``view`` into Fletcher sums."""
-    sum1, sum2 = int(sums[0]), int(sums[1])
-    if len(view) % 4:
-        sum1 = (sum1 + int.from_bytes(view[len(view) // 4 * 4:], "little")) % 0xFFFFFFFF
-        sum2 = (sum2 + sum1) % 0xFFFFFFFF
-    return sum1, sum2
-
-
-def fletcher64(data: bytes | bytearray | memoryview) -> tuple[int, int]:
-    """(sum1, sum2) of Fletcher-64 over ``data`` as little-endian 32-bit words, the last
-    partial word zero-padded."""
-    view = memoryview(data).cast("B")
-    return fletcher_tail(fletcher_words(np.frombuffer(view, _U4, len(view) // 4)), view)
+def check_items(boxes: np.ndarray, scores: np.ndarray) -> None:
+    """PacketError unless (n, 7) boxes or (n, 3) centres and (n,) scores are plausible."""
+    problem = items_problem(boxes, scores, MAX_CENTRE_M, MAX_BOX_SIZE_M, MAX_YAW_RAD)
+    if problem == 1:
+        raise PacketError(f"a box is not finite, or its centre beyond +-{MAX_CENTRE_M:g} m, a "
+                          f"size outside [0, {MAX_BOX_SIZE_M:g}] m or its yaw beyond "
+                          f"+-{MAX_YAW_RAD:.3f} rad")
+    if problem == 2:
+        raise PacketError("scores are not probabilities in [0, 1]")
 
 
 def _crc16_tables() -> np.ndarray:

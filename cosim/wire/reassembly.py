@@ -1,9 +1,14 @@
 """Reassembly: the packets of many messages, in any order, with duplicates and gaps.
 
-The byte layouts live in cosim/wire/codec.py; this module only keeps what arrived of each
-message and, in ``finish``, hands over what the ego can fuse: every compact fragment
-that passed its checks (``per_fragment``), or a whole message when every chunk came
-(``whole_message``), or an unfragmented record (``message``).
+The byte layouts live in :mod:`cosim.wire.format`; this module only keeps what
+arrived of each message and, in ``finish``, hands over what the ego can fuse: every
+compact fragment that passed its checks (``per_fragment``), or a whole message when
+every chunk came (``whole_message``), or an unfragmented record (``message``).
+
+Memory is bounded by the limits, never by a length field in the input: no packet
+longer than the MTU is kept, and every packet held is charged its length plus
+``PACKET_COST_BYTES`` against ``max_held_bytes``, the bound on all open messages
+together.
 """
 
 from __future__ import annotations
@@ -13,9 +18,18 @@ from typing import Literal
 
 import numpy as np
 
-from cosim.wire.codec import (Header, Packet, _as_view, body_arrays, body_of, decode_record,
-                         packet_of, packet_type, read_chunk, read_header)
 from cosim.core.errors import PacketError
+from cosim.wire.decode import (Header, as_view, body_arrays, body_of, decode_record, packet_of,
+                               packet_type, read_chunk, read_header)
+from cosim.wire.format import DEFAULT_MTU_BYTES, Expected, Packet
+
+# What the objects that keep one packet cost beyond its bytes (its header tuple, the
+# context bytes, a memoryview, a dict slot): measured near 450 B in CPython 3.11, so
+# that a flood of tiny packets is bounded too.
+PACKET_COST_BYTES = 512
+# 15 CAVs (agents.max_agents <= 16) each sending 1,024 fp32 queries per fragment hold
+# 16.7 MB with the per-packet cost; twice that.
+DEFAULT_MAX_HELD_BYTES = 32 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,7 +68,6 @@ class _Chunks:
     def __init__(self, count: int):
         self.count = count
         self.parts: dict[int, bytes] = {}
-        self.bytes = 0
         self.duplicates = 0
 
 
@@ -73,30 +86,47 @@ class Reassembler:
     """Collects the packets of many messages in any order, with duplicates and gaps.
 
     Messages are told apart by (sender, message id); ``sender`` comes from the
-    transport (the key a packet arrived on). ``add`` raises PacketError for a packet
-    that is malformed or contradicts what already arrived of its message, and keeps
-    what it had; ``finish`` decodes and hands over every open message and starts
-    afresh. Memory is bounded by the limits, never by a length field in the input.
+    transport (the key a packet arrived on). The sender must not reuse a message id
+    within one reassembler's lifetime (see "Message ids" in :mod:`cosim.wire.format`).
+    ``add`` raises PacketError for a packet that is malformed (longer than
+    ``mtu_bytes`` included) or contradicts what already arrived of its message, or
+    that would take the bytes held past ``max_held_bytes``, and keeps what it had;
+    ``finish`` decodes and hands over every open message and starts afresh. Given
+    ``expect``, a record of another frame or time is malformed too.
     """
 
-    def __init__(self, *, max_items: int = 1024, max_width: int = 1024,
-                 max_messages: int = 1024, max_fragments: int = 4096,
-                 max_message_bytes: int = 8_000_000):
+    def __init__(self, *, mtu_bytes: int = DEFAULT_MTU_BYTES, max_items: int = 1024,
+                 max_width: int = 1024, max_messages: int = 1024, max_fragments: int = 4096,
+                 max_held_bytes: int = DEFAULT_MAX_HELD_BYTES, expect: Expected | None = None):
+        self.mtu_bytes = mtu_bytes
         self.max_items = max_items
         self.max_width = max_width
         self.max_messages = max_messages
         self.max_fragments = max_fragments
-        self.max_message_bytes = max_message_bytes
+        self.max_held_bytes = max_held_bytes
+        self.expect = expect
+        self.held_bytes = 0
         self._open: dict[tuple[int, int], _Chunks | _Pieces | tuple[Header, memoryview]] = {}
 
     def add(self, data: bytes | bytearray | memoryview, sender: int = 0) -> None:
-        view = _as_view(data)
+        view = as_view(data)
+        if len(view) > self.mtu_bytes:
+            raise PacketError(f"a packet of {len(view)} B exceeds the MTU of {self.mtu_bytes} B")
         if packet_type(view) == "chunk":
             self._add_chunk(view, sender)
         else:
-            view = _as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
+            view = as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
             self._add_record(read_header(view, max_items=self.max_items,
-                                         max_width=self.max_width), view, sender)
+                                         max_width=self.max_width, expect=self.expect),
+                             view, sender)
+
+    def _charge(self, size: int) -> None:
+        """Count a packet about to be kept against max_held_bytes."""
+        cost = size + PACKET_COST_BYTES
+        if self.held_bytes + cost > self.max_held_bytes:
+            raise PacketError(f"holding {self.held_bytes + cost} B would exceed "
+                              f"{self.max_held_bytes} B")
+        self.held_bytes += cost
 
     def _slot(self, key: tuple[int, int]) -> None:
         if key not in self._open and len(self._open) >= self.max_messages:
@@ -108,7 +138,8 @@ class Reassembler:
             raise PacketError(f"a message of {count} chunks exceeds {self.max_fragments}")
         key = (sender, mid)
         self._slot(key)
-        state = self._open.setdefault(key, _Chunks(count))
+        known = self._open.get(key)
+        state = _Chunks(count) if known is None else known
         if not isinstance(state, _Chunks) or state.count != count:
             raise PacketError(f"chunk {index}/{count} contradicts message {mid} of sender "
                               f"{sender}")
@@ -117,10 +148,9 @@ class Reassembler:
                 raise PacketError(f"chunk {index} of message {mid} arrived twice, different")
             state.duplicates += 1
             return
-        if state.bytes + len(part) > self.max_message_bytes:
-            raise PacketError(f"message {mid} grows past {self.max_message_bytes} B")
+        self._charge(len(part))
         state.parts[index] = part
-        state.bytes += len(part)
+        self._open[key] = state
 
     def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
         key = (sender, header.message_id)
@@ -128,12 +158,13 @@ class Reassembler:
         known = self._open.get(key)
         if header.is_message:
             if known is None:
+                self._charge(len(view))
                 self._open[key] = (header, view)
             elif not (isinstance(known, tuple) and known[1] == view):
                 raise PacketError(f"message {header.message_id} of sender {sender} arrived "
                                   f"twice, different")
             return
-        state = known if known is not None else self._open.setdefault(key, _Pieces(header))
+        state = _Pieces(header) if known is None else known
         if not isinstance(state, _Pieces) or state.header.context != header.context:
             raise PacketError(f"fragment of message {header.message_id} contradicts its "
                               f"earlier fragments")
@@ -143,6 +174,11 @@ class Reassembler:
         first, stop = header.first, header.first + header.n
         if any(state.held[first:stop]):
             raise PacketError(f"fragment items [{first}, {stop}) overlap items already held")
+        if len(state.records) >= self.max_fragments:
+            raise PacketError(f"message {header.message_id} has more than {self.max_fragments} "
+                              f"fragments")
+        self._charge(len(view) + (header.k if known is None else 0))  # + the map of items held
+        self._open[key] = state
         state.held[first:stop] = b"\x01" * header.n
         state.records[header.first] = (header, view)
 
@@ -151,6 +187,7 @@ class Reassembler:
         out = [self._result(key, state) for key, state in sorted(self._open.items(),
                                                                   key=lambda kv: kv[0])]
         self._open.clear()
+        self.held_bytes = 0
         return out
 
     def _result(self, key: tuple[int, int], state) -> Received:
@@ -158,7 +195,7 @@ class Reassembler:
         if isinstance(state, tuple):
             try:
                 header, packet = decode_record(state[1], max_items=self.max_items,
-                                               max_width=self.max_width)
+                                               max_width=self.max_width, expect=self.expect)
             except PacketError as exc:
                 return Received(sender, mid, "message", None, _NO_ITEMS, state[0].k, 1, 1, 0,
                                 1, str(exc))
@@ -175,7 +212,7 @@ class Reassembler:
         blob = b"".join(state.parts[i] for i in range(state.count))
         try:
             header, packet = decode_record(blob, max_items=self.max_items,
-                                           max_width=self.max_width)
+                                           max_width=self.max_width, expect=self.expect)
             if not header.is_message or header.message_id != mid:
                 raise PacketError("the chunks do not carry their message")
         except PacketError as exc:

@@ -92,3 +92,17 @@ def test_content_hash_ignores_source_but_not_values(tmp_path):
     other.write_text(yaml.safe_dump(BASE))
     assert load_scenario(other).content_hash == a.content_hash
     assert load_scenario(other, {"seed": 3}).content_hash != a.content_hash
+
+
+def test_loading_a_scenario_imports_neither_numba_nor_the_wire():
+    # the configuration layer knows no byte layout: the MTU check is the wire's
+    # (cosim.wire.check_codec), and numba costs over a second to import
+    import subprocess
+    import sys
+
+    code = ("import sys; from cosim.core.config import load_scenario; "
+            f"load_scenario({str(SCENARIOS[0])!r}); "
+            "print(sorted(m for m in ('numba', 'cosim.wire') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[3])
+    assert out.stdout.strip() == "[]"

@@ -331,7 +331,6 @@ def test_overrides_select_each_loss_model():
     ("channel.physical.tx_power=23dB", "channel.physical.tx_power"),
     ("channel.codec.precisions=[fp8]", "channel.codec.precisions[0]"),
     ("channel.codec.precisions=[]", "channel.codec.precisions"),
-    ("channel.codec.mtu_bytes=300", "channel.codec.mtu_bytes"),
     ("channel.codec.layout=zip", "channel.codec.layout"),
     ("channel.medium.rates=6Mbps", "channel.medium.rates"),
 ])

@@ -175,22 +175,41 @@ def test_box_messages_refuse_reduced_precision():
 # ---------------------------------------------------------------- check values
 
 
-def fletcher64_reference(data: bytes) -> tuple[int, int]:
-    """Fletcher-64 by its definition: running sums of 32-bit LE words mod 2^32 - 1."""
-    data = data + bytes(-len(data) % 4)
-    sum1 = sum2 = 0
-    for i in range(0, len(data), 4):
-        sum1 = (sum1 + int.from_bytes(data[i:i + 4], "little")) % 0xFFFFFFFF
-        sum2 = (sum2 + sum1) % 0xFFFFFFFF
-    return sum1, sum2
+def test_check_value_is_xxh3_64():
+    # the reference implementation's value for the empty input, and the trailer itself
+    assert checks.check_value(b"") == 0x2D06800538D394C2
+    record = wire.encode(make_queries(3, 8))
+    assert struct.unpack("<Q", record[-8:])[0] == checks.check_value(record[:-8])
+    assert record[1] >> 4 == wire.VERSION == 4
 
 
-@pytest.mark.parametrize("size", [0, 1, 3, 4, 5, 1071, 52_088, 4 * 32768 - 1, 4 * 32768 + 6])
-def test_fletcher64_matches_its_definition(size):
-    data = np.random.default_rng(size).bytes(size)
-    assert checks.fletcher64(data) == fletcher64_reference(data)
-    ones = b"\xff" * size                  # the largest sums: no overflow in the kernel
-    assert checks.fletcher64(ones) == fletcher64_reference(ones)
+def word_swaps(data: bytes, start: int, stop: int):
+    """(offset, data) with one aligned 32-bit word turned 0x00000000 <-> 0xFFFFFFFF."""
+    for at in range(start, stop - 3, 4):
+        word = data[at:at + 4]
+        if word in (b"\0" * 4, b"\xff" * 4):
+            yield at, data[:at] + bytes(0xFF - b for b in word) + data[at + 4:]
+
+
+def test_every_zero_to_all_ones_word_swap_is_caught():
+    # Fletcher-64 (version 3) took 0x00000000 and 0xFFFFFFFF for the same word: agent
+    # id, frame and message id 0 became 4,294,967,295 unseen
+    msg = QueryPacket(0, 0, 0.0, np.eye(4), np.zeros((3, 8), np.float32),
+                      np.zeros((3, 7), np.float32), np.zeros(3, np.float32), "int8")
+    record = wire.encode(msg, "int8", message_id=0)
+    swaps = list(word_swaps(record, 0, len(record) - 8))
+    assert len(swaps) > 20 and {4, 8, 12} <= {at for at, _ in swaps}
+    for at, bad in swaps:
+        with pytest.raises(PacketError):
+            wire.decode(bad)
+    # the compact fragment's CRC-16 catches them too, at any byte offset (fragment
+    # words are not aligned): the all-ones burst is no multiple of its polynomial
+    piece = wire.fragment(msg, "fp32", mtu_bytes=200)[0]
+    for at in range(len(piece) - 5):
+        word = piece[at:at + 4]
+        if word in (b"\0" * 4, b"\xff" * 4):
+            with pytest.raises(PacketError):
+                wire.read_header(piece[:at] + bytes(0xFF - b for b in word) + piece[at + 4:])
 
 
 def test_crc16_is_ccitt_false():
@@ -327,7 +346,7 @@ def test_what_a_compact_fragment_cannot_carry_is_refused(change):
     with pytest.raises(PacketError, match="whole_message"):
         wire.fragment(msg, layout="per_fragment")
     chunks = wire.fragment(msg, layout="whole_message", mtu_bytes=65535)
-    (got,), _ = wire.reassemble(chunks, max_items=5000)
+    (got,), _ = wire.reassemble(chunks, max_items=5000, mtu_bytes=65535)
     assert got.complete
 
 
@@ -338,7 +357,7 @@ def resign(data: bytes) -> bytes:
     """Re-sign a tampered record so that only the checks behind the check value see it."""
     if data and data[0] >> 4 == wire.FRAGMENT_TAG >> 4:
         return data[:-2] + struct.pack("<H", checks.crc16(data[:-2])) if len(data) > 2 else data
-    return data[:-8] + struct.pack("<II", *checks.fletcher64(data[:-8])) if len(data) > 8 else data
+    return data[:-8] + struct.pack("<Q", checks.check_value(data[:-8])) if len(data) > 8 else data
 
 
 def patch(data: bytes, offset: int, fmt: str, value) -> bytes:
@@ -368,6 +387,7 @@ CORRUPTIONS = {
     "flipped body bit": lambda b: b[:100] + bytes([b[100] ^ 0x10]) + b[101:],
     "wrong magic": lambda b: patch(b, 0, "<B", 0x00),
     "version 1": lambda b: patch(b, 1, "<B", 1 << 4 | 1),
+    "version 3 (Fletcher-64)": lambda b: patch(b, 1, "<B", 3 << 4 | 1),
     "version 2 (centres only)": lambda b: patch(b, 1, "<B", 2 << 4 | 1),
     "chunk type": lambda b: patch(b, 1, "<B", wire.VERSION << 4 | 3),
     "unknown type": lambda b: patch(b, 1, "<B", wire.VERSION << 4 | 9),
@@ -644,3 +664,171 @@ def test_fragments_with_and_without_boxes_never_mix():
                              mtu_bytes=140)
     (got,), rejected = wire.reassemble([with_boxes[0], without[1]])
     assert rejected == 1 and got.packet.boxes.shape == (1, 7)    # the first kept
+
+
+# ---------------------------------------------------------------- value bounds
+
+# byte offsets in valid(): int8, k = 4, D = 16: scales at 80, boxes 96, scores 208,
+# features 224; the pose's translation column at 32 + 12, 32 + 28, 32 + 44
+OUT_OF_BOUNDS = {
+    "huge scale": (80, 1e30),                   # features = int8 x scale
+    "scale just past the feature bound": (80, 2.1 * wire.MAX_FEATURE_ABS / 127),
+    "centre x far away": (96, 1e4),
+    "centre z far away": (96 + 8, -2 * wire.MAX_CENTRE_M),
+    "box longer than a vehicle": (96 + 12, 100.0),
+    "box height huge": (96 + 20, 1e30),
+    "yaw of many turns": (96 + 24, 40.0),
+    "pose far away": (32 + 12, 2 * wire.MAX_POSITION_M),
+}
+
+
+@pytest.mark.parametrize("name", sorted(OUT_OF_BOUNDS))
+def test_finite_but_absurd_values_are_malformed(name):
+    offset, value = OUT_OF_BOUNDS[name]
+    bad = patch(valid(), offset, "<f", value)           # re-signed: only the bounds see it
+    with pytest.raises(PacketError):
+        wire.decode(bad)
+    r = Reassembler()
+    try:
+        r.add(bad)
+    except PacketError:                   # the pose: refused with the header
+        return
+    (got,) = r.finish()
+    assert got.packet is None and got.rejected == 1
+
+
+@pytest.mark.parametrize("feature", [1e30, -1e30, 3e38, wire.MAX_FEATURE_ABS, -1e4])
+def test_an_absurd_fp32_feature_is_malformed(feature):
+    # one CAV's 1e30 made the shipped model fuse no box at all, the ego's own included
+    msg = make_queries(3, 16)
+    record = bytearray(wire.encode(msg))
+    struct.pack_into("<f", record, 80 + 8 * 4 * 3 + 4 * 17, feature)   # query 1, feature 1
+    with pytest.raises(PacketError, match="feature"):
+        wire.decode(resign(bytes(record)))
+    pieces = wire.fragment(msg, mtu_bytes=200)
+    assert len(pieces) == 3
+    bad = bytearray(pieces[1])
+    struct.pack_into("<f", bad, wire.FRAGMENT_HEADER_BYTES + 32 + 4 * 5, feature)
+    (got,), rejected = wire.reassemble([pieces[0], resign(bytes(bad)), pieces[2]])
+    assert rejected == 0 and got.rejected == 1 and list(got.indices) == [0, 2]
+
+
+def test_values_within_the_bounds_pass_at_every_precision():
+    msg = make_queries(4, 16)
+    edge = msg.queries.copy()
+    edge[0, 0], edge[1, 1] = 0.99 * wire.MAX_FEATURE_ABS, -0.99 * wire.MAX_FEATURE_ABS
+    boxes = msg.boxes.copy()
+    boxes[0, :3] = wire.MAX_CENTRE_M
+    boxes[1, 3:6] = wire.MAX_BOX_SIZE_M
+    boxes[2, 6] = -0.999 * wire.MAX_YAW_RAD      # float32(2 pi) lies above 2 pi
+    edgy = QueryPacket(1, 2, 3.0, msg.pose, edge, boxes, msg.scores)
+    for precision in ("fp32", "fp16", "int8"):
+        got = wire.decode(wire.encode(edgy, precision))
+        np.testing.assert_array_equal(got.boxes, boxes)
+
+
+def test_the_encoder_refuses_what_the_decoder_would():
+    good = make_queries(2, 8)
+    far = good.boxes.copy()
+    far[0, 0] = 2 * wire.MAX_CENTRE_M
+    for bad in (QueryPacket(1, 1, 0.0, good.pose, good.queries * 1e30, good.boxes, good.scores),
+                QueryPacket(1, 1, 0.0, good.pose, good.queries, far, good.scores),
+                QueryPacket(1, 1, 0.0, pose_matrix(2e5, 0.0, 0.0, 0.0), good.queries,
+                            good.boxes, good.scores),
+                QueryPacket(1, 1, 1e9, good.pose, good.queries, good.boxes, good.scores)):
+        for precision in ("fp32", "int8"):
+            with pytest.raises(PacketError):
+                wire.encode(bad, precision)
+
+
+def test_the_feature_scan_is_exact_at_its_bound():
+    below = np.nextafter(np.float32(wire.MAX_FEATURE_ABS), np.float32(0))
+    for n in (1, 2, 7, 64):             # both 64-bit lanes, and the odd last word
+        for i in range(n):
+            x = np.zeros(n, np.float32)
+            x[i] = below
+            checks.check_features(x)
+            x[i] = -wire.MAX_FEATURE_ABS
+            with pytest.raises(PacketError):
+                checks.check_features(x)
+            x[i] = np.nan
+            with pytest.raises(PacketError):
+                checks.check_features(x)
+
+
+# ---------------------------------------------------------------- the expected frame
+
+
+def test_records_of_another_frame_or_time_are_malformed_when_the_receiver_says_so():
+    msg = make_queries(3, 16, frame=70_007)                       # timestamp 12.3 s
+    expect = wire.Expected(frame=70_007, time_s=12.3)
+    for layout in ("message", "whole_message", "per_fragment"):
+        packets = wire.fragment(msg, layout=layout, mtu_bytes=300)
+        (got,), rejected = wire.reassemble(packets, expect=expect, mtu_bytes=2000)
+        assert rejected == 0 and got.complete, layout
+        for other in (wire.Expected(70_008, 12.3), wire.Expected(70_007, 12.4)):
+            messages, rejected = wire.reassemble(packets, expect=other, mtu_bytes=2000)
+            if layout == "whole_message":       # the frame is in the reassembled record
+                (got,) = messages
+                assert got.packet is None and ("expected" in got.error or "from" in got.error)
+            else:
+                assert rejected == len(packets) and messages == []
+    # a compact fragment carries the frame modulo 65,536
+    assert wire.decode(wire.encode(msg), expect=expect).frame == 70_007
+    with pytest.raises(PacketError):
+        wire.decode(wire.encode(msg), expect=wire.Expected(70_007 - 65_536, 12.3))
+
+
+# ---------------------------------------------------------------- reassembler memory
+
+
+def test_a_packet_longer_than_the_mtu_is_malformed():
+    # version 3 took 1,024 open messages of a 1 MB chunk each (~8 GB per reassembler)
+    chunk = struct.pack("<BBIHH", wire.MAGIC, wire.VERSION << 4 | 3, 1, 0, 2) + bytes(10**6)
+    with pytest.raises(PacketError, match="MTU"):
+        Reassembler().add(chunk)
+    record = wire.encode(make_queries(2))                   # 2,200 B: fits no 1,398 B MTU
+    with pytest.raises(PacketError, match="MTU"):
+        Reassembler().add(record)
+    Reassembler(mtu_bytes=len(record)).add(record)
+    pieces = wire.fragment(make_queries(3, 16), mtu_bytes=300)
+    with pytest.raises(PacketError, match="MTU"):
+        Reassembler(mtu_bytes=len(pieces[0]) - 1).add(pieces[0])
+
+
+def test_the_bytes_held_across_open_messages_are_bounded():
+    from cosim.wire.reassembly import PACKET_COST_BYTES
+
+    limit = 200_000
+    r = Reassembler(max_held_bytes=limit)
+    size = wire.DEFAULT_MTU_BYTES - 10
+    refused = 0
+    for mid in range(1024):                  # 1,024 messages, each opened by one full chunk
+        chunk = struct.pack("<BBIHH", wire.MAGIC, wire.VERSION << 4 | 3, mid, 0, 4) + bytes(size)
+        try:
+            r.add(chunk, sender=mid % 3)
+        except PacketError:
+            refused += 1
+    held = 1024 - refused
+    assert held == limit // (size + PACKET_COST_BYTES) and r.held_bytes <= limit
+    assert len(r.finish()) == held and r.held_bytes == 0
+    r.add(chunk)                              # emptied: room again
+    # the default bound: 32 MiB, whatever the input claims
+    assert Reassembler().max_held_bytes == 32 * 2**20
+
+
+# ---------------------------------------------------------------- the scenario's MTU
+
+
+def test_an_mtu_that_carries_no_query_names_its_key():
+    from cosim.core.config import CodecConfig
+    from cosim.core.errors import ConfigError
+
+    wire.check_codec(CodecConfig())
+    with pytest.raises(ConfigError) as info:
+        wire.check_codec(CodecConfig(mtu_bytes=300))          # a 1,056 B fp32 query
+    assert info.value.path == "channel.codec.mtu_bytes" and "256-wide fp32" in str(info.value)
+    wire.check_codec(CodecConfig(mtu_bytes=300), width=32)    # a narrow model's queries fit
+    wire.check_codec(CodecConfig(mtu_bytes=300, layout="whole_message"))   # chunks carry any
+    with pytest.raises(ConfigError):
+        wire.check_codec(CodecConfig(mtu_bytes=600, precisions=("int8", "fp32")))

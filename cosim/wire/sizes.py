@@ -1,0 +1,126 @@
+"""Exact sizes of messages on the wire, and the largest message within a budget.
+
+Pure arithmetic over the layout of :mod:`cosim.wire.format`; no numba, so sizing a
+message or checking a scenario's MTU costs no kernel compilation.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from cosim.core.errors import ConfigError
+from cosim.wire.format import (BOX_DIM, CHUNK_HEADER_BYTES, FEATURE_DTYPE,
+                               FRAGMENT_OVERHEAD_BYTES, MAX_FRAGMENT_ITEMS, MAX_FRAGMENTED_K,
+                               PRECISIONS, RECORD_OVERHEAD_BYTES, DEFAULT_MTU_BYTES, Kind,
+                               Layout, Precision, box_dim)
+
+if TYPE_CHECKING:
+    from cosim.core.config import CodecConfig
+
+
+def item_bytes(kind: Kind = "query", precision: Precision = "fp32", width: int = 256) -> int:
+    """Bytes one query (or box) adds to a record body."""
+    if kind == "box":
+        return 4 * (BOX_DIM + 1)
+    if precision not in FEATURE_DTYPE:
+        raise ValueError(f"unknown precision {precision!r} (accepted: {', '.join(PRECISIONS)})")
+    if kind not in ("query", "query_centre"):
+        raise ValueError(f"unknown kind {kind!r} (accepted: query, query_centre, box)")
+    scale = 4 if precision == "int8" else 0
+    return scale + 4 * (box_dim(kind) + 1) + width * FEATURE_DTYPE[precision].itemsize
+
+
+def items_per_fragment(kind: Kind = "query", precision: Precision = "fp32", width: int = 256,
+                       mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
+    """Whole items that fit one compact fragment (at most 255); 0 when not even one does."""
+    fit = (mtu_bytes - FRAGMENT_OVERHEAD_BYTES) // item_bytes(kind, precision, width)
+    return max(0, min(MAX_FRAGMENT_ITEMS, fit))
+
+
+def fragment_count(k: int, *, kind: Kind = "query", precision: Precision = "fp32",
+                   width: int = 256, layout: Layout = "per_fragment",
+                   mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
+    """Packets a message of k items becomes (1 for the unfragmented ``message`` layout)."""
+    if layout == "message":
+        return 1
+    if layout == "per_fragment":
+        per = items_per_fragment(kind, precision, width, mtu_bytes)
+        if per == 0:
+            raise ValueError(f"an MTU of {mtu_bytes} B cannot carry one {precision} {kind}")
+        return max(1, -(-k // per))
+    if layout == "whole_message":
+        room = mtu_bytes - CHUNK_HEADER_BYTES
+        if room <= 0:
+            raise ValueError(f"an MTU of {mtu_bytes} B cannot carry a chunk")
+        return -(-(RECORD_OVERHEAD_BYTES + k * item_bytes(kind, precision, width)) // room)
+    raise ValueError(f"unknown layout {layout!r}")
+
+
+def encoded_bits(k: int, *, kind: Kind = "query", precision: Precision = "fp32",
+                 width: int = 256, layout: Layout = "per_fragment",
+                 mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
+    """Exact bits on the wire for a message of k items: every header, chunk and check."""
+    body = k * item_bytes(kind, precision, width)
+    count = fragment_count(k, kind=kind, precision=precision, width=width, layout=layout,
+                           mtu_bytes=mtu_bytes)
+    if layout == "per_fragment":
+        return 8 * (count * FRAGMENT_OVERHEAD_BYTES + body)
+    if layout == "whole_message":
+        return 8 * (RECORD_OVERHEAD_BYTES + body + count * CHUNK_HEADER_BYTES)
+    return 8 * (RECORD_OVERHEAD_BYTES + body)
+
+
+def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] = ("fp32",),
+          kind: Kind = "query", width: int = 256, layout: Layout = "per_fragment",
+          mtu_bytes: int = DEFAULT_MTU_BYTES) -> tuple[int, Precision, int]:
+    """The largest k <= k_max (and a precision) whose encoded size fits ``budget_bits``.
+
+    ``precisions`` is in order of preference: the first that carries all k_max items
+    wins, so spare bandwidth buys fidelity; otherwise the one carrying the most items
+    (the earlier on a tie), since a missing query costs more AP than a coarse one.
+    Returns (k, precision, bits). When not even an empty message fits, returns
+    (0, precisions[0], 0): send nothing. In the ``per_fragment`` layout k is at most
+    4,095, what a compact fragment can number.
+    """
+    if not precisions:
+        raise ValueError("precisions must name at least one precision")
+    if layout == "per_fragment":
+        k_max = min(k_max, MAX_FRAGMENTED_K)
+    best: tuple[int, Precision, int] | None = None
+    for precision in precisions:
+        def bits(k: int) -> int:
+            return encoded_bits(k, kind=kind, precision=precision, width=width, layout=layout,
+                                mtu_bytes=mtu_bytes)
+        try:
+            if bits(0) > budget_bits:
+                continue
+        except ValueError:          # the MTU cannot carry this precision at all
+            continue
+        lo, hi = 0, k_max           # bits(lo) fits; find the largest k that does
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if bits(mid) <= budget_bits:
+                lo = mid
+            else:
+                hi = mid - 1
+        if lo == k_max:
+            return lo, precision, bits(lo)
+        if best is None or lo > best[0]:
+            best = (lo, precision, bits(lo))
+    return best if best is not None else (0, precisions[0], 0)
+
+
+def check_codec(codec: CodecConfig, *, width: int = 256, path: str = "channel.codec") -> None:
+    """Raise ConfigError (naming ``path``.mtu_bytes) when the per-fragment layout's MTU
+    cannot carry one ``width``-wide query at some allowed precision.
+
+    The scenario loader cannot ask this itself (the configuration layer knows no byte
+    layout); ``cosim validate`` calls it with the default width, and the methods of a
+    run with their model's.
+    """
+    if codec.layout != "per_fragment":
+        return
+    for precision in codec.precisions:
+        if items_per_fragment(codec.query_kind, precision, width, codec.mtu_bytes) == 0:
+            raise ConfigError(f"{codec.mtu_bytes} B cannot carry one {width}-wide {precision} "
+                              f"query", path=f"{path}.mtu_bytes")
