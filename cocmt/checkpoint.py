@@ -9,6 +9,7 @@ of another format version or inconsistent with its own config raises
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,6 +52,18 @@ def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, A
     os.replace(tmp, path)
 
 
+def _unreadable(path: Path, exc: Exception) -> str:
+    """Why torch could not read ``path``, in one line: torch's own text runs to several
+    (advice on ``weights_only``, links), and what a user needs is what the file is."""
+    size = path.stat().st_size
+    if size == 0:
+        return "empty file"
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive
+        return f"{size} bytes that are no zip archive, as torch.save writes: truncated or foreign"
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return f"{type(exc).__name__}: {lines[-1] if lines else 'unreadable'}"
+
+
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Rebuild the model from the stored config and load its weights (eval mode)."""
     path = Path(path)
@@ -59,7 +72,7 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated zip, foreign pickle, anything torch cannot read safely
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+        raise CheckpointError(f"{path}: not a readable checkpoint ({_unreadable(path, exc)})") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a {FORMAT} file")
     if payload.get("version") != VERSION:
@@ -71,6 +84,7 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: inconsistent checkpoint ({exc})") from exc
+        detail = " ".join(str(exc).split())  # load_state_dict's list of keys spans lines
+        raise CheckpointError(f"{path}: inconsistent checkpoint ({detail})") from exc
     model.eval()
     return Checkpoint(model=model, config=config, metadata=metadata)

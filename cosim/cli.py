@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn
 
 from cosim.core.config import Scenario, load_scenario, parse_override
 from cosim.core.errors import ConfigError, CosimError
-from cosim.core.runtime import flush_denormals
+from cosim.core.runtime import END_WITH_PARENT_ENV, end_with_parent, flush_denormals
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -72,9 +75,11 @@ def _run(args: argparse.Namespace) -> int:
 
     from cosim.sim.runner import run
 
-    scenario = load_scenario(args.scenario, _run_overrides(args))
+    overrides = _run_overrides(args)
+    scenario = load_scenario(args.scenario, overrides)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    result = run(scenario, out=out, seed=args.seed, progress=not args.quiet, agents=args.agents)
+    result = run(scenario, out=out, seed=args.seed, progress=not args.quiet, agents=args.agents,
+                 invocation={"scenario": str(args.scenario), "overrides": overrides})
     print(format_summary(result.summary))
     print(f"results in {result.directory}")
     return 0
@@ -119,13 +124,19 @@ def _agent(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from cosim.core import units
+    from cosim.core.files import writable_directory
     from cosim.sim.sweep import sweep
 
-    scenario = load_scenario(args.scenario, dict(parse_override(t) for t in args.set or []))
+    overrides = dict(parse_override(t) for t in args.set or [])
+    scenario = load_scenario(args.scenario, overrides)
     budgets = [b.strip() for b in args.bw.split(",") if b.strip()]
-    for b in budgets:
-        units.budget_bits(b, scenario.frame_rate_hz)  # reject a bad unit before any point runs
+    if not budgets:
+        raise ConfigError(f"--bw {args.bw!r}: name at least one budget")
+    for b in budgets:  # each point's `cosim run` reads its budget so: refuse one now, not then
+        try:
+            load_scenario(args.scenario, {**overrides, "run.budget": b})
+        except ConfigError as exc:
+            raise ConfigError(f"--bw {b}: {exc.detail}") from None
     try:
         losses = [float(x) for x in args.loss.split(",")]
     except ValueError:
@@ -137,7 +148,7 @@ def _sweep(args: argparse.Namespace) -> int:
         extra += ["--frames", str(args.frames)]
     if args.seed is not None:
         extra += ["--seed", str(args.seed)]
-    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-sweep"
+    out = writable_directory(Path(args.out) if args.out else Path("runs") / f"{scenario.name}-sweep")
     results = sweep(str(args.scenario), budgets, losses, out, workers=args.workers,
                     executor=args.executor, extra=extra,
                     on_point=lambda p: print(f"done {p.name}", flush=True))
@@ -149,24 +160,11 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    import dataclasses
+    from cosim.learn.training import load_train_config, train
 
-    from cosim.learn.training import TrainConfig, train
-
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    options = {"stage": args.stage}
-    for text in args.option or []:
-        key, value = parse_override(text)
-        if key not in fields or key == "model":
-            raise ConfigError(f"--option {key}: unknown training option "
-                              f"(accepted: {', '.join(sorted(fields - {'model'}))})")
-        default = getattr(TrainConfig(), key)
-        try:  # YAML reads "3e-4" as a string; the option's type decides
-            options[key] = type(default)(value) if not isinstance(default, bool) else bool(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"--option {key}={value!r}: expected a {type(default).__name__}") from None
+    options = {"stage": args.stage, **dict(parse_override(text) for text in args.option or [])}
     model = dict(parse_override(text) for text in args.model or [])
-    cfg = TrainConfig(**options, model=model)
+    cfg = load_train_config(options, model)
     path = train(cfg, [Path(d) for d in args.data], Path(args.out),
                  val=[Path(d) for d in args.val or []], init=Path(args.init) if args.init else None,
                  resume=args.resume, progress=not args.quiet,
@@ -175,8 +173,15 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage error in one line, as every other error of the command."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cosim", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="cosim", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -198,7 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_dataset)
 
     p = scenario_command("run", "run the co-simulation and score every method")
-    p.add_argument("--bw", help="budget per CAV message per frame, e.g. 0.5Mb or 5Mbps")
+    p.add_argument("--bw", help="budget per CAV message: a size (0.5Mb, 64KB) or a rate "
+                   "(5Mbps, divided by the frame rate); a negative one as --bw=-1Mb")
     p.add_argument("--loss", type=float, help="Bernoulli fragment loss probability")
     p.add_argument("--latency", help="fixed latency on top of airtime, e.g. 20ms")
     p.add_argument("--frames", type=int)
@@ -219,7 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_agent)
 
     p = scenario_command("sweep", "run a grid of budgets x loss rates, resumable")
-    p.add_argument("--bw", required=True, help="comma-separated budgets, e.g. 0.05Mb,0.1Mb,0.5Mb")
+    p.add_argument("--bw", required=True,
+                   help="comma-separated budgets as run's --bw, e.g. 0.05Mb,0.1Mb,5Mbps")
     p.add_argument("--loss", default="0", help="comma-separated Bernoulli loss rates")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--executor", choices=("local", "dask"), default="local")
@@ -248,10 +255,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminated(signum: int, frame: object) -> NoReturn:
+    # SIGTERM unwinds like an exception, so open sessions close and a run's socket goes.
+    raise SystemExit(128 + signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    parent = os.environ.pop(END_WITH_PARENT_ENV, None)   # set by `cosim sweep` for its runs
+    if parent:
+        end_with_parent(int(parent), signal.SIGTERM)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error already printed in one line
+        return exc.code if isinstance(exc.code, int) else 2
     flush_denormals()
+    default_sigterm = signal.signal(signal.SIGTERM, _terminated)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -264,6 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     finally:
         flush_denormals(False)  # a caller in the same process gets IEEE arithmetic back
+        signal.signal(signal.SIGTERM, default_sigterm)
 
 
 if __name__ == "__main__":

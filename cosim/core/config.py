@@ -3,8 +3,10 @@
 Every section is a frozen dataclass. A field that carries a unit is named with it
 (``comm_range_m``) and declared with :func:`quantity`; in YAML it is written
 without the suffix and with a unit (``comm_range: 70m``), parsed by
-:mod:`cosim.core.units`. Unknown keys, wrong types, out-of-range values and bad units
-raise :class:`~cosim.core.errors.ConfigError` naming the file and the dotted key path.
+:mod:`cosim.core.units`; a budget (``run.budget``) is a size per message or a rate,
+which the loader divides by the scenario's ``frame_rate``. Unknown keys, wrong types,
+out-of-range values and bad units raise :class:`~cosim.core.errors.ConfigError` naming
+the file and the dotted key path.
 """
 
 from __future__ import annotations
@@ -24,12 +26,17 @@ from cosim.core import units
 from cosim.core.errors import ConfigError, UnitError
 
 _SUFFIX = {"distance": "_m", "duration": "_s", "angle": "_rad", "frequency": "_hz",
-           "speed": "_mps", "size": "_bits", "rate": "_bps", "power": "_dbm", "gain": "_db"}
+           "speed": "_mps", "size": "_bits", "rate": "_bps", "power": "_dbm", "gain": "_db",
+           "budget": "_bits"}
 
 
 def quantity(kind: str, default: Any = dataclasses.MISSING, *, lo: float | None = None,
              hi: float | None = None, lo_open: bool = False) -> Any:
-    """A field holding a quantity of ``kind`` in SI base units; YAML gives it with a unit."""
+    """A field holding a quantity of ``kind`` in SI base units; YAML gives it with a unit.
+
+    ``kind`` is a kind of :mod:`cosim.core.units` or ``"budget"``: bits per message, given
+    as a size or as a rate per second (:func:`cosim.core.units.budget_bits`).
+    """
     return field(default=default, metadata={"unit": kind, "lo": lo, "hi": hi, "lo_open": lo_open})
 
 
@@ -293,7 +300,7 @@ DEFAULT_METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
 class RunConfig:
     """Defaults of ``cosim run`` (each has a command-line flag)."""
 
-    budget_bits: float = quantity("size", 0.5e6, lo=0.0, hi=1e10)   # per CAV message, per frame
+    budget_bits: float = quantity("budget", 0.5e6, lo=0.0, hi=1e10)  # per CAV message, per frame
     frames: int = bounded(100, lo=1, hi=10**6)
     methods: tuple[str, ...] = DEFAULT_METHODS
 
@@ -372,11 +379,15 @@ class TransportConfig:
         return None
 
 
+DEFAULT_FRAME_RATE_HZ = 10.0
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
     seed: int = bounded(0, lo=0, hi=2**31 - 1)
-    frame_rate_hz: float = quantity("frequency", 10.0, lo=1.0, hi=100.0)
+    # Declared before ``run``: the loader reads it first to turn a rate budget into bits.
+    frame_rate_hz: float = quantity("frequency", DEFAULT_FRAME_RATE_HZ, lo=1.0, hi=100.0)
     network: NetworkConfig = NetworkConfig()
     traffic: TrafficConfig = TrafficConfig()
     agents: AgentsConfig = AgentsConfig()
@@ -441,8 +452,13 @@ def _set_dotted(data: dict, dotted: str, value: Any, source: str) -> None:
     node[parts[-1]] = value
 
 
-def build(cls: type, data: Any, *, source: str, path: str) -> Any:
-    """Validate ``data`` against dataclass ``cls``, recursively."""
+def build(cls: type, data: Any, *, source: str, path: str,
+          frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ) -> Any:
+    """Validate ``data`` against dataclass ``cls``, recursively.
+
+    ``frame_rate_hz`` turns a budget given as a rate into bits per message; a section
+    with a ``frame_rate_hz`` field (the scenario) hands its own value to its subsections.
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"expected a mapping, got {type(data).__name__}", source=source,
                           path=path or None)
@@ -460,7 +476,8 @@ def build(cls: type, data: Any, *, source: str, path: str) -> Any:
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 raise ConfigError("required key is missing", source=source, path=where)
             continue
-        kwargs[f.name] = _value(f, hints[f.name], data[key], source, where)
+        kwargs[f.name] = _value(f, hints[f.name], data[key], source, where,
+                                kwargs.get("frame_rate_hz", frame_rate_hz))
     obj = cls(**kwargs)
     problem = obj.problem() if hasattr(obj, "problem") else None
     if problem:
@@ -473,17 +490,19 @@ def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _value(f: dataclasses.Field, hint: Any, raw: Any, source: str, where: str) -> Any:
+def _value(f: dataclasses.Field, hint: Any, raw: Any, source: str, where: str,
+           frame_rate_hz: float) -> Any:
     kind = f.metadata.get("unit")
     if kind:
         if raw is None and _optional(hint):
             return None
         try:
-            value = units.parse(raw, kind)
+            value = (units.budget_bits(raw, frame_rate_hz) if kind == "budget"
+                     else units.parse(raw, kind))
         except UnitError as exc:
             raise ConfigError(str(exc), source=source, path=where) from None
     else:
-        value = _typed(hint, raw, source, where)
+        value = _typed(hint, raw, source, where, frame_rate_hz)
     _check_range(f, value, source, where)
     return value
 
@@ -492,15 +511,16 @@ def _optional(hint: Any) -> bool:
     return get_origin(hint) in (Union, types.UnionType) and type(None) in get_args(hint)
 
 
-def _typed(hint: Any, raw: Any, source: str, where: str) -> Any:
+def _typed(hint: Any, raw: Any, source: str, where: str,
+           frame_rate_hz: float = DEFAULT_FRAME_RATE_HZ) -> Any:
     origin, args = get_origin(hint), get_args(hint)
     if dataclasses.is_dataclass(hint):
-        return build(hint, raw, source=source, path=where)
+        return build(hint, raw, source=source, path=where, frame_rate_hz=frame_rate_hz)
     if origin in (Union, types.UnionType):
         if raw is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
-        return _typed(inner[0], raw, source, where)
+        return _typed(inner[0], raw, source, where, frame_rate_hz)
     if origin is Literal:
         if raw not in args:
             raise ConfigError(f"{raw!r} is not one of {', '.join(map(repr, args))}",

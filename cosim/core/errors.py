@@ -22,6 +22,10 @@ class ConfigError(CosimError):
         super().__init__(f"{where}: {message}" if where else message)
 
 
+class OutputError(CosimError):
+    """An output path that cannot be made a writable directory (a file, read-only, ...)."""
+
+
 class PacketError(CosimError):
     """A malformed, truncated or inconsistent packet; counted and dropped by the ego."""
 

@@ -40,7 +40,7 @@ import pandas as pd
 import yaml
 
 from cosim.core.config import Scenario, to_dict
-from cosim.core.files import replacing, write_bytes
+from cosim.core.files import replacing, writable_directory, write_bytes
 from cosim.scene.sensing import sense
 from cosim.scene.traffic import Traffic
 from cosim.scene.truth import ground_truth
@@ -63,8 +63,8 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
            progress: bool = False) -> DatasetSummary:
     """Simulate ``frames`` frames (following a new ego when one leaves) and write them."""
     seed = scenario.seed if seed is None else seed
-    out = Path(out)
-    (out / "frames").mkdir(parents=True, exist_ok=True)
+    out = writable_directory(Path(out))  # before the simulation, not after it
+    (out / "frames").mkdir(exist_ok=True)
     write_bytes(out / "scenario.yaml", yaml.safe_dump(
         {"format": FORMAT_VERSION, "seed": seed, "scenario": to_dict(scenario)}).encode())
     rows = []

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cosim.core.errors import ConfigError
 from cosim.learn.dataset import load_frame
 from cosim.scene.world import invert_pose, pose_matrix, transform_boxes, transform_points
 
@@ -28,7 +29,7 @@ class FrameStore:
         self.agents: list[int] = []   # agents per frame, from the index: no archive opened
         for directory in directories:
             directory = Path(directory)
-            index = pd.read_csv(directory / "index.csv")
+            index = _index(directory)
             self.files += [directory / name for name in index["file"]]
             self.agents += [int(a) for a in index["agents"]]
 
@@ -43,6 +44,23 @@ class FrameStore:
         keys = ["poses", "agent_ids", "world_boxes", "world_ids", f"points_{agent}",
                 f"labels_{agent}"]
         return load_frame(self.files[i], keys)
+
+
+def _index(directory: Path) -> pd.DataFrame:
+    """A dataset's ``index.csv``; a directory without a readable one is a ConfigError."""
+    path = directory / "index.csv"
+    if not path.is_file():
+        raise ConfigError(f"{directory}: not a dataset directory (no index.csv; "
+                          "`cosim dataset` writes one)")
+    try:
+        index = pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        return pd.DataFrame({"file": [], "agents": []})
+    except (OSError, pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: unreadable index ({exc})") from None
+    if not {"file", "agents"} <= set(index.columns):
+        raise ConfigError(f"{path}: not a dataset index (no file/agents columns)")
+    return index
 
 
 def agent_targets(frame: dict[str, np.ndarray], agent: int, range_m: float,

@@ -28,7 +28,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, get_type_hints
 
 import numpy as np
 import pandas as pd
@@ -42,8 +42,9 @@ from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
 from cocmt.postprocess import drop_own_box
+from cosim.core.config import bounded, build
 from cosim.core.errors import CheckpointError, ConfigError
-from cosim.core.files import replacing
+from cosim.core.files import replacing, writable_directory
 from cosim.learn.dataset import describe
 from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
 
@@ -54,14 +55,18 @@ STATE_FORMAT = "cosim-train-state"
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """What ``cosim train`` does; ``--option KEY=VALUE`` sets a field, read by
+    :func:`load_train_config` with the scenario loader's checks (types, bounds, unknown
+    keys named)."""
+
     stage: Literal[1, 2] = 1
-    steps: int = 2000
-    batch: int = 4                  # clouds (stage 1) or frames (stage 2) per step
-    lr: float = 2e-4                # reference: AdamW 2e-4, weight decay 1e-2
-    weight_decay: float = 1e-2
-    warmup_steps: int = 100
-    clip_norm: float = 35.0         # reference gradient clip
-    seed: int = 0
+    steps: int = bounded(2000, lo=0, hi=10**8)
+    batch: int = bounded(4, lo=1, hi=4096)  # clouds (stage 1) or frames (stage 2) per step
+    lr: float = bounded(2e-4, lo=0.0, hi=1.0, lo_open=True)  # reference: AdamW 2e-4, weight decay 1e-2
+    weight_decay: float = bounded(1e-2, lo=0.0, hi=1.0)
+    warmup_steps: int = bounded(100, lo=0, hi=10**8)
+    clip_norm: float = bounded(35.0, lo=0.0, hi=1e6, lo_open=True)  # reference gradient clip
+    seed: int = bounded(0, lo=0, hi=2**31 - 1)
     augment: bool = True
     freeze_detector: bool = True    # stage 2 only
     # Stage 1 from --init: fit only the point refiner (cocmt/refine.py), everything before
@@ -80,7 +85,7 @@ class TrainConfig:
     # Stage 2: queries per CAV message (0: the fusion's N slots, as the paper trains); the
     # ego keeps N of its own. Training at the k a table is measured at also halves the
     # fused sequence (EQFormer cost grows with its square and with its length).
-    cav_k: int = 0
+    cav_k: int = bounded(0, lo=0, hi=4096)
     # Stage 2: CAV messages carry each query's box (the default wire format); false trains
     # for the paper's message (``channel.codec.query_boxes: false``), centres only.
     cav_boxes: bool = True
@@ -93,18 +98,18 @@ class TrainConfig:
     # Stage 2: each object's fused slots are a bag scored by the noisy-or of their scores,
     # what the merging NMS reports (cocmt/losses.py), instead of one positive per object.
     bag_assign: bool = False
-    reg_weight: float = 0.25        # weight of the box L1 terms (reference 0.25)
+    reg_weight: float = bounded(0.25, lo=0.0, hi=1e3)  # weight of the box L1 terms (reference 0.25)
     # Weight of the box L1 in the Hungarian cost (reference 0.25, against 2 on the class
     # term): larger, and of several queries on one object the best placed is its match.
-    match_reg_weight: float = 0.25
+    match_reg_weight: float = bounded(0.25, lo=0.0, hi=1e3)
     # Stage 2: the ego's own box is one more target of the fused slots (not of the ego's
     # decoder, which has no points on it), so the co-heads need not learn to score the
     # CAVs' boxes of the ego down: the ego drops those anyway (evaluation.drop_self).
     own_box_target: bool = False
-    checkpoint_every_s: float = 120.0
-    val_every: int = 250            # steps; 0 disables
-    val_frames: int = 40
-    threads: int = 0                # torch intra-op threads; 0 keeps torch's default
+    checkpoint_every_s: float = bounded(120.0, lo=0.0, hi=1e6)
+    val_every: int = bounded(250, lo=0, hi=10**8)  # steps; 0 disables
+    val_frames: int = bounded(40, lo=1, hi=10**6)
+    threads: int = bounded(0, lo=0, hi=1024)  # torch intra-op threads; 0 keeps torch's default
     model: dict = field(default_factory=dict)  # ModelConfig overrides (on --init: additions)
 
     def __post_init__(self) -> None:
@@ -115,6 +120,26 @@ class TrainConfig:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
         if self.bag_assign and self.quality_assign:
             raise ConfigError("--option bag_assign and quality_assign exclude each other")
+
+
+def load_train_config(options: dict[str, Any], model: dict[str, Any] | None = None) -> TrainConfig:
+    """``options`` (field -> YAML value, as ``--option`` gives them) validated as a
+    scenario section is; ``model`` holds the ModelConfig overrides (``--model``)."""
+    if "model" in options:
+        raise ConfigError("use --model KEY=VALUE for model settings", source="--option",
+                          path="model")
+    hints = get_type_hints(TrainConfig)
+    # YAML 1.1 reads "3e-4" (no dot) as a string; a number field takes it as the number.
+    options = {k: _number(v) if hints.get(k) is float else v for k, v in options.items()}
+    cfg = build(TrainConfig, options, source="--option", path="")
+    return replace(cfg, model=dict(model or {}))
+
+
+def _number(value: Any) -> Any:
+    try:
+        return float(value) if isinstance(value, str) else value
+    except ValueError:
+        return value
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -129,12 +154,11 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
           init: Path | None = None, resume: bool = False, progress: bool = False,
           stop_after_s: float | None = None) -> Path:
     """Train (or continue) one stage; returns the path of ``model.pt``."""
+    store = _frames(data, "--data")
+    val_store = _frames(val, "--val") if val else None
+    out = writable_directory(Path(out))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    store = FrameStore(data)
-    val_store = FrameStore(val) if val else None
     state_path = out / "last.pt"
     if resume and state_path.exists():
         model, opt, sched, step, gen, summary = _restore(state_path, cfg)
@@ -203,6 +227,18 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         save_checkpoint(final, model, metadata={"stage": cfg.stage, "steps": step,
                                                 "train": asdict(cfg), "data": summary})
     return final
+
+
+def _frames(directories: list[Path], flag: str) -> FrameStore:
+    """The frames of ``directories``; none, or a directory that is no dataset, is an error
+    of ``flag``."""
+    try:
+        store = FrameStore(directories)
+    except ConfigError as exc:
+        raise ConfigError(f"{flag} {exc}") from None
+    if not len(store):
+        raise ConfigError(f"{flag} {' '.join(map(str, directories))}: holds no frames")
+    return store
 
 
 # ---------------------------------------------------------------- one step

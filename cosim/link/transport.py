@@ -35,6 +35,7 @@ import logging
 import math
 import os
 import queue
+import re
 import secrets
 import struct
 import time
@@ -86,8 +87,41 @@ def make_config(mode: Literal["router", "peer", "client"], *, listen: Sequence[s
 
 
 def unique_socket_endpoint(tag: str = "cosim") -> str:
-    """A unix-socket endpoint under /tmp that no other run or test uses."""
+    """A unix-socket endpoint under /tmp that no other run or test uses.
+
+    The name holds its owner's PID. A run ended cleanly removes its socket; one killed
+    outright cannot, so every new endpoint first removes the sockets (and Zenoh's lock
+    files beside them) of owners that are gone.
+    """
+    remove_orphan_sockets(Path("/tmp"))
     return f"{_SOCKET_PREFIX}/tmp/{tag}-{os.getpid()}-{secrets.token_hex(6)}.sock"
+
+
+_SOCKET_NAME = re.compile(r"^[\w.-]+-(\d+)-[0-9a-f]{12}\.sock(\.lock)?$")
+
+
+def remove_orphan_sockets(directory: Path) -> list[Path]:
+    """Remove ``unique_socket_endpoint`` files in ``directory`` whose PID is not alive."""
+    removed = []
+    for path in directory.glob("*-*-*.sock*"):
+        match = _SOCKET_NAME.match(path.name)
+        if match and not _alive(int(match.group(1))):
+            try:
+                path.unlink()
+                removed.append(path)
+            except OSError:   # another process removed it first, or it is not ours
+                pass
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # another user's process
+        return True
+    return True
 
 
 def _open(mode: Literal["router", "peer", "client"], *, listen: Sequence[str] = (),

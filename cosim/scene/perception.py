@@ -4,6 +4,10 @@ Nothing here depends on bandwidth, channel or transport, so the outputs are stor
 per (perception settings, seed, checkpoint, frame): a second run at another budget
 or loss rate reads them back and skips SUMO, the LiDAR and stage 1 altogether.
 The cache lives outside the repository (``$COSIM_CACHE`` or ``~/.cache/cosim``).
+
+Each entry carries its own key (the perception key and the frame) and a check value
+over its arrays, so a file that is unreadable, truncated, another frame's or altered
+is noticed: it is recomputed, with one warning, and replaced.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from cosim.scene.world import invert_pose, transform_boxes
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = 2  # 2: the queries' box codes
+CACHE_FORMAT = 3  # 2: the queries' box codes; 3: each entry's key and check value
 
 
 @dataclass(frozen=True)
@@ -114,26 +118,40 @@ class Perception:
         # but runs the detector only for its own.
         self.stage1_slots = stage1_slots
         use_cache = use_cache and stage1_slots is None
-        self.directory = (cache_root() / "perception"
-                          / f"{scenario.name}-{perception_key(scenario, seed, checkpoint_hash)}")
+        self.key = perception_key(scenario, seed, checkpoint_hash)
+        self.directory = cache_root() / "perception" / f"{scenario.name}-{self.key}"
         self.use_cache = use_cache
         self.cache_hits = 0
 
     def frames(self, count: int) -> Iterator[FramePerception]:
+        start = 0   # the first frame the cache cannot serve
         available = self._cached(count) if self.use_cache else None
         if available is not None:
             for i in range(available):
                 t0 = time.perf_counter()
                 frame = self._load(i)
+                if frame is None:
+                    break
                 frame.timings_s["cache_s"] = time.perf_counter() - t0
                 self.cache_hits += 1
                 yield frame
-            return
+                start = i + 1
+            else:
+                return
+        yield from self._computed(count, start)
+
+    def _computed(self, count: int, start: int) -> Iterator[FramePerception]:
+        """Frames ``start`` to ``count - 1`` from SUMO, LiDAR and stage 1. SUMO steps
+        through the frames before ``start`` (the traffic is sequential); their scans are
+        skipped, since every noise stream is keyed by its frame."""
         produced = 0
         with Traffic(self.scenario, seed=self.seed) as traffic:
             t0 = time.perf_counter()
             for world in traffic.frames(count):
                 produced += 1
+                if world.frame < start:
+                    t0 = time.perf_counter()
+                    continue
                 timings = {"sumo_s": time.perf_counter() - t0}
                 t1 = time.perf_counter()
                 views = sense(world, self.scenario.lidar, self.seed)
@@ -181,11 +199,18 @@ class Perception:
     def _path(self, i: int) -> Path:
         return self.directory / f"{i:06d}.npz"
 
+    def _entry_key(self, i: int) -> str:
+        return f"{self.key}/{i:06d}"
+
     def _cached(self, count: int) -> int | None:
         """Frames the cache can serve for a request of ``count``, or None on a miss."""
         end = self.directory / "end.json"
         if end.exists():
-            count = min(count, json.loads(end.read_text())["frames"])
+            try:
+                count = min(count, int(json.loads(end.read_text())["frames"]))
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                log.warning("perception cache %s unreadable (%s): recomputing", end, exc)
+                return None
         return count if all(self._path(i).exists() for i in range(count)) else None
 
     def _store(self, frame: FramePerception) -> None:
@@ -199,20 +224,62 @@ class Perception:
             for name in ("pose", "queries", "centres", "scores", "codes", "boxes", "box_scores"):
                 arrays[f"{name}_{i}"] = getattr(a, name)
             arrays[f"points_{i}"] = np.array(a.points)
+        arrays["entry_key"] = np.array(self._entry_key(frame.frame))
+        arrays["check"] = np.array(check_value(arrays))
         path = self._path(frame.frame)
         with replacing(path) as tmp:
             np.savez(tmp, **arrays)
 
-    def _load(self, i: int) -> FramePerception:
-        with np.load(self._path(i), allow_pickle=False) as d:
-            agents = [AgentPerception(
-                vehicle_id=str(vid), pose=d[f"pose_{a}"], position_m=d[f"pose_{a}"][:3, 3].copy(),
-                queries=d[f"queries_{a}"], centres=d[f"centres_{a}"], scores=d[f"scores_{a}"],
-                codes=d[f"codes_{a}"],
-                boxes=d[f"boxes_{a}"], box_scores=d[f"box_scores_{a}"],
-                points=int(d[f"points_{a}"])) for a, vid in enumerate(d["agent_ids"])]
-            return FramePerception(
-                frame=int(d["frame"]), time_s=float(d["time_s"]), agents=agents,
-                agent_vehicles=d["agent_vehicles"], gt_boxes=d["gt_boxes"],
-                gt_only_cav=d["gt_only_cav"], vehicle_boxes=d["vehicle_boxes"],
-                building_boxes=d["building_boxes"])
+    def _load(self, i: int) -> FramePerception | None:
+        """Entry ``i``, or None (after one warning) when it is not what ``_store`` wrote
+        for this key and frame."""
+        path = self._path(i)
+        try:
+            # Opened here, not by np.load, which leaves its handle open on a bad zip.
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as d:
+                arrays = {name: d[name] for name in d.files}
+            problem = _entry_problem(arrays, self._entry_key(i))
+            frame = None if problem else _frame(arrays)
+        except Exception as exc:  # noqa: BLE001 - whatever a damaged file raises, it is a miss
+            problem = f"unreadable ({type(exc).__name__}: {' '.join(str(exc).split())})"
+        if problem:
+            log.warning("perception cache %s: %s; recomputing from frame %d", path, problem, i)
+            return None
+        return frame
+
+
+def check_value(arrays: dict[str, np.ndarray]) -> str:
+    """A hash of every array but the check itself: names, dtypes, shapes and bytes."""
+    digest = hashlib.blake2b(digest_size=16)
+    for name in sorted(arrays):
+        if name == "check":
+            continue
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def _entry_problem(arrays: dict[str, np.ndarray], key: str) -> str | None:
+    if "entry_key" not in arrays or "check" not in arrays:
+        return "no key or check value (an entry of another format)"
+    if str(arrays["entry_key"]) != key:
+        return f"holds entry {str(arrays['entry_key'])!r}, not {key!r}"
+    if str(arrays["check"]) != check_value(arrays):
+        return "check value does not match its content"
+    return None
+
+
+def _frame(d: dict[str, np.ndarray]) -> FramePerception:
+    """A FramePerception from the arrays of a verified entry (see ``Perception._store``)."""
+    agents = [AgentPerception(
+        vehicle_id=str(vid), pose=d[f"pose_{a}"], position_m=d[f"pose_{a}"][:3, 3].copy(),
+        queries=d[f"queries_{a}"], centres=d[f"centres_{a}"], scores=d[f"scores_{a}"],
+        codes=d[f"codes_{a}"],
+        boxes=d[f"boxes_{a}"], box_scores=d[f"box_scores_{a}"],
+        points=int(d[f"points_{a}"])) for a, vid in enumerate(d["agent_ids"])]
+    return FramePerception(
+        frame=int(d["frame"]), time_s=float(d["time_s"]), agents=agents,
+        agent_vehicles=d["agent_vehicles"], gt_boxes=d["gt_boxes"],
+        gt_only_cav=d["gt_only_cav"], vehicle_boxes=d["vehicle_boxes"],
+        building_boxes=d["building_boxes"])

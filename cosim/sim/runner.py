@@ -32,7 +32,7 @@ from cosim import wire
 from cosim.link.channel import Fate, Offer, Scene, build_channel
 from cosim.core.config import Scenario, to_dict
 from cosim.core.errors import CheckpointError, PacketError
-from cosim.core.files import write_text
+from cosim.core.files import writable_directory, write_text
 from cosim.sim.methods import Fused, Method, build_methods, without_own_box
 from cosim.scene.perception import FramePerception, Perception, file_hash
 from cosim.sim.agent import spawn
@@ -87,15 +87,20 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
 def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
         frames: int | None = None, seed: int | None = None, model: CoCMT | None = None,
         checkpoint_hash: str | None = None, progress: bool = False,
-        use_cache: bool = True, agents: str = "inline") -> RunResult:
+        use_cache: bool = True, agents: str = "inline",
+        invocation: dict | None = None) -> RunResult:
     """Simulate, communicate, fuse and score; writes the run directory ``out``.
 
     ``agents``: ``"inline"`` simulates the CAVs in this process; ``"spawn"`` starts one
     ``cosim agent`` process per CAV slot; ``"external"`` waits for agents started
-    elsewhere (``cosim agent``) on the scenario's transport endpoints.
+    elsewhere (``cosim agent``) on the scenario's transport endpoints. ``invocation``
+    (e.g. the command's ``--set`` overrides) is recorded in ``config.yaml`` beside the
+    seed, budget, frames and agents mode that ran. ``out`` is checked (created and
+    written to) before any frame is computed.
     """
     if agents not in ("inline", "spawn", "external"):
         raise ValueError(f"agents must be inline, spawn or external, got {agents!r}")
+    writable_directory(Path(out))
     seed = scenario.seed if seed is None else seed
     budget = scenario.run.budget_bits if budget_bits is None else budget_bits
     count = scenario.run.frames if frames is None else frames
@@ -166,7 +171,10 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                        perception)
     result = RunResult(Path(out), summary, frames_df, links_df, pd.DataFrame(timing_rows), bev,
                        accumulators)
-    write_run(result, scenario)
+    ran = dataclasses.replace(scenario, seed=seed,
+                              run=dataclasses.replace(scenario.run, budget_bits=budget, frames=count))
+    write_run(result, ran, {"seed": seed, "budget_bits": budget, "frames": count,
+                            "agents": agents, **(invocation or {})})
     return result
 
 
@@ -323,13 +331,18 @@ def _summary(scenario: Scenario, seed: int, budget: float, methods: list[Method]
             "perception_cache_hits": perception.cache_hits, "methods": per_method}
 
 
-def write_run(result: RunResult, scenario: Scenario) -> None:
-    """The run directory, every file written atomically."""
+def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = None) -> None:
+    """The run directory, every file written atomically.
+
+    ``config.yaml`` holds ``scenario`` as it ran (seed, budget and frames included, SI
+    units) and, under ``invocation``, how it was asked for (``--set`` overrides, agents).
+    """
     from cosim.sim.plots import plot_run
 
     out = result.directory
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "config.yaml", yaml.safe_dump(to_dict(scenario), sort_keys=False))
+    record = {**to_dict(scenario), "invocation": dict(invocation or {})}
+    write_text(out / "config.yaml", yaml.safe_dump(record, sort_keys=False))
     write_text(out / "frames.csv", result.frames.to_csv(index=False))
     write_text(out / "links.csv", result.links.to_csv(index=False))
     write_text(out / "timings.csv", result.timings.to_csv(index=False))

@@ -6,6 +6,11 @@ summary rows are appended to ``results.csv`` atomically (rewrite + rename under 
 lock) as soon as it finishes, so a killed sweep loses no finished point and a rerun
 skips them. Points after the first reuse the perception cache: only codec, channel,
 transport and fusion run again.
+
+A sweep's processes end with it, however it ends: each pool worker and each point's
+``cosim run`` asks Linux for a signal when its parent dies (``PR_SET_PDEATHSIG``), the
+workers SIGKILL (they hold nothing), the runs SIGTERM, which ``cosim`` turns into a
+clean exit that removes the run's socket.
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ from pathlib import Path
 import pandas as pd
 
 from cosim.core.errors import CosimError
-from cosim.core.files import write_text
+from cosim.core.files import writable_directory, write_text
+from cosim.core.runtime import END_WITH_PARENT_ENV, end_with_parent
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +57,10 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str]) -> di
     directory = Path(out) / "points" / point.name
     argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
             "--loss", str(point.loss), "--out", str(directory), "--quiet", *extra]
-    done = subprocess.run(argv, capture_output=True, text=True)
+    # The child arms its own parent-death signal (``cosim`` reads the variable at start):
+    # after exec, not in a preexec_fn, which is unsafe in a process with threads.
+    env = {**os.environ, END_WITH_PARENT_ENV: str(os.getpid())}
+    done = subprocess.run(argv, capture_output=True, text=True, env=env)
     if done.returncode != 0:
         lines = (done.stderr or done.stdout).strip().splitlines()
         raise CosimError(f"sweep point {point.name} failed: {lines[-1] if lines else done.returncode}")
@@ -62,8 +71,7 @@ def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: P
           workers: int = 1, executor: str = "local", extra: Sequence[str] = (),
           on_point: Callable[[Point], None] | None = None) -> pd.DataFrame:
     """Run every point not yet in ``out/results.csv``; returns all rows."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_directory(Path(out))
     points = grid(budgets, losses)
     todo = [p for p in points if p.name not in done_points(out)]
     log.info("%d of %d points to run", len(todo), len(points))
@@ -123,7 +131,8 @@ def _lock(path: Path):
 @contextmanager
 def _executor(kind: str, workers: int):
     if kind == "local":
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                 initializer=end_with_parent, initargs=(os.getpid(),)) as pool:
             yield pool
         return
     try:

@@ -94,6 +94,27 @@ def test_content_hash_ignores_source_but_not_values(tmp_path):
     assert load_scenario(other, {"seed": 3}).content_hash != a.content_hash
 
 
+@pytest.mark.parametrize("rate, budget, frame_rate", [
+    ("5Mbps", "0.5Mb", "10Hz"), ("5Mbps", "0.25Mb", "20Hz"), ("512kbps", "64kb", "8Hz"),
+])
+def test_a_rate_budget_is_the_rate_over_the_frame_rate(tmp_path, rate, budget, frame_rate):
+    file = _write(tmp_path, {**BASE, "frame_rate": frame_rate, "run": {"budget": rate}})
+    by_rate = load_scenario(file).run.budget_bits
+    by_size = load_scenario(file, {"run.budget": budget}).run.budget_bits
+    assert by_rate == pytest.approx(by_size) and by_size > 0
+    assert load_scenario(file, {"run.budget": "64KB"}).run.budget_bits == 512_000
+
+
+@pytest.mark.parametrize("budget, fragment", [
+    ("-1Mb", "minimum"), ("-1Mbps", "minimum"), ("5 parsecs", "not a bandwidth"),
+    (5, "not a bandwidth"),
+])
+def test_a_bad_budget_names_the_key(tmp_path, budget, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_scenario(_write(tmp_path, BASE), {"run.budget": budget})
+    assert info.value.path == "run.budget" and fragment in str(info.value)
+
+
 def test_loading_a_scenario_imports_neither_numba_nor_the_wire():
     # the configuration layer knows no byte layout: the MTU check is the wire's
     # (cosim.wire.check_codec), and numba costs over a second to import

@@ -248,3 +248,27 @@ def test_own_box_target_adds_the_ego_to_the_fused_targets_only(data):
                                   torch.Generator().manual_seed(0))
     assert parts[True]["single"] == pytest.approx(parts[False]["single"])   # the ego's decoder
     assert parts[True]["cls"] != pytest.approx(parts[False]["cls"])         # the fused slots
+
+
+@pytest.mark.parametrize("options, path, fragment", [
+    ({"batch": 0}, "batch", "minimum"), ({"lr": 0}, "lr", "minimum"),
+    ({"val_frames": 0}, "val_frames", "minimum"), ({"batchsize": 2}, "batchsize", "unknown key"),
+    ({"augment": "yes"}, "augment", "true or false"), ({"steps": 2.5}, "steps", "integer"),
+    ({"cohead_init": "ego"}, "cohead_init", "one of"), ({"model": {}}, "model", "--model"),
+])
+def test_training_options_are_validated_as_a_scenario_is(options, path, fragment):
+    from cosim.core.errors import ConfigError
+    from cosim.learn.training import load_train_config
+
+    with pytest.raises(ConfigError) as info:
+        load_train_config(options)
+    assert info.value.path == path and fragment in str(info.value)
+
+
+def test_training_options_from_the_command_line_keep_their_types():
+    from cosim.learn.training import load_train_config
+
+    cfg = load_train_config({"stage": 2, "lr": "3e-4", "batch": 3, "augment": False},
+                            {"num_queries": 8})
+    assert (cfg.stage, cfg.lr, cfg.batch, cfg.augment) == (2, 3e-4, 3, False)
+    assert cfg.model == {"num_queries": 8}

@@ -1,0 +1,112 @@
+"""The perception cache: a damaged entry is noticed, recomputed with one warning, replaced."""
+
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cocmt.config import ModelConfig
+from cocmt.model import build_model
+from cosim.core.config import load_scenario
+from cosim.scene.perception import Perception
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m"}
+FRAMES = 3
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16), 0).eval()
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(SCENARIO, FAST)
+
+
+def _perception(scenario, model) -> Perception:
+    return Perception(scenario, model, seed=0, checkpoint_hash="tiny")
+
+
+def _same(a, b) -> bool:
+    if a.frame != b.frame or a.time_s != b.time_s or len(a.agents) != len(b.agents):
+        return False
+    arrays = ("agent_vehicles", "gt_boxes", "gt_only_cav", "vehicle_boxes", "building_boxes")
+    per_agent = ("pose", "queries", "centres", "scores", "codes", "boxes", "box_scores")
+    return (all(np.array_equal(getattr(a, n), getattr(b, n)) for n in arrays)
+            and all(x.vehicle_id == y.vehicle_id and x.points == y.points
+                    and all(np.array_equal(getattr(x, n), getattr(y, n)) for n in per_agent)
+                    for x, y in zip(a.agents, b.agents)))
+
+
+@pytest.fixture(scope="module")
+def fresh(scenario, model, tmp_path_factory):
+    """A computed run of FRAMES frames and the cache directory it filled."""
+    cache = tmp_path_factory.mktemp("cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("COSIM_CACHE", str(cache))
+        p = _perception(scenario, model)
+        frames = list(p.frames(FRAMES))
+    assert p.cache_hits == 0 and len(frames) == FRAMES
+    return frames, p.directory
+
+
+def _truncate(path: Path, other: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _random_bytes(path: Path, other: Path) -> None:
+    path.write_bytes(np.random.default_rng(0).bytes(path.stat().st_size))
+
+
+def _zero_length(path: Path, other: Path) -> None:
+    path.write_bytes(b"")
+
+
+def _another_frames_file(path: Path, other: Path) -> None:
+    shutil.copyfile(other, path)
+
+
+def _altered_content(path: Path, other: Path) -> None:
+    """A valid npz, check value and key kept, the vehicles moved by a metre."""
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays["vehicle_boxes"] = arrays["vehicle_boxes"] + 1.0
+    np.savez(path, **arrays)
+
+
+def _no_key(path: Path, other: Path) -> None:
+    """A valid npz as an earlier format wrote it: no key, no check value."""
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files if k not in ("entry_key", "check")}
+    np.savez(path, **arrays)
+
+
+@pytest.mark.sumo
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("damage", [_truncate, _random_bytes, _zero_length, _another_frames_file,
+                                    _altered_content, _no_key])
+def test_a_damaged_entry_is_recomputed_with_one_warning(damage, fresh, scenario, model,
+                                                        tmp_path, monkeypatch, caplog):
+    frames, directory = fresh
+    cache = tmp_path / "cache"
+    shutil.copytree(directory.parents[1], cache)
+    monkeypatch.setenv("COSIM_CACHE", str(cache))
+    p = _perception(scenario, model)
+    bad = p.directory / "000001.npz"
+    damage(bad, p.directory / "000002.npz")
+    with caplog.at_level(logging.WARNING, logger="cosim.scene.perception"):
+        again = list(p.frames(FRAMES))
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and str(bad) in warnings[0].getMessage()
+    assert p.cache_hits == 1    # frame 0 from the cache, frames 1 and 2 recomputed
+    assert len(again) == FRAMES and all(_same(a, b) for a, b in zip(again, frames))
+    caplog.clear()
+    third = _perception(scenario, model)     # the recomputed entry replaced the bad one
+    assert all(_same(a, b) for a, b in zip(third.frames(FRAMES), frames))
+    assert third.cache_hits == FRAMES and not caplog.records
