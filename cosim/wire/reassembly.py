@@ -41,8 +41,10 @@ class Received:
     (n,) gives each held item's position in the sender's message, so the ego knows
     which of the sender's top-k it holds. ``k`` and ``expected`` (fragments the
     sender sent) are None where the arrived bytes do not tell. ``rejected`` counts
-    fragments whose header and check value passed but whose values did not (NaN, a
-    score outside [0, 1]): dropped here, not in ``add``. ``message_id`` is the
+    packets whose header and check value passed but whose values did not (NaN, a
+    score outside [0, 1], a value beyond the bounds of :mod:`cosim.wire.format`), or,
+    for a whole message, the chunks of a record that failed: dropped here, not in
+    ``add``, and as malformed as those ``add`` refused. ``message_id`` is the
     sender's id modulo 65,536 for ``per_fragment`` messages (what a compact fragment
     carries), the full id otherwise.
     """
@@ -217,7 +219,7 @@ class Reassembler:
                 raise PacketError("the chunks do not carry their message")
         except PacketError as exc:
             return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
-                            state.count, state.duplicates, 0, str(exc))
+                            state.count, state.duplicates, got, str(exc))
         return Received(sender, mid, "whole_message", packet, np.arange(header.k), header.k,
                         got, state.count, state.duplicates)
 

@@ -584,6 +584,7 @@ def test_whole_message_with_a_corrupted_chunk_reports_the_error():
     bad = chunks[0][:50] + bytes([chunks[0][50] ^ 1]) + chunks[0][51:]
     (got,), rejected = wire.reassemble([bad, *chunks[1:]])
     assert rejected == 0 and got.packet is None and "checksum" in got.error
+    assert got.rejected == len(chunks)          # every chunk of it is malformed
 
 
 def test_open_messages_are_bounded():
