@@ -79,6 +79,25 @@ def transform_boxes(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
     return out
 
 
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform: (R, t) -> (R^T, -R^T t), exact for any rotation."""
+    pose = np.asarray(pose, dtype=np.float64)
+    rot, t = pose[:3, :3], pose[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = rot.T
+    out[:3, 3] = -rot.T @ t
+    return out
+
+
+def relative_pose(source_to_world: np.ndarray, target_to_world: np.ndarray) -> np.ndarray:
+    """T(source -> target), 4x4 float64: maps points of the source frame into the target frame.
+
+    Both poses are rigid (the wire format refuses any other), so the target's inverse is
+    its transpose form, not a general matrix inverse.
+    """
+    return invert_pose(target_to_world) @ np.asarray(source_to_world, dtype=np.float64)
+
+
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     """Wrap radians to [-pi, pi)."""
     return (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi

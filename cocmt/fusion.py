@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cocmt.boxes import relative_pose
 from cocmt.config import ModelConfig
 from cocmt.eqformer import EQFormer, EQFormerOutput
 from cocmt.heads import DetectionHead, foreground_scores, inverse_sigmoid, normalise_centres
@@ -70,11 +71,6 @@ class FusionOutput:
     valid: Tensor
     scores: Tensor
     blocked: Tensor
-
-
-def relative_transform(sender_to_world: np.ndarray, ego_to_world: np.ndarray) -> np.ndarray:
-    """T(sender -> ego) = inv(ego -> world) @ (sender -> world), in float64."""
-    return np.linalg.inv(ego_to_world) @ sender_to_world
 
 
 class CooperativeFusion(nn.Module):
@@ -125,7 +121,7 @@ class CooperativeFusion(nn.Module):
             for slot in range(l):
                 if slot < len(frame):
                     m = frame[slot]
-                    t = torch.as_tensor(np.eye(4) if slot == 0 else relative_transform(m.pose_matrix(), ego_pose),
+                    t = torch.as_tensor(np.eye(4) if slot == 0 else relative_pose(m.pose_matrix(), ego_pose),
                                         dtype=torch.float32, device=m.queries.device)
                     c = m.centres @ t[:3, :3].T + t[:3, 3]  # (k, 3) ego frame; the ego's own unchanged
                     pad = n - m.k
@@ -166,25 +162,53 @@ class CooperativeFusion(nn.Module):
         b, l, n, d = batch.queries.shape
         aligned = self.mln(batch.queries[:, 1:], batch.transforms[:, 1:])  # (B, L-1, N, D)
         x = torch.cat([batch.queries[:, :1], aligned], dim=1)  # (B, L, N, D), ego untouched
-        x = x * batch.valid[..., None]  # padding stays zero after MLN's shift
-        reference = normalise_centres(batch.centres, **self.range_kwargs)  # (B, L, N, 3) in [0, 1]
+        valid, centres, scores, prior_codes, prior_logits = _finite_slots(batch, x)
+        x = torch.where(valid[..., None], x, 0.0)  # padding stays zero after MLN's shift
+        reference = normalise_centres(centres, **self.range_kwargs)  # (B, L, N, 3) in [0, 1]
         prior = {}
-        if batch.prior_codes is not None:
-            prior = dict(prior_codes=batch.prior_codes.reshape(b, l * n, -1),
-                         prior_logits=batch.prior_logits.reshape(b, l * n, -1))
+        if prior_codes is not None:
+            prior = dict(prior_codes=prior_codes.reshape(b, l * n, -1),
+                         prior_logits=prior_logits.reshape(b, l * n, -1))
         out: EQFormerOutput = self.eqformer(
-            x.reshape(b, l * n, d), reference.reshape(b, l * n, 3), batch.valid.reshape(b, l * n),
-            batch.centres.reshape(b, l * n, 3), batch.scores.reshape(b, l * n), **prior)  # S = L * N
-        valid = batch.valid.reshape(b, l * n)
+            x.reshape(b, l * n, d), reference.reshape(b, l * n, 3), valid.reshape(b, l * n),
+            centres.reshape(b, l * n, 3), scores.reshape(b, l * n), **prior)  # S = L * N
         # A slot whose sent centre lies outside the ego's range has its reference clamped
         # to the range's edge, where its box would land: it takes part in attention but
         # scores 0. Measured on validation (100 frames, k = 50, the weights before residual
         # co-heads), keeping those edge boxes held CoCMT AP@0.3 at 0.897 against 0.923.
-        inside = (batch.centres[..., :2].abs() <= self.range_kwargs["range_xy_m"]).all(-1)
+        inside = (centres[..., :2].abs() <= self.range_kwargs["range_xy_m"]).all(-1)
+        valid = valid.reshape(b, l * n)
         scores = foreground_scores(out.layer_logits[-1], self.classification) * valid
         scores = scores * inside.reshape(b, l * n)
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
                             scores=scores, blocked=out.blocked)
+
+
+def _finite_slots(batch: FusedBatch, x: Tensor
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
+    """``batch`` with every slot whose numbers are not all finite made padding.
+
+    A sender's absurd but finite values (a feature of 1e30) overflow float32 in MLN's
+    layer norm (the variance), its pose in MLN's encoding or its box in the move to the
+    ego frame; one NaN slot would then turn every slot NaN through attention, where a
+    blocked key still multiplies its value by a zero weight. Such a slot is dropped
+    here, before attention, so only that sender's own slots are lost. ``x`` is the
+    (B, L, N, D) aligned queries; returns valid (B, L, N), centres, scores and the priors
+    with the dropped slots zeroed.
+    """
+    finite = (torch.isfinite(x).all(-1) & torch.isfinite(batch.centres).all(-1)
+              & torch.isfinite(batch.scores))  # (B, L, N)
+    if batch.prior_codes is not None:
+        finite &= torch.isfinite(batch.prior_codes).all(-1) & torch.isfinite(batch.prior_logits).all(-1)
+    valid = batch.valid & finite
+
+    def zeroed(t: Tensor | None) -> Tensor | None:
+        if t is None:
+            return None
+        return torch.where(valid.reshape(valid.shape + (1,) * (t.dim() - valid.dim())), t, 0.0)
+
+    return valid, zeroed(batch.centres), zeroed(batch.scores), zeroed(batch.prior_codes), \
+        zeroed(batch.prior_logits)
 
 
 def build_eqformer(cfg: ModelConfig) -> EQFormer:

@@ -115,8 +115,9 @@ def _agent(args: argparse.Namespace) -> int:
         raise ConfigError(f"--slot {args.slot}: CAV slots are 1..{scenario.agents.max_agents - 1}")
     model, _ = load_model(scenario)
     t = scenario.transport
-    spec = LinkSpec((args.connect,), t.mode, Keys(t.key_prefix, args.run_id),
-                    t.connect_timeout_s, max(t.sender_timeout_s, t.connect_timeout_s))
+    spec = LinkSpec.joining((args.connect,), t.mode, Keys(t.key_prefix, args.run_id),
+                            sender_timeout_s=t.sender_timeout_s,
+                            connect_timeout_s=t.connect_timeout_s)
     sent = serve(scenario, args.slot, spec, seed=scenario.seed if args.seed is None else args.seed,
                  frames=scenario.run.frames, budget_bits=scenario.run.budget_bits, model=model)
     print(f"slot {args.slot}: sent {sent} frames")

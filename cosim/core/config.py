@@ -162,7 +162,9 @@ class EvaluationConfig:
         return None
 
 
-# 802.11p data rates of a 10 MHz channel, bit/s.
+# The eight 802.11p data rates of a 10 MHz channel, bit/s, BPSK 1/2 to 64-QAM 3/4 (IEEE
+# 802.11 OFDM at half clock; ETSI EN 302 663). The one list: the channel takes its rate
+# from a scenario validated against it.
 DOT11P_RATES_BPS = (3e6, 4.5e6, 6e6, 9e6, 12e6, 18e6, 24e6, 27e6)
 
 
@@ -268,8 +270,10 @@ class ChannelConfig:
 
 
 @dataclass(frozen=True)
-class ModelConfig:
-    """Which CoCMT weights every agent runs, and the inference-time switches.
+class ModelSettings:
+    """The scenario's ``model:`` section: which CoCMT checkpoint every agent runs, and the
+    inference-time switches (the model's sizes are ``cocmt.config.ModelConfig``, in the
+    checkpoint).
 
     ``checkpoint`` is relative to the scenario file. The mask switches, ``proximity``
     (tau) and ``score_threshold`` (theta) rebuild the fusion with the same weights, so
@@ -394,7 +398,7 @@ class Scenario:
     lidar: LidarConfig = LidarConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
     channel: ChannelConfig = ChannelConfig()
-    model: ModelConfig = ModelConfig()
+    model: ModelSettings = ModelSettings()
     run: RunConfig = RunConfig()
     transport: TransportConfig = TransportConfig()
     source: str = field(default="<memory>", compare=False)  # the file it came from

@@ -30,8 +30,10 @@ class PacketError(CosimError):
     """A malformed, truncated or inconsistent packet; counted and dropped by the ego."""
 
 
-class CheckpointError(CosimError):
-    """A model checkpoint that is missing, truncated, foreign or of the wrong version."""
+class ModelLoadError(CosimError):
+    """A model the simulator cannot load: its checkpoint is missing, truncated, foreign or
+    of the wrong version (``cocmt.checkpoint.CheckpointError``, re-raised as this at the
+    simulator's boundary), or a training run cannot resume from it."""
 
 
 class SumoError(CosimError):

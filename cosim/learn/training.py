@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from cocmt.checkpoint import CheckpointError as ModelCheckpointError
+from cocmt.checkpoint import CheckpointError
 from cocmt.checkpoint import load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
@@ -43,7 +43,7 @@ from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
 from cocmt.postprocess import drop_own_box
 from cosim.core.config import bounded, build
-from cosim.core.errors import CheckpointError, ConfigError
+from cosim.core.errors import ConfigError, ModelLoadError
 from cosim.core.files import replacing, writable_directory
 from cosim.learn.dataset import describe
 from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
@@ -385,11 +385,11 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
 
 
 def _load_init(init: Path):
-    """The ``--init`` checkpoint; an unreadable one is the simulator's CheckpointError."""
+    """The ``--init`` checkpoint; an unreadable one is the simulator's ModelLoadError."""
     try:
         return load_checkpoint(init)
-    except ModelCheckpointError as exc:
-        raise CheckpointError(str(exc)) from None
+    except CheckpointError as exc:
+        raise ModelLoadError(str(exc)) from None
 
 
 def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
@@ -493,9 +493,9 @@ def _restore(path: Path, cfg: TrainConfig):
         model = build_model(ModelConfig.from_dict(payload["model_config"]))
         model.load_state_dict(payload["model"])
     except Exception as exc:  # noqa: BLE001 - any unreadable state is the same error
-        raise CheckpointError(f"{path}: cannot resume ({exc})") from None
+        raise ModelLoadError(f"{path}: cannot resume ({exc})") from None
     if payload["train"]["stage"] != cfg.stage:
-        raise CheckpointError(f"{path}: holds stage {payload['train']['stage']}, not {cfg.stage}")
+        raise ModelLoadError(f"{path}: holds stage {payload['train']['stage']}, not {cfg.stage}")
     _set_trainable(model, cfg)
     opt, sched = _optimiser(model, cfg)
     opt.load_state_dict(payload["opt"])

@@ -40,10 +40,9 @@ import numpy as np
 
 SPEED_OF_LIGHT_MPS = 299_792_458.0
 
-# 802.11p rates in a 10 MHz channel (BPSK 1/2 .. 64-QAM 3/4).
-RATES_BPS = (3e6, 4.5e6, 6e6, 9e6, 12e6, 18e6, 24e6, 27e6)
-
-# 802.11p frame error rate against SNR (Sepulcre et al., IEEE TVT 2021), CHANNEL.md.
+# 802.11p frame error rate against SNR, from the analytical model of Sepulcre et al.
+# (IEEE Trans. Vehicular Technology, 2021): one packet size, the floor is theirs. The
+# data rates the medium may use are cosim.core.config.DOT11P_RATES_BPS.
 PER_TABLE_SNR_DB = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0])
 PER_TABLE = np.array([1.0, 1.0, 0.4, 1.5e-2, 4e-3, 3e-3, 2e-3, 1e-3])
 

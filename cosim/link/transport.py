@@ -5,8 +5,11 @@ Each agent publishes the fragments of its frame message on its own key
 fragments it sent; the ego subscribes to ``<prefix>/<run>/v2v/*``. Puts are RELIABLE
 with BLOCK congestion control, because Zenoh's default (DROP) loses messages silently
 and the channel model must be the only source of loss. Per-fragment metadata (kind,
-frame, index, the sim arrival time the channel assigned) rides in the attachment, so
-the payload is the fragment, byte for byte.
+frame, index) rides in the attachment, so the payload is the fragment, byte for byte.
+Nothing here is sim time: when a fragment arrives in the simulation is the channel
+model's decision (:mod:`cosim.link.channel`), made where the channel runs, and never
+travels with the bytes. The end-of-frame marker may carry a short note from the sender
+(its payload), handed to the ego unchanged.
 
 The ego closes frame ``f`` when, for every expected sender, the marker for ``f`` and
 every fragment it counts have arrived, or the sender is gone: it said goodbye
@@ -14,10 +17,10 @@ every fragment it counts have arrived, or the sender is gone: it said goodbye
 deleted (a crash), or it missed the timeout. Fragments are ordered by their index,
 never by arrival, so what the ego returns does not depend on wall-clock timing.
 
-Topology (see TRANSPORT.md: peers do not route for other peers): the run hosts a hub
-session, a Zenoh router that client agents connect to (or a listening peer for peer
-agents), on a fresh unix socket unless endpoints are named; or everyone joins an
-existing router. Every Zenoh Config is built by :func:`make_config`, which turns
+Topology: Zenoh peers do not forward samples for other peers, only routers do, so the
+run hosts a hub session, a Zenoh router that client agents connect to (or a listening
+peer for peer agents), on a fresh unix socket unless endpoints are named; or everyone
+joins an existing router. Every Zenoh Config is built by :func:`make_config`, which turns
 multicast scouting and gossip off, so nothing is sent to an address nobody named.
 
 Traps this module handles: a session left open with a callback subscriber hangs the
@@ -55,9 +58,9 @@ log = logging.getLogger(__name__)
 Mode = Literal["client", "peer"]
 
 # Attachment of every v2v sample: version, kind, frame, index (a fragment's position, or
-# an end-of-frame marker's fragment count) and the sim arrival time (NaN when unset).
-_META = struct.Struct("<BBQId")
-_VERSION = 1
+# an end-of-frame marker's fragment count).
+_META = struct.Struct("<BBQI")
+_VERSION = 2
 _FRAGMENT, _END, _BYE = 0, 1, 2
 _SOCKET_PREFIX = "unixsock-stream/"
 
@@ -175,6 +178,28 @@ class LinkSpec:
     connect_timeout_s: float
     receiver_timeout_s: float   # how long a sender waits for the ego's subscriber
 
+    @classmethod
+    def joining(cls, endpoints: Sequence[str], mode: Mode, keys: Keys, *,
+                sender_timeout_s: float, connect_timeout_s: float) -> LinkSpec:
+        """The spec of an agent joining a run whose ego waits ``sender_timeout_s`` for it.
+
+        A sender waits for the ego's subscriber at least as long as the ego waits for its
+        frames, and at least as long as connecting may take (the ego may still be starting).
+        """
+        return cls(tuple(endpoints), mode, keys, connect_timeout_s,
+                   receiver_timeout_s=max(sender_timeout_s, connect_timeout_s))
+
+
+def transport_frame(frame: int, method: int, methods: int) -> int:
+    """The transport frame of the ``method``-th of ``methods`` methods in sim frame ``frame``.
+
+    Every method of every sim frame is its own transport frame, numbered in the order
+    the run's loop handles them, because the ego collects frames in increasing order.
+    """
+    if not 0 <= method < methods:
+        raise ValueError(f"method {method} is not one of {methods}")
+    return frame * methods + method
+
 
 # ---------------------------------------------------------------- sending
 
@@ -210,19 +235,17 @@ class Sender:
             time.sleep(0.005)
         self._matched = True
 
-    def send(self, frame: int, fragments: Sequence[bytes],
-             arrival_s: Sequence[float] | None = None) -> int:
+    def send(self, frame: int, fragments: Sequence[bytes], note: bytes = b"") -> int:
         """Publish ``fragments`` for ``frame`` (possibly none) and the marker; returns bytes sent.
 
-        ``arrival_s`` optionally gives each fragment's sim arrival time (as decided by
-        the channel model), handed back by the receiver unchanged.
+        ``note`` rides on the end-of-frame marker and reaches the ego unchanged.
         """
         if self._closed:
             raise TransportError(f"sender {self.key} is closed")
         if isinstance(frame, bool) or not isinstance(frame, int) or frame < 0:
             raise ValueError(f"frame must be a non-negative int, got {frame!r}")
-        if arrival_s is not None and len(arrival_s) != len(fragments):
-            raise ValueError(f"{len(arrival_s)} arrival times for {len(fragments)} fragments")
+        if not isinstance(note, bytes):
+            raise TypeError(f"note is {type(note).__name__}, not bytes")
         if not self._matched:
             self.wait_for_receiver()
         sent = 0
@@ -231,12 +254,9 @@ class Sender:
                 fragment = fragment.tobytes()     # Zenoh takes bytes/bytearray only
             elif not isinstance(fragment, (bytes, bytearray)):
                 raise TypeError(f"fragment {index} is {type(fragment).__name__}, not bytes")
-            when = math.nan if arrival_s is None else float(arrival_s[index])
-            self._publisher.put(fragment, attachment=_META.pack(
-                _VERSION, _FRAGMENT, frame, index, when))
+            self._publisher.put(fragment, attachment=_META.pack(_VERSION, _FRAGMENT, frame, index))
             sent += len(fragment)
-        self._publisher.put(b"", attachment=_META.pack(
-            _VERSION, _END, frame, len(fragments), math.nan))
+        self._publisher.put(note, attachment=_META.pack(_VERSION, _END, frame, len(fragments)))
         return sent
 
     @property
@@ -249,7 +269,7 @@ class Sender:
             return
         self._closed = True
         try:
-            self._publisher.put(b"", attachment=_META.pack(_VERSION, _BYE, 0, 0, math.nan))
+            self._publisher.put(b"", attachment=_META.pack(_VERSION, _BYE, 0, 0))
         finally:
             self._token.undeclare()
             self._publisher.undeclare()
@@ -308,7 +328,7 @@ class FrameDelivery:
 
     frame: int
     fragments: dict[int, tuple[bytes, ...]]    # agent -> fragments, closed senders only
-    arrival_s: dict[int, tuple[float, ...]]    # agent -> sim arrival per fragment (NaN: unset)
+    notes: dict[int, bytes]                    # agent -> its end-of-frame marker's note
     gone: frozenset[int]        # expected, not closed: said goodbye or lost liveliness
     timed_out: frozenset[int]   # expected, not closed, neither: no marker by the deadline
     #                             (or timed out before and silent since: not waited for)
@@ -329,8 +349,8 @@ class FrameDelivery:
 @dataclass
 class _Partial:
     fragments: dict[int, bytes] = dataclasses.field(default_factory=dict)
-    arrival_s: dict[int, float] = dataclasses.field(default_factory=dict)
     count: int | None = None    # from the end-of-frame marker
+    note: bytes = b""           # the marker's payload
 
     @property
     def closed(self) -> bool:
@@ -412,11 +432,11 @@ class Receiver:
             wake = min([deadline] + [self._gone_from(a, start) for a in waiting])
             self._drain(block_s=max(0.0, wake - now))
         closed = sorted(a for a in expected if self._closed(a, frame))
-        fragments, arrival = {}, {}
+        fragments, notes = {}, {}
         for agent in closed:
             part = self._pending[(agent, frame)]
             fragments[agent] = tuple(part.fragments[i] for i in range(part.count))
-            arrival[agent] = tuple(part.arrival_s[i] for i in range(part.count))
+            notes[agent] = part.note
         open_ = expected.difference(closed)
         gone = frozenset(a for a in open_ if self._declared_gone(a))
         timed_out = frozenset(open_ - gone)
@@ -426,7 +446,7 @@ class Receiver:
         self._timed_out |= timed_out
         self._next_frame = frame + 1
         self._pending = {k: v for k, v in self._pending.items() if k[1] > frame}
-        return FrameDelivery(frame, fragments, arrival, gone, timed_out)
+        return FrameDelivery(frame, fragments, notes, gone, timed_out)
 
     def _closed(self, agent: int, frame: int) -> bool:
         part = self._pending.get((agent, frame))
@@ -487,7 +507,7 @@ class Receiver:
             self.malformed_samples += 1
             log.warning("sample on %s without a valid attachment", key)
             return
-        version, kind, frame, index, when = _META.unpack(attachment)
+        version, kind, frame, index = _META.unpack(attachment)
         if version != _VERSION or kind not in (_FRAGMENT, _END, _BYE):
             self.malformed_samples += 1
             log.warning("sample on %s: version %d kind %d not understood", key, version, kind)
@@ -502,14 +522,13 @@ class Receiver:
             return
         part = self._pending.setdefault((agent, frame), _Partial())
         if kind == _END:
-            part.count = index
+            part.count, part.note = index, payload
         elif index in part.fragments:
             self.malformed_samples += 1
             log.warning("agent %d frame %d: fragment %d twice", agent, frame, index)
             return
         else:
             part.fragments[index] = payload
-            part.arrival_s[index] = when
         if part.count is not None and len(part.fragments) > part.count:
             self.malformed_samples += 1
             log.warning("agent %d frame %d: %d fragments, marker says %d", agent, frame,
@@ -555,8 +574,9 @@ class Bus:
             self.endpoints = tuple(listen)
             self._hub = _open("router" if mode == "client" else "peer", listen=self.endpoints,
                               connect_timeout_s=connect_timeout_s)
-        self.spec = LinkSpec(self.endpoints, mode, self.keys, connect_timeout_s,
-                             receiver_timeout_s=max(sender_timeout_s, connect_timeout_s))
+        self.spec = LinkSpec.joining(self.endpoints, mode, self.keys,
+                                     sender_timeout_s=sender_timeout_s,
+                                     connect_timeout_s=connect_timeout_s)
         self._link: AgentLink | None = None
         try:
             self.receiver = Receiver(self._hub, self.keys, sender_timeout_s=sender_timeout_s,

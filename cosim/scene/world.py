@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Box motion and angle wrapping are the model library's geometry; the simulator uses it.
-from cocmt.boxes import transform_boxes, wrap_angle  # noqa: F401
+# Box and pose motion and angle wrapping are the model library's geometry; the simulator
+# uses it, so the ego moves a CAV's boxes exactly as the model moves its queries.
+from cocmt.boxes import invert_pose, relative_pose, transform_boxes, wrap_angle  # noqa: F401
 
 BOX_DIM = 7  # x, y, z, l, w, h, yaw
 
@@ -64,20 +65,6 @@ def pose_matrix(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     """4x4 transform of a frame at (x, y, z) rotated by yaw about +z, into its parent."""
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
-
-
-def invert_pose(pose: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid 4x4 transform."""
-    rot, t = pose[:3, :3], pose[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = rot.T
-    out[:3, 3] = -rot.T @ t
-    return out
-
-
-def relative_pose(source_to_world: np.ndarray, target_to_world: np.ndarray) -> np.ndarray:
-    """T(source -> target): maps points of the source frame into the target frame."""
-    return invert_pose(target_to_world) @ source_to_world
 
 
 def transform_points(points: np.ndarray, transform: np.ndarray) -> np.ndarray:

@@ -3,8 +3,9 @@
 The process runs its own copy of the scenario's SUMO simulation (a run is a pure
 function of scenario and seed, so every process sees the same world), scans every
 agent for the ground truth, runs stage 1 for its slot alone, and publishes every
-method's offered fragments on its own key. The ego applies the channel to what
-arrived. ``cosim run --agents spawn`` starts one per slot on this machine;
+method's offered fragments on its own key, with a note of what the message holds on
+the end-of-frame marker. The ego applies the channel to what arrived
+(:class:`cosim.sim.exchange.AgentProcesses`). ``cosim run --agents spawn`` starts one per slot on this machine;
 ``cosim agent`` joins a run hosted elsewhere (``--agents external``).
 """
 
@@ -15,9 +16,10 @@ import multiprocessing
 
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario
-from cosim.sim.methods import build_methods
+from cosim.link.transport import AgentLink, LinkSpec, transport_frame
 from cosim.scene.perception import Perception
-from cosim.link.transport import AgentLink, LinkSpec
+from cosim.sim.exchange import message_id, offer_note
+from cosim.sim.methods import build_methods
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +36,13 @@ def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: i
         sender.wait_for_receiver()
         for fp in perception.frames(frames):
             for mi, method in enumerate(methods):
-                transport_frame = fp.frame * len(methods) + mi
-                if slot < len(fp.agents):
+                frame = transport_frame(fp.frame, mi, len(methods))
+                if slot < len(fp.agents):   # else no CAV holds this slot now: close the frame
                     offer = method.offer(fp.agents[slot], slot, fp.frame, fp.time_s,
-                                         budget_bits, message_id=transport_frame & 0xFFFFFFFF)
-                    sender.send(transport_frame, offer.fragments)
+                                         budget_bits, message_id=message_id(frame))
+                    sender.send(frame, offer.fragments, note=offer_note(offer))
                 else:
-                    sender.send(transport_frame, [])
+                    sender.send(frame, [])
             sent += 1
     log.info("slot %d sent %d frames", slot, sent)
     return sent

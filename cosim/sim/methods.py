@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from cocmt.boxes import relative_pose
 from cocmt.heads import boxes_to_codes, codes_to_boxes
 from cocmt.late import AgentDetections, late_fusion
 from cocmt.message import QueryMessage
@@ -29,7 +30,6 @@ from cocmt.postprocess import drop_own_box
 from cosim import wire
 from cosim.core.config import CodecConfig
 from cosim.scene.perception import AgentPerception, FramePerception
-from cosim.scene.world import relative_pose
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,8 @@ class CoCMTFusion:
                                          torch.from_numpy(scores), p.pose, agent_id=agent_id,
                                          frame=frame.frame, codes=codes))
             items += len(scores)
-        messages = messages[: self.model.config.max_agents - 1]
+        # No message is dropped here: the run lets at most the model's max_agents - 1
+        # CAVs send (runner.check_fits), and the fusion refuses more.
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))
         return Fused(boxes, scores, items)
 

@@ -3,8 +3,9 @@
 Per frame, every method is run on the same perception and the same channel
 realisation (the channel's streams are keyed by seed, frame and link only). The
 CAV slots 1..L-1 of the frame (nearest CAV first) are the transport's agents: each
-publishes its surviving fragments and an end-of-frame marker on its own Zenoh key,
-and the ego fuses exactly what it collected from the session. Results tables hold
+publishes its fragments and an end-of-frame marker on its own Zenoh key (in this
+process or in its own, :mod:`cosim.sim.exchange`), and the ego decodes and fuses
+exactly what the channel delivered of what it collected from the session. Results tables hold
 only sim-time quantities, so one seed gives identical tables; wall-clock stage
 times go to a table of their own.
 """
@@ -12,9 +13,9 @@ times go to a table of their own.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
+import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -24,23 +25,23 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from cocmt.checkpoint import CheckpointError as ModelCheckpointError
+from cocmt.checkpoint import CheckpointError
 from cocmt.checkpoint import load_checkpoint
 from cocmt.evaluate import APAccumulator, match_frame
 from cocmt.model import CoCMT, build_model
+from cocmt.config import ModelConfig
 from cosim import wire
-from cosim.link.channel import Fate, Offer, Scene, build_channel
+from cosim.link.channel import Fate, build_channel
 from cosim.core.config import Scenario, to_dict
-from cosim.core.errors import CheckpointError, PacketError
+from cosim.core.errors import ConfigError, ModelLoadError, PacketError
 from cosim.core.files import writable_directory, write_text
 from cosim.sim.methods import Fused, Method, build_methods, without_own_box
 from cosim.scene.perception import FramePerception, Perception, file_hash
 from cosim.sim.agent import spawn
-from cosim.link.transport import build_bus
+from cosim.sim.exchange import NO_OFFER, AgentProcesses, Exchange, InProcess, Traffic
+from cosim.link.transport import build_bus, transport_frame
 
 log = logging.getLogger(__name__)
-
-AGENT_WAIT_S = 120.0  # longest wait for an agent process's frame before it counts as missing
 
 STAGES = ("sumo_s", "lidar_s", "stage1_s", "cache_s", "codec_s", "channel_s", "zenoh_s",
           "fusion_s", "scoring_s")
@@ -64,8 +65,8 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
         path = Path(scenario.source).resolve().parent / path
     try:
         checkpoint = load_checkpoint(path)
-    except ModelCheckpointError as exc:
-        raise CheckpointError(f"model.checkpoint: {exc}") from None
+    except CheckpointError as exc:
+        raise ModelLoadError(f"model.checkpoint: {exc}") from None
     m = scenario.model
     changes = {"use_validity_mask": m.use_validity_mask, "use_proximity_mask": m.use_proximity_mask,
                "use_score_mask": m.use_score_mask,
@@ -76,12 +77,35 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
         changes["score_threshold"] = m.score_threshold
     if m.detection_threshold is not None:
         changes["detection_threshold"] = m.detection_threshold
+    check_fits(scenario, checkpoint.config, path)
     config = dataclasses.replace(checkpoint.config, **changes)
     model = build_model(config)
     model.load_state_dict(checkpoint.model.state_dict())  # masks hold no weights
     model.eval()
     digest = file_hash(path)
     return model, digest
+
+
+def check_fits(scenario: Scenario, config: ModelConfig, checkpoint: Path | None = None) -> None:
+    """Refuse a scenario that asks of the model what it was not built for (a ConfigError
+    naming the scenario key and the model's value, and the ``checkpoint`` it came from).
+
+    The fusion takes at most the model's ``max_agents`` messages (ego included), so a
+    scenario that lets more CAVs send would count bits the ego could not use; fewer is
+    fine (the fusion pads). The model detects within its ``range_xy_m`` of the ego, so
+    AP scored over another square would count boxes it cannot see, or drop ones it
+    reports.
+    """
+    of = f" of {checkpoint}" if checkpoint else ""
+    if scenario.agents.max_agents > config.max_agents:
+        raise ConfigError(f"{scenario.agents.max_agents} exceeds the model's max_agents "
+                          f"{config.max_agents}{of} (the ego included)",
+                          source=scenario.source, path="agents.max_agents")
+    if not math.isclose(scenario.evaluation.range_m, config.range_xy_m):
+        raise ConfigError(f"{scenario.evaluation.range_m:g}m is not the model's range "
+                          f"{config.range_xy_m:g}m (range_xy_m){of}: it detects within "
+                          f"+-{config.range_xy_m:g}m of the ego",
+                          source=scenario.source, path="evaluation.range")
 
 
 def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
@@ -106,6 +130,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     count = scenario.run.frames if frames is None else frames
     if model is None:
         model, checkpoint_hash = load_model(scenario)
+    else:
+        check_fits(scenario, model.config)
     range_m = scenario.evaluation.range_m
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
                             k_max=scenario.model.k_max, range_m=range_m)
@@ -121,12 +147,11 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     bar = _progress(count, progress)
     processes = []
     with build_bus(scenario.transport) as bus:
+        exchange: Exchange
         if agents == "inline":
-            senders = {s: bus.publisher(s) for s in slots}
-            for sender in senders.values():
-                sender.wait_for_receiver()
+            exchange = InProcess(bus, slots, channel, budget)
         else:
-            senders = None
+            exchange = AgentProcesses(bus, slots, channel)
             if agents == "spawn":
                 processes = spawn(scenario, slots, bus.spec, seed=seed, frames=count,
                                   budget_bits=budget, model=model)
@@ -139,9 +164,9 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                 timings.update(fp.timings_s)
                 fused_boxes = {}
                 for mi, method in enumerate(methods):
-                    transport_frame = fp.frame * len(methods) + mi
-                    fused, rows = _one_method(fp, method, budget, channel, bus, senders, slots,
-                                              transport_frame, timings)
+                    traffic = exchange(fp, method, transport_frame(fp.frame, mi, len(methods)),
+                                       timings)
+                    fused, rows = _one_method(fp, method, traffic, timings)
                     if scenario.evaluation.drop_self:
                         fused = without_own_box(fused, fp)
                     t0 = time.perf_counter()
@@ -178,51 +203,10 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     return result
 
 
-def _one_method(fp: FramePerception, method: Method, budget: float, channel, bus,
-                senders: dict | None, slots: list[int], transport_frame: int, timings: dict
+def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: dict
                 ) -> tuple[Fused, list[dict]]:
-    """One method on one frame. With ``senders`` the CAVs live in this process: the
-    channel decides first and only surviving fragments are published. Without, the
-    CAVs are ``cosim agent`` processes that publish everything they offer; the channel
-    then decides on what crossed Zenoh. Both give the same decisions: the channel is a
-    pure function of the offers, the geometry and the seed."""
-    offered: dict[int, list[bytes]] = {}
-    items: dict[int, tuple[int, str]] = {}
-    if senders is not None:
-        t0 = time.perf_counter()
-        for slot, agent in enumerate(fp.agents[1:], start=1):
-            o = method.offer(agent, slot, fp.frame, fp.time_s, budget,
-                             message_id=transport_frame & 0xFFFFFFFF)
-            offered[slot], items[slot] = o.fragments, (o.items, o.precision)
-        timings["codec_s"] += time.perf_counter() - t0
-        fates = _channel(fp, channel, offered, timings)
-        t0 = time.perf_counter()
-        for slot in slots:
-            keep = np.flatnonzero(fates[slot].fate == Fate.DELIVERED) if slot in offered else []
-            senders[slot].send(transport_frame, [offered[slot][i] for i in keep],
-                               [float(fates[slot].arrival_s[i]) for i in keep])
-        delivery = bus.receiver.collect(transport_frame, slots)
-        timings["zenoh_s"] += time.perf_counter() - t0
-        arrived = {slot: list(delivery.fragments.get(slot, ())) for slot in offered}
-    else:
-        t0 = time.perf_counter()
-        # Agent processes compute their own frame (SUMO, LiDAR, stage 1) before sending,
-        # and their first frame waits on start-up; a crashed agent is noticed through its
-        # liveliness token at once, so a long wait costs nothing in a healthy run.
-        delivery = bus.receiver.collect(transport_frame, slots, timeout_s=AGENT_WAIT_S)
-        timings["zenoh_s"] += time.perf_counter() - t0
-        for slot in range(1, len(fp.agents)):
-            if slot in delivery.missing:
-                continue
-            offered[slot] = list(delivery.fragments.get(slot, ()))
-            held = wire.reassemble(offered[slot], sender=slot)[0]
-            items[slot] = (max([r.k or 0 for r in held], default=0),
-                           next((r.packet.precision for r in held
-                                 if isinstance(r.packet, wire.QueryPacket)), "fp32"))
-        fates = _channel(fp, channel, offered, timings)
-        arrived = {slot: [f for f, fate in zip(offered[slot], fates[slot].fate)
-                          if fate == Fate.DELIVERED] for slot in offered}
-
+    """One method on one frame: decode what arrived (once), fuse it, and the links' rows."""
+    offered, fates, arrived = traffic.offered, traffic.fates, traffic.arrived
     t0 = time.perf_counter()
     reassembler, malformed = wire.Reassembler(), defaultdict(int)
     for slot, fragments in arrived.items():
@@ -247,7 +231,7 @@ def _one_method(fp: FramePerception, method: Method, budget: float, channel, bus
         ok = fate.fate == Fate.DELIVERED if fate is not None else np.zeros(0, bool)
         latency = (fate.arrival_s[ok] - fp.time_s) * 1e3 if ok.any() else np.array([np.nan])
         held = sum(len(r.indices) for r in received.get(slot, []) if r.packet is not None)
-        n_items, precision = items.get(slot, (0, "fp32"))
+        n_items, precision = traffic.items.get(slot, NO_OFFER)
         fragments = offered.get(slot, [])
         rows.append({"frame": fp.frame, "method": method.name, "slot": slot,
                      "vehicle": fp.agents[slot].vehicle_id,
@@ -261,32 +245,6 @@ def _one_method(fp: FramePerception, method: Method, budget: float, channel, bus
                      "malformed": malformed.get(slot, 0), "items_held": held,
                      "latency_ms": float(np.mean(latency)), "missing": missing})
     return fused, rows
-
-
-def _channel(fp: FramePerception, channel, offered: dict[int, list[bytes]], timings: dict) -> dict:
-    """The channel's decision on every offered fragment, per CAV slot."""
-    t0 = time.perf_counter()
-    ego = fp.agents[0]
-    # The channel keys its random streams and shadowing by sender: use the vehicle's
-    # stable number, not the slot, which changes as CAVs come and go.
-    link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offered}
-    channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
-                            fragment_bits=np.array([8 * len(f) for f in fragments], float),
-                            vehicle=int(fp.agent_vehicles[slot]))
-                      for slot, fragments in offered.items()]
-    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
-                                receiver=vehicle_number(ego.vehicle_id),
-                                receiver_position_m=ego.position_m, offers=channel_offers,
-                                scene=Scene(fp.building_boxes, fp.vehicle_boxes),
-                                receiver_vehicle=int(fp.agent_vehicles[0]))
-    by_link = {o.sender: o for o in outcomes}
-    timings["channel_s"] += time.perf_counter() - t0
-    return {slot: by_link[link_ids[slot]] for slot in offered}
-
-
-def vehicle_number(vehicle_id: str) -> int:
-    """A stable 32-bit number for a SUMO vehicle id (the channel's link key)."""
-    return int.from_bytes(hashlib.blake2b(vehicle_id.encode(), digest_size=4).digest(), "little")
 
 
 def _stop(processes) -> None:

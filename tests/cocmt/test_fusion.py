@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -5,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cocmt.config import ModelConfig
-from cocmt.fusion import build_fusion, relative_transform
+from cocmt.boxes import relative_pose
+from cocmt.fusion import build_fusion
 from cocmt.message import QueryMessage
 
 CFG = ModelConfig.tiny()  # L = 3 agents, N = 8 slots
@@ -74,7 +77,7 @@ def test_centres_are_moved_into_the_ego_frame():
     ego_pose, cav_pose = pose(100.0, 50.0, 0.3), pose(110.0, 40.0, 1.2)
     ego, cav = message(2, ego_pose, 0), message(4, cav_pose, 1, agent=1)
     batch = fusion.pack([[ego, cav]])
-    t = relative_transform(cav_pose, ego_pose)
+    t = relative_pose(cav_pose, ego_pose)
     expected = cav.centres.double().numpy() @ t[:3, :3].T + t[:3, 3]
     np.testing.assert_allclose(batch.centres[0, 1, :4].numpy(), expected, atol=1e-4)
     torch.testing.assert_close(batch.centres[0, 0, :2], ego.centres)  # the ego's own unchanged
@@ -149,7 +152,7 @@ def test_residual_coheads_start_from_each_senders_box_and_score():
     cav_boxes = codes_to_boxes(sent[0]).double().numpy()
     cav_boxes[:, :3] = cav.centres.numpy()
     want = np.concatenate([own_boxes.double().numpy(), np.zeros((1, 7)),
-                           transform_boxes(cav_boxes, relative_transform(cav_pose, ego_pose))])
+                           transform_boxes(cav_boxes, relative_pose(cav_pose, ego_pose))])
     for layer in boxes:
         np.testing.assert_allclose(layer[:3], want[:3], atol=1e-4)
         np.testing.assert_allclose(layer[4:, :6], want[4:, :6], atol=1e-4)
@@ -173,7 +176,7 @@ def test_residual_coheads_start_from_the_box_a_cav_sent():
         out = fusion([[message(2, ego_pose, 0), cav]])
     n = out.valid.shape[1] // 2
     got = codes_to_boxes(out.layer_codes[:, 0, n:n + 4]).double().numpy()   # (layers, 4, 7)
-    want = transform_boxes(sent.double().numpy(), relative_transform(cav_pose, ego_pose))
+    want = transform_boxes(sent.double().numpy(), relative_pose(cav_pose, ego_pose))
     for layer in got:     # the sender's own sizes and yaw, not the prior head's reading
         np.testing.assert_allclose(layer[:, :6], want[:, :6], atol=1e-4)
         np.testing.assert_allclose(np.angle(np.exp(1j * (layer[:, 6] - want[:, 6]))), 0.0, atol=1e-4)
@@ -190,3 +193,76 @@ def test_a_query_sent_from_outside_the_range_scores_zero():
     n = out.valid.shape[1] // 2
     scores = out.scores[0, n:n + 3]
     assert scores[1] == 0 and (scores[[0, 2]] > 0).all()
+
+
+# ---------------------------------------------------------------- absurd but finite senders
+
+CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "cocmt-cpu.pt"
+HUGE = 1e30   # finite in float32 and float64, far beyond anything a sensor reports
+
+
+def boxed_message(queries: np.ndarray, boxes: np.ndarray, scores: np.ndarray, p: np.ndarray,
+                  agent: int) -> QueryMessage:
+    from cocmt.heads import boxes_to_codes
+
+    b = torch.tensor(boxes, dtype=torch.float32)
+    return QueryMessage(torch.tensor(queries, dtype=torch.float32), b[:, :3].contiguous(),
+                        torch.tensor(scores, dtype=torch.float32), p, agent_id=agent, frame=0,
+                        codes=boxes_to_codes(b))
+
+
+def absurd_cav(width: int, k: int, fields: set[str]) -> QueryMessage:
+    """A CAV whose ``fields`` are extreme (the rest plausible); its boxes stand 20+ m from
+    every ego box, beyond the proximity mask, so a plausible field changes nothing."""
+    queries = np.full((k, width), HUGE if "features" in fields else 0.1)
+    boxes = np.tile([45.0, 45.0, -1.0, 4.5, 1.8, 1.6, 0.3], (k, 1))
+    if "centres" in fields:
+        boxes[:, :3] = HUGE
+    if "sizes" in fields:
+        boxes[:, 3:6] = HUGE
+    p = pose(HUGE, -HUGE, 0.7) if "pose" in fields else np.eye(4)
+    return boxed_message(queries, boxes, np.ones(k), p, agent=1)
+
+
+def ego_message(width: int, n: int) -> QueryMessage:
+    rng = np.random.default_rng(0)
+    boxes = np.column_stack([rng.uniform(-20, 20, (n, 2)), np.full(n, -1.0), np.full(n, 4.5),
+                             np.full(n, 1.8), np.full(n, 1.6), rng.uniform(-3, 3, n)])
+    return boxed_message(rng.standard_normal((n, width)), boxes, np.linspace(0.95, 0.5, n),
+                         np.eye(4), agent=0)
+
+
+@pytest.mark.parametrize("fields", [{"features", "centres", "sizes", "pose"}, {"features"},
+                                    {"centres"}, {"sizes"}, {"pose"}], ids=sorted)
+def test_a_cav_with_absurd_values_leaves_the_shipped_models_ego_detections(fields):
+    from cocmt.checkpoint import load_checkpoint
+
+    model = load_checkpoint(CHECKPOINT).model.eval()
+    ego = ego_message(model.config.width, 20)
+    bad = absurd_cav(model.config.width, 5, fields)
+    with torch.no_grad():
+        alone_boxes, alone_scores = model.boxes(model.fuse(ego, []))
+        fused = model.fuse(ego, [bad])
+        boxes, scores = model.boxes(fused)
+    assert torch.isfinite(fused.scores).all() and torch.isfinite(fused.layer_codes[:, fused.valid]).all()
+    assert len(alone_scores) > 10
+    # Every box of the ego's own is still there, unchanged; anything else is the CAV's.
+    for box, score in zip(alone_boxes, alone_scores):
+        i = np.argmin(np.linalg.norm(boxes[:, :2] - box[:2], axis=1))
+        np.testing.assert_allclose(boxes[i], box, atol=1e-4)
+        assert scores[i] == pytest.approx(score, abs=1e-5)
+    assert len(alone_scores) <= len(scores) <= len(alone_scores) + bad.k
+
+
+def test_slots_that_overflow_are_dropped_before_attention_and_the_rest_is_unchanged():
+    fusion = build_fusion(ModelConfig.tiny(cohead_residual=True), 0).eval()
+    ego = ego_message(CFG.width, 6)
+    with torch.no_grad():
+        alone = fusion([[ego]])
+        out = fusion([[ego, absurd_cav(CFG.width, 4, {"features"})]])
+    n = out.valid.shape[1] // 2
+    assert out.valid[0, :6].all() and not out.valid[0, n:].any()   # the CAV's slots: padding
+    assert torch.isfinite(out.layer_codes).all() and torch.isfinite(out.scores).all()
+    assert (out.scores[0, n:] == 0).all()
+    torch.testing.assert_close(out.layer_codes[:, 0, :6], alone.layer_codes[:, 0, :6])
+    torch.testing.assert_close(out.scores[0, :6], alone.scores[0, :6])

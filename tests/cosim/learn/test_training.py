@@ -7,7 +7,7 @@ import torch
 from cocmt.checkpoint import load_checkpoint
 from cosim.core.config import load_scenario
 from cosim.learn.dataset import export
-from cosim.core.errors import CheckpointError
+from cosim.core.errors import ModelLoadError
 from cosim.learn.training import TrainConfig, lr_factor, train
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
@@ -74,7 +74,7 @@ def test_stage2_trains_fusion_only_from_stage1(data, tmp_path):
 
 def test_bad_state_and_missing_init_are_clear_errors(data, tmp_path):
     (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="cannot resume"):
+    with pytest.raises(ModelLoadError, match="cannot resume"):
         train(_cfg(), [data], tmp_path, resume=True)
     with pytest.raises(Exception, match="--init"):
         train(_cfg(stage=2), [data], tmp_path / "x")

@@ -120,7 +120,7 @@ def test_bernoulli_loss_rate_within_sampling_error():
 
 def test_gilbert_elliott_loss_rate_and_burst_length():
     ge = GilbertElliott.from_loss(0.10, 4.0)
-    assert ge.p == pytest.approx(0.25 * 0.1 / 0.9) and ge.r == 0.25  # CHANNEL.md: 0.0278
+    assert ge.p == pytest.approx(0.25 * 0.1 / 0.9) and ge.r == 0.25  # p = 0.0278: 10 % loss, bursts of 4
     lost = one_long_frame(ge)
     loss, rho = 0.1, 1 - ge.p - ge.r          # lag-1 correlation of the state chain
     sd = math.sqrt(loss * (1 - loss) / N * (1 + rho) / (1 - rho))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import multiprocessing
 import os
 import runpy
@@ -19,7 +18,7 @@ from hypothesis import strategies as st
 from cosim.core.config import Scenario, TransportConfig, build, load_scenario
 from cosim.core.errors import ConfigError, TransportError
 from cosim.link.transport import (AgentLink, Bus, Keys, LinkSpec, build_bus, make_config,
-                             unique_socket_endpoint)
+                                  transport_frame, unique_socket_endpoint)
 
 def _fragments(rng: np.random.Generator, count: int, size: int = 1398) -> list[bytes]:
     return [rng.integers(0, 256, size, dtype=np.uint8).tobytes() for _ in range(count)]
@@ -105,12 +104,12 @@ def test_end_of_frame_closes_at_once_even_with_zero_fragments():
     with Bus(sender_timeout_s=20.0) as bus:
         quiet, busy = bus.publisher(1), bus.publisher(2)
         quiet.send(0, [])
-        busy.send(0, [b"a", b"b"], arrival_s=[0.004, 0.007])
+        busy.send(0, [b"a", b"b"], note=b"2 items")
         start = time.monotonic()
         got = bus.receiver.collect(0, {1, 2})
         assert time.monotonic() - start < 5.0       # closed by markers, not the 20 s timeout
         assert got.fragments == {1: (), 2: (b"a", b"b")}
-        assert got.arrival_s[2] == (0.004, 0.007)
+        assert got.notes == {1: b"", 2: b"2 items"}   # the marker's note, unchanged
         assert got.missing == frozenset() and got.total_bytes == 2
 
 
@@ -185,7 +184,21 @@ def test_property_each_sender_gets_back_exactly_what_it_sent(messages):
             sender.send(0, fragments)
         got = bus.receiver.collect(0, range(len(messages)))
         assert got.fragments == {i: tuple(f) for i, f in enumerate(messages)}
-        assert all(math.isnan(t) for times in got.arrival_s.values() for t in times)
+
+
+def test_transport_frames_number_every_method_of_every_frame_in_loop_order():
+    order = [transport_frame(f, m, 3) for f in range(4) for m in range(3)]
+    assert order == list(range(12))          # increasing: the ego collects frames in order
+    with pytest.raises(ValueError):
+        transport_frame(0, 3, 3)
+
+
+def test_a_joining_agent_waits_for_the_ego_as_long_as_the_ego_waits_for_it():
+    spec = LinkSpec.joining(["tcp/127.0.0.1:7447"], "client", Keys("cosim", "r"),
+                            sender_timeout_s=5.0, connect_timeout_s=3.0)
+    assert spec == LinkSpec(("tcp/127.0.0.1:7447",), "client", Keys("cosim", "r"), 3.0, 5.0)
+    assert LinkSpec.joining([], "peer", Keys("c", "r"), sender_timeout_s=1.0,
+                            connect_timeout_s=30.0).receiver_timeout_s == 30.0
 
 
 # ---------------------------------------------------------------- topologies
@@ -282,8 +295,8 @@ def test_bad_arguments_are_refused():
             sender.send(0, ["text"])
         with pytest.raises(ValueError):
             sender.send(-1, [])
-        with pytest.raises(ValueError):
-            sender.send(0, [b"a"], arrival_s=[0.1, 0.2])
+        with pytest.raises(TypeError):
+            sender.send(0, [b"a"], note="text")
         with pytest.raises(ValueError):
             bus.publisher(-3)
         with pytest.raises(ValueError, match="already has an open sender"):

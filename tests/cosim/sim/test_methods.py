@@ -117,3 +117,22 @@ def test_merged_late_fusion_counts_the_ego_and_a_cav_seeing_one_car():
     fused = merged.fuse(frame, {1: [received]})
     assert merged.name == "late_merged" and fused.scores == pytest.approx([1 - 0.2 * 0.4])
     assert abs(fused.boxes[0, 1] - 3.5) < 0.2                   # between the two views
+
+
+def test_the_ego_refuses_more_cavs_than_its_model_fuses_instead_of_dropping_them():
+    # A run checks agents.max_agents against the model at load (runner.check_fits), so
+    # more messages than the model's L - 1 is a bug; the ego says so rather than drop
+    # (and so stop counting) some of them.
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    assert model.config.max_agents == 3
+    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    box = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4]])
+    agents = [agent(pose_matrix(3.0 * i, 0.0, 1.9, 0.0), box, model.config.width, i) for i in range(4)]
+    received = {slot: wire.reassemble(method.offer(agents[slot], slot, 0, 0.0, 1e6, 0).fragments,
+                                      sender=slot)[0] for slot in (1, 2, 3)}
+    frame = FramePerception(frame=0, time_s=0.0, agents=agents, agent_vehicles=np.zeros(4, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    assert method.fuse(frame, {1: received[1], 2: received[2]}).items_fused == 2
+    with pytest.raises(ValueError, match="1..3 messages"):
+        method.fuse(frame, received)

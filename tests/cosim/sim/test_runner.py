@@ -181,3 +181,28 @@ def test_the_perception_cache_key_ignores_what_the_ego_reports_but_not_what_it_s
     assert perception_key(base, 0, "w") == perception_key(keep, 0, "w")
     assert perception_key(base, 0, "w") != perception_key(wider, 0, "w")
     assert perception_key(base, 0, "w") != perception_key(base, 1, "w")
+
+
+@pytest.mark.parametrize("overrides, key, value", [
+    ({"agents.max_agents": 6}, "agents.max_agents", "max_agents 5"),
+    ({"evaluation.range": "60m"}, "evaluation.range", "range 51.2m"),
+])
+def test_a_scenario_that_asks_more_of_the_checkpoint_than_it_was_built_for_is_refused(
+        overrides, key, value):
+    from cosim.core.errors import ConfigError
+
+    with pytest.raises(ConfigError) as info:
+        load_model(load_scenario(SCENARIO, overrides))
+    assert info.value.path == key and value in str(info.value)
+    assert "cocmt-cpu.pt" in str(info.value)
+    fewer, _ = load_model(load_scenario(SCENARIO, {"agents.max_agents": 3}))   # fewer CAVs: fine
+    assert fewer.config.max_agents == 5
+
+
+def test_a_model_handed_to_run_is_checked_before_any_frame(model, cache, tmp_path):
+    from cosim.core.errors import ConfigError
+
+    scenario = load_scenario(SCENARIO, {**FAST, "agents.max_agents": 6})
+    with pytest.raises(ConfigError, match="max_agents 5") as info:
+        run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=1)
+    assert info.value.path == "agents.max_agents"

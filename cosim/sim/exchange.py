@@ -1,0 +1,166 @@
+"""How one method's messages get from the CAVs to the ego in one frame: one exchange per agent mode.
+
+Both exchanges give the ego the same :class:`Traffic`: what each CAV put on the air,
+what the channel decided about every fragment, and the fragments that arrived. They
+differ only in where the CAVs live and so in the order of the steps:
+
+* :class:`InProcess` (``--agents inline``): the CAVs' messages are made here, the
+  channel decides first, and only the delivered fragments cross Zenoh;
+* :class:`AgentProcesses` (``--agents spawn`` / ``external``): ``cosim agent``
+  processes publish everything they offer, and the channel then decides on what
+  crossed Zenoh.
+
+Both give the same decisions: the channel is a pure function of the offers, the
+geometry and the seed. The channel owns sim time: every arrival time comes from its
+:class:`~cosim.link.channel.Outcome`, computed in the ego's process in both modes, and
+none travels with the bytes. What the ego fuses is decoded once, by the caller, from
+``Traffic.arrived``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from cosim.link.channel import Channel, Offer, Outcome, Scene
+from cosim.link.transport import Bus, Sender
+from cosim.scene.perception import FramePerception
+from cosim.sim.methods import Method, Offered
+
+# Longest wait for an agent process's frame before it counts as missing. Agent processes
+# compute their own frame (SUMO, LiDAR, stage 1) before sending, and their first frame
+# waits on start-up; a crashed agent is noticed through its liveliness token at once, so
+# a long wait costs nothing in a healthy run.
+AGENT_WAIT_S = 120.0
+
+NO_OFFER = (0, "fp32")   # items and precision reported for a CAV that offered nothing
+
+
+@dataclass(frozen=True, eq=False)
+class Traffic:
+    """One method's messages in one frame, keyed by CAV slot.
+
+    A slot that is absent from ``offered`` is missing (its agent process did not
+    close the frame); ``items`` holds what the sender put in its message (queries or
+    boxes, and their precision), which the ego's report needs even when nothing arrived.
+    """
+
+    offered: dict[int, list[bytes]]
+    items: dict[int, tuple[int, str]]
+    fates: dict[int, Outcome]
+    arrived: dict[int, list[bytes]]
+
+
+class Exchange(Protocol):
+    def __call__(self, fp: FramePerception, method: Method, transport_frame: int,
+                 timings: dict) -> Traffic: ...
+
+
+class InProcess:
+    """CAVs simulated in this process, each publishing on its own Zenoh key."""
+
+    def __init__(self, bus: Bus, slots: list[int], channel: Channel, budget_bits: float):
+        self.bus, self.slots, self.channel, self.budget_bits = bus, slots, channel, budget_bits
+        self.senders: dict[int, Sender] = {s: bus.publisher(s) for s in slots}
+        for sender in self.senders.values():
+            sender.wait_for_receiver()
+
+    def __call__(self, fp: FramePerception, method: Method, transport_frame: int,
+                 timings: dict) -> Traffic:
+        t0 = time.perf_counter()
+        offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, self.budget_bits,
+                                     message_id=message_id(transport_frame))
+                  for slot, agent in enumerate(fp.agents[1:], start=1)}
+        offered = {slot: o.fragments for slot, o in offers.items()}
+        timings["codec_s"] += time.perf_counter() - t0
+        fates = channel_fates(fp, self.channel, offered, timings)
+        t0 = time.perf_counter()
+        for slot in self.slots:   # a slot without a CAV this frame still closes it
+            keep = np.flatnonzero(fates[slot].delivered) if slot in offered else []
+            self.senders[slot].send(transport_frame, [offered[slot][i] for i in keep])
+        delivery = self.bus.receiver.collect(transport_frame, self.slots)
+        timings["zenoh_s"] += time.perf_counter() - t0
+        return Traffic(offered, {slot: (o.items, o.precision) for slot, o in offers.items()},
+                       fates, {slot: list(delivery.fragments.get(slot, ())) for slot in offered})
+
+
+class AgentProcesses:
+    """CAVs in ``cosim agent`` processes (:mod:`cosim.sim.agent`), which publish all they offer."""
+
+    def __init__(self, bus: Bus, slots: list[int], channel: Channel):
+        self.bus, self.slots, self.channel = bus, slots, channel
+
+    def __call__(self, fp: FramePerception, method: Method, transport_frame: int,
+                 timings: dict) -> Traffic:
+        t0 = time.perf_counter()
+        delivery = self.bus.receiver.collect(transport_frame, self.slots, timeout_s=AGENT_WAIT_S)
+        timings["zenoh_s"] += time.perf_counter() - t0
+        present = [slot for slot in range(1, len(fp.agents)) if slot not in delivery.missing]
+        offered = {slot: list(delivery.fragments.get(slot, ())) for slot in present}
+        items = {slot: read_note(delivery.notes.get(slot, b"")) for slot in present}
+        fates = channel_fates(fp, self.channel, offered, timings)
+        arrived = {slot: [f for f, ok in zip(offered[slot], fates[slot].delivered) if ok]
+                   for slot in offered}
+        return Traffic(offered, items, fates, arrived)
+
+
+def message_id(transport_frame: int) -> int:
+    """The wire's 32-bit message id of a sender's message in ``transport_frame``.
+
+    Each sender sends one message per transport frame, so its ids are unique for 2^32
+    transport frames (a run of 5 methods wraps after 859 million frames).
+    """
+    return transport_frame & 0xFFFFFFFF
+
+
+def offer_note(offer: Offered) -> bytes:
+    """What an agent process tells the ego about its message, on the end-of-frame marker.
+
+    The ego reports each message's items and precision as sent, also when the channel
+    delivers none of it; an agent process says them instead of the ego decoding every
+    offered fragment to find out.
+    """
+    return json.dumps([offer.items, offer.precision]).encode()
+
+
+def read_note(note: bytes) -> tuple[int, str]:
+    """(items, precision) from :func:`offer_note`; a sender that says nothing offered nothing."""
+    try:
+        items, precision = json.loads(note) if note else NO_OFFER
+    except (ValueError, TypeError):
+        return NO_OFFER
+    if isinstance(items, bool) or not isinstance(items, int) or not isinstance(precision, str):
+        return NO_OFFER
+    return items, precision
+
+
+def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list[bytes]],
+                  timings: dict) -> dict[int, Outcome]:
+    """The channel's decision on every offered fragment, per CAV slot."""
+    t0 = time.perf_counter()
+    ego = fp.agents[0]
+    # The channel keys its random streams and shadowing by sender: use the vehicle's
+    # stable number, not the slot, which changes as CAVs come and go.
+    link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offered}
+    channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
+                            fragment_bits=np.array([8 * len(f) for f in fragments], float),
+                            vehicle=int(fp.agent_vehicles[slot]))
+                      for slot, fragments in offered.items()]
+    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
+                                receiver=vehicle_number(ego.vehicle_id),
+                                receiver_position_m=ego.position_m, offers=channel_offers,
+                                scene=Scene(fp.building_boxes, fp.vehicle_boxes),
+                                receiver_vehicle=int(fp.agent_vehicles[0]))
+    by_link = {o.sender: o for o in outcomes}
+    timings["channel_s"] += time.perf_counter() - t0
+    return {slot: by_link[link_ids[slot]] for slot in offered}
+
+
+def vehicle_number(vehicle_id: str) -> int:
+    """A stable 32-bit number for a SUMO vehicle id (the channel's link key)."""
+    return int.from_bytes(hashlib.blake2b(vehicle_id.encode(), digest_size=4).digest(), "little")
