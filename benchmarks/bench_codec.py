@@ -47,15 +47,18 @@ def message(k: int = K) -> QueryPacket:
                        np.sort(rng.random(k).astype(np.float32))[::-1].copy())
 
 
-def best_s(fn: Callable[[], object], calls: int, rounds: int = 7) -> float:
-    """Best mean seconds per call over ``rounds`` rounds (the machine is shared)."""
+def best_s(fn: Callable[[], object], calls: int, rounds: int = 7,
+           clock: Callable[[], float] = time.perf_counter) -> float:
+    """Best mean seconds per call over ``rounds`` rounds (the machine is shared).
+    ``clock=time.thread_time`` counts only the CPU time this thread got, which a
+    machine loaded by other work inflates less than wall time."""
     fn()
     best = float("inf")
     for _ in range(rounds):
-        start = time.perf_counter()
+        start = clock()
         for _ in range(calls):
             fn()
-        best = min(best, (time.perf_counter() - start) / calls)
+        best = min(best, (clock() - start) / calls)
     return best
 
 
@@ -116,7 +119,10 @@ def speed_table() -> None:
     for name, seconds, size in rows:
         print(f"{name:>40} {seconds * 1e6:>9.1f} {size / seconds:>8.0f}")
     both = rows[2][1]
-    print(f"  encode + decode fp32: {mb / both:,.0f} MB/s (goal >= 1,000); the same machine "
+    cpu = (best_s(lambda: wire.encode(msg), 200, 25, time.thread_time)
+           + best_s(lambda: wire.decode(blob), 200, 25, time.thread_time))
+    print(f"  encode + decode fp32: {mb / both:,.0f} MB/s (goal >= 1,000), {mb / cpu:,.0f} MB/s "
+          f"of this thread's CPU time; the same machine "
           f"checksums at {mb / crc:,.0f} MB/s with crc32, so version 1's two crc32 passes alone "
           f"capped it at {mb / crc / 2:,.0f} MB/s; XXH3-64 is {crc / xxh3:.1f}x crc32")
 

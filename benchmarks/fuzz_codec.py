@@ -10,7 +10,8 @@ version 3's check, could not tell them apart), float values set out of bounds, a
 same with the check value re-signed (XXH3-64 of a full record, CRC-16 of a compact
 fragment) so that the checks behind it are reached. The word swaps that are not
 re-signed must all fail the check value: one whose header passes is counted as
-"swaps accepted", a failure like a crash. Prints the counts; exits 1 on any crash, hang or accepted swap.
+"swaps accepted", a failure like a crash. Prints the counts; exits 1 on any crash,
+hang or accepted swap.
 """
 
 from __future__ import annotations
@@ -176,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     slowest = 0.0
     reasons: dict[str, int] = {}
     start = time.perf_counter()
-    mtu = max(map(len, seeds))        # every valid seed is accepted: the checks behind are reached
+    mtu = max(map(len, seeds))        # every valid seed fits: the checks behind are reached
     reassembler = Reassembler(max_messages=64, mtu_bytes=mtu)
     for i in range(args.inputs):
         data, swap = mutate(rng, records, chunks)
