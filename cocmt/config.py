@@ -166,7 +166,7 @@ class ModelConfig:
     @property
     def bits_per_query(self) -> int:
         """Feature (D) + centre (3) + score (1), float32, as the paper counts a message
-        (cosim's wire format adds the box's size and yaw: ``cosim.wire.codec.item_bytes``)."""
+        (cosim's wire format adds the box's size and yaw: ``cosim.wire.sizes.item_bytes``)."""
         return (self.width + 3 + 1) * 32
 
     # ---- presets ----
