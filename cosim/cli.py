@@ -174,6 +174,19 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ship(args: argparse.Namespace) -> int:
+    from cosim.learn.release import ship
+
+    stages = []
+    for text in args.stages:
+        name, sep, path = text.partition("=")
+        if not sep:
+            raise ConfigError(f"ship: {text!r} is not NAME=MODEL.pt")
+        stages.append((name.strip(), Path(path)))
+    print(f"shipped {ship(stages, Path(args.out))}")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a usage error in one line, as every other error of the command."""
 
@@ -253,6 +266,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="checkpoint and stop after this many seconds")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("ship", help="the last stage's weights in float16, with every stage's "
+                       "training record (the shipped checkpoint)")
+    p.add_argument("stages", nargs="+", metavar="NAME=MODEL.pt",
+                   help="each stage's model.pt in training order; the last one's weights ship")
+    p.add_argument("--out", required=True, help="the checkpoint to write")
+    p.set_defaults(func=_ship)
     return parser
 
 

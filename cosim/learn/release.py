@@ -1,0 +1,37 @@
+"""The shipped checkpoint: the last stage's weights in float16, with every stage's record.
+
+Training runs one stage at a time, each from the previous stage's ``model.pt`` (the
+model card lists them). What ships is the last stage's weights, stored as float16 (half
+the size; loaded as float32), and the metadata of every stage under a name of the
+user's choosing, so a reader of the file sees the whole recipe: steps, options and data,
+the data named by scenario and seed as :func:`cosim.learn.dataset.describe` gives them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cocmt.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cosim.core.errors import ConfigError, ModelLoadError
+from cosim.core.files import writable_directory
+
+
+def ship(stages: list[tuple[str, Path]], out: Path) -> Path:
+    """Write ``out`` from ``stages``, (name, model.pt) in training order; the last one's
+    weights ship. Names must be unique; every file must be a checkpoint."""
+    if not stages:
+        raise ConfigError("ship: name at least one stage as NAME=MODEL.pt")
+    names = [name for name, _ in stages]
+    if len(set(names)) != len(names) or not all(names):
+        raise ConfigError(f"ship: stage names must be unique and non-empty, got {names}")
+    out = Path(out)
+    writable_directory(out.parent)
+    records = {}
+    for name, path in stages:
+        try:
+            checkpoint = load_checkpoint(path)
+        except CheckpointError as exc:
+            raise ModelLoadError(f"ship: stage {name}: {exc}") from None
+        records[name] = checkpoint.metadata
+    save_checkpoint(out, checkpoint.model, metadata=records, half=True)
+    return out

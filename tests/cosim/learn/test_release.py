@@ -1,0 +1,48 @@
+from pathlib import Path
+
+import pytest
+import torch
+
+from cocmt.checkpoint import load_checkpoint
+from cosim.cli import main
+from cosim.core.config import load_scenario
+from cosim.learn.dataset import export
+from cosim.learn.training import TrainConfig, train
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+TINY = {"preset": "tiny", "max_agents": 5, "fusion_queries": 12, "range_xy_m": 25.6}
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_ship_keeps_the_last_stage_in_float16_and_every_stage_record(tmp_path):
+    data = tmp_path / "data"
+    export(load_scenario(SCENARIO, {"lidar.beams": 8, "traffic.warmup": "30s"}), data, frames=4,
+           seed=2)
+    cfg = dict(steps=2, batch=2, warmup_steps=1, val_every=0, seed=3)
+    first = train(TrainConfig(stage=1, model=TINY, **cfg), [data], tmp_path / "s1")
+    second = train(TrainConfig(stage=2, **cfg), [data], tmp_path / "s2", init=first)
+    out = tmp_path / "ship" / "model.pt"
+    assert main(["ship", f"detector={first}", f"fusion={second}", "--out", str(out)]) == 0
+
+    shipped, last = load_checkpoint(out), load_checkpoint(second)
+    assert list(shipped.metadata) == ["detector", "fusion"]
+    assert shipped.metadata["fusion"]["stage"] == 2 and shipped.metadata["detector"]["stage"] == 1
+    assert shipped.metadata["fusion"]["data"]["datasets"][0]["seed"] == 2
+    assert str(tmp_path) not in repr(shipped.metadata)       # data by scenario and seed
+    a, b = shipped.model.state_dict(), last.model.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:                       # float16 storage: the last stage's weights, rounded
+        if b[key].is_floating_point():
+            assert torch.equal(a[key], b[key].half().float()), key
+    assert out.stat().st_size < second.stat().st_size
+
+
+def test_ship_refuses_a_stage_without_a_name_and_a_foreign_file(tmp_path, capsys):
+    foreign = tmp_path / "x.pt"
+    foreign.write_bytes(b"not a checkpoint")
+    assert main(["ship", str(foreign), "--out", str(tmp_path / "o.pt")]) == 2
+    assert main(["ship", f"a={foreign}", "--out", str(tmp_path / "o.pt")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and "NAME=MODEL.pt" in lines[0] and "stage a" in lines[1]
+    assert not (tmp_path / "o.pt").exists()
