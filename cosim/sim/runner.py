@@ -166,7 +166,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                 for mi, method in enumerate(methods):
                     traffic = exchange(fp, method, transport_frame(fp.frame, mi, len(methods)),
                                        timings)
-                    fused, rows = _one_method(fp, method, traffic, timings)
+                    fused, rows = _one_method(fp, method, traffic, timings,
+                                              mtu_bytes=scenario.channel.codec.mtu_bytes)
                     if scenario.evaluation.drop_self:
                         fused = without_own_box(fused, fp)
                     t0 = time.perf_counter()
@@ -203,12 +204,16 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     return result
 
 
-def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: dict
-                ) -> tuple[Fused, list[dict]]:
-    """One method on one frame: decode what arrived (once), fuse it, and the links' rows."""
+def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: dict, *,
+                mtu_bytes: int = wire.DEFAULT_MTU_BYTES) -> tuple[Fused, list[dict]]:
+    """One method on one frame: decode what arrived (once), fuse it, and the links' rows.
+    A fragment longer than the MTU, or of another frame or time, counts as malformed."""
     offered, fates, arrived = traffic.offered, traffic.fates, traffic.arrived
     t0 = time.perf_counter()
-    reassembler, malformed = wire.Reassembler(), defaultdict(int)
+    # one reassembler per transport frame: it holds one message per sender, so message
+    # ids never repeat within its lifetime (cosim.wire.format, "Message ids")
+    reassembler = wire.Reassembler(mtu_bytes=mtu_bytes, expect=wire.Expected(fp.frame, fp.time_s))
+    malformed = defaultdict(int)
     for slot, fragments in arrived.items():
         for data in fragments:
             try:
@@ -218,6 +223,7 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
     received: dict[int, list[wire.Received]] = defaultdict(list)
     for r in reassembler.finish():
         received[r.sender].append(r)
+        malformed[r.sender] += r.rejected      # headers passed, values did not
     timings["codec_s"] += time.perf_counter() - t0
 
     t0 = time.perf_counter()

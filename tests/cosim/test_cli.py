@@ -168,3 +168,16 @@ def test_sweep_refuses_a_bad_budget_before_any_point(tmp_path, capsys):
         err = capsys.readouterr().err
         assert _one_line(err) and f"--bw {bad}" in err
         assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["validate", "run"])
+def test_an_mtu_that_carries_no_query_is_one_line(command, tiny, tmp_path, capsys):
+    # the scenario loader no longer knows byte sizes: the wire checks the MTU for
+    # `validate` and when a run builds its methods, before any frame
+    args = [command, str(SCENARIOS / "intersection.yaml"), "--set", "channel.codec.mtu_bytes=300"]
+    if command == "run":
+        args += [*tiny, "--frames", "1", "--out", str(tmp_path / "run")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "channel.codec.mtu_bytes" in err
+    assert not (tmp_path / "cache").exists()
