@@ -1,7 +1,7 @@
 """The cooperation methods a run compares, each in one place.
 
 A method says what a CAV sends for a per-message budget (``offer``: real packets
-from :mod:`cosim.wire.encode`) and what the ego makes of whatever arrived (``fuse``).
+from :mod:`cosim.wire.encoding`) and what the ego makes of whatever arrived (``fuse``).
 Every method sees the same frames and the same channel realisation.
 
 * ``no_fusion``: the ego's own detections; sends nothing.

@@ -7,13 +7,13 @@ them back with a :class:`Reassembler` (or :func:`decode`). Everything raises onl
 
 Modules: ``format`` (the byte layout, its constants, the packets and the bounds of
 their values), ``sizes`` (exact bits, the largest k within a budget), ``pose``
-(compact and full poses), ``checks`` (check values and value scans), ``encode``,
-``decode``, ``reassembly``.
+(compact and full poses), ``checks`` (check values and value scans), ``encoding``,
+``decoding``, ``reassembly``.
 """
 
 from cosim.core.errors import PacketError
-from cosim.wire.decode import decode, read_header
-from cosim.wire.encode import encode, fragment
+from cosim.wire.decoding import decode, read_header
+from cosim.wire.encoding import encode, fragment
 from cosim.wire.format import (DEFAULT_MTU_BYTES, FRAGMENT_HEADER_BYTES, FRAGMENT_TAG, MAGIC,
                                MAX_BOX_SIZE_M, MAX_CENTRE_M, MAX_FEATURE_ABS, MAX_FRAGMENTED_K,
                                MAX_POSITION_M, MAX_TIMESTAMP_S, MAX_YAW_RAD, VERSION, BoxPacket,

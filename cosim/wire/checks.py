@@ -25,6 +25,9 @@ def check_value(data: bytes | bytearray | memoryview) -> int:
     return xxhash.xxh3_64_intdigest(data)
 
 
+xxh3_64 = xxhash.xxh3_64     # the same, fed in parts: ``update(part)``, then ``intdigest()``
+
+
 def _exponent_limit(bound: float) -> int:
     """What :func:`words_below` adds to a word's exponent bits so that it carries into
     bit 31 exactly when |x| >= ``bound`` (a power of two) or x is not finite."""

@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 
 from cosim.core.errors import PacketError
-from cosim.wire.decode import (Header, as_view, body_arrays, body_of, decode_record, packet_of,
+from cosim.wire.decoding import (Header, as_view, body_arrays, body_of, decode_record, packet_of,
                                packet_type, read_chunk, read_header)
 from cosim.wire.format import DEFAULT_MTU_BYTES, Expected, Packet
 

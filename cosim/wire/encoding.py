@@ -10,16 +10,14 @@ import math
 import numpy as np
 
 from cosim.core.errors import PacketError
-from cosim.wire.checks import (CRC_TABLES, check_features, check_items, check_value,
-                               crc16_rows_kernel)
-from cosim.wire.format import (BOX_DIM, CHECK, CHECK_BYTES, CHUNK, CHUNK_HEADER_BYTES,
-                               DEFAULT_MTU_BYTES, F4, FEATURE_DTYPE, FRAG,
-                               FRAGMENT_CHECK_BYTES, FRAGMENT_HEADER_BYTES,
-                               FRAGMENT_OVERHEAD_BYTES, FRAGMENT_TAG, HEADER, HEADER_BYTES,
-                               MAGIC, MAX_COMPACT_POSITION_M,
-                               MAX_FRAGMENTED_K, MAX_FRAGMENT_AGENT, MAX_TIMESTAMP_S,
-                               PRECISIONS, T_BOX, T_CHUNK, T_QUERY, U16, U32, VERSION,
-                               BoxPacket, Kind, Layout, Packet, Precision)
+from cosim.wire.checks import (CRC_TABLES, check_features, check_items, crc16_rows_kernel,
+                               xxh3_64)
+from cosim.wire.format import (BOX_DIM, CHECK, CHUNK, CHUNK_HEADER_BYTES, DEFAULT_MTU_BYTES, F4,
+                               FEATURE_DTYPE, FRAG, FRAGMENT_CHECK_BYTES, FRAGMENT_HEADER_BYTES,
+                               FRAGMENT_OVERHEAD_BYTES, FRAGMENT_TAG, HEADER, MAGIC,
+                               MAX_COMPACT_POSITION_M, MAX_FRAGMENT_AGENT, MAX_FRAGMENTED_K,
+                               MAX_TIMESTAMP_S, PRECISIONS, T_BOX, T_CHUNK, T_QUERY, U16, U32,
+                               VERSION, BoxPacket, Kind, Layout, Packet, Precision)
 from cosim.wire.pose import pose_bytes
 from cosim.wire.sizes import fragment_count, item_bytes, items_per_fragment
 
@@ -97,17 +95,15 @@ def _kind_of(msg: Packet) -> Kind:
 def _full_record(rtype: int, precision: Precision, message_id: int, context: tuple, k: int,
                  width: int, blocks: list[np.ndarray], kind: Kind) -> bytes:
     agent, frame, ts, (pose_rows, _) = context
-    at = HEADER_BYTES
-    out = bytearray(at + sum(b.nbytes for b in blocks) + CHECK_BYTES)
     flags = 1 if kind == "query_centre" else 0
-    HEADER.pack_into(out, 0, MAGIC, VERSION << 4 | rtype, PRECISIONS.index(precision), flags,
-                     message_id, agent, frame, k, 0, k, width, ts)
-    out[32:at] = pose_rows
-    for block in blocks:
-        out[at:at + block.nbytes] = _bytes_of(block)
-        at += block.nbytes
-    CHECK.pack_into(out, at, check_value(memoryview(out)[:at]))
-    return bytes(out)
+    parts = [HEADER.pack(MAGIC, VERSION << 4 | rtype, PRECISIONS.index(precision), flags,
+                         message_id, agent, frame, k, 0, k, width, ts), pose_rows,
+             *(_bytes_of(block) for block in blocks)]
+    check = xxh3_64()               # over the parts, so the record is copied once, by join
+    for part in parts:
+        check.update(part)
+    parts.append(CHECK.pack(check.intdigest()))
+    return b"".join(parts)
 
 
 def encode(msg: Packet, precision: Precision = "fp32", *, message_id: int = 0) -> bytes:
