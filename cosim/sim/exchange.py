@@ -113,7 +113,9 @@ def message_id(transport_frame: int) -> int:
     """The wire's 32-bit message id of a sender's message in ``transport_frame``.
 
     Each sender sends one message per transport frame, so its ids are unique for 2^32
-    transport frames (a run of 5 methods wraps after 859 million frames).
+    transport frames (a run of 5 methods wraps after 859 million frames), and the ego
+    reassembles each transport frame on its own, so no reassembler sees a sender's id
+    twice: the wire does not make ids unique itself (cosim.wire.format, "Message ids").
     """
     return transport_frame & 0xFFFFFFFF
 

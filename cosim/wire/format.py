@@ -108,13 +108,14 @@ Check values
 ------------
 The full record's XXH3-64 (the ``xxhash`` package, the reference C implementation)
 misses any accidental change, random or structured, with p ~ 2^-64 (it is no MAC:
-a hostile sender signs what it likes, and the value checks behind it see that); it
-runs at ~15 GB/s here,
-5x zlib's CRC-32 and 2x the Fletcher-64 of version 3, which could not tell a 32-bit
-word 0x00000000 from 0xFFFFFFFF (the two are the same value modulo 2^32 - 1), so an
-agent id, frame or message id of 0 turned into 4,294,967,295 passed. Hardware CRC-32C
-was as fast but checks 32 bits, not 64. The value scans (finite, within the bounds
-below, scores probabilities) are numba kernels beside it, one pass each.
+a hostile sender signs what it likes, and the value checks behind it see that). It
+replaced version 3's Fletcher-64, which could not tell a 32-bit word 0x00000000 from
+0xFFFFFFFF (the two are one value modulo 2^32 - 1), so an agent id, frame or message
+id of 0 turned into 4,294,967,295 passed. benchmarks/bench_codec.py times it at
+17-28 GB/s on a 52 KB record, 3x Fletcher-64 and over 10x zlib's CRC-32; hardware
+CRC-32C (the crc32c package) ran at 13-16 GB/s but checks 32 bits, not 64. The value
+scans (finite, within the bounds below, scores probabilities) are numba kernels
+beside it, one pass each.
 
 The compact fragment's CRC-16 stays: it detects every burst of up to 16 bits, every
 odd number of flipped bits, every 1- to 3-bit error in a fragment of up to 4,093 B
@@ -153,9 +154,11 @@ tells messages apart by (sender, message id) and matches the fragments of one me
 by the context they repeat (frame, timestamp, pose, k, precision, width); the
 fragments of two messages of one sender that share all of these would mix into one.
 The simulator keeps them apart by construction: a sender numbers its messages by
-transport frame (frame x methods + method index, unique per run below 2^32, and modulo
-65,536 in a compact fragment) and the ego builds one reassembler per transport frame,
-so a reassembler holds at most one message per sender.
+transport frame (``cosim.sim.exchange.message_id`` of
+``cosim.link.transport.transport_frame``: frame x methods + method index, unique per
+run below 2^32, and modulo 65,536 in a compact fragment) and the ego builds one
+reassembler per transport frame, so a reassembler holds at most one message per
+sender (tests/cosim/sim/test_message_ids.py).
 """
 
 from __future__ import annotations
