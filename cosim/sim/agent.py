@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario
@@ -55,17 +56,19 @@ def spawn(scenario: Scenario, slots: list[int], spec: LinkSpec, *, seed: int, fr
     processes = []
     for slot in slots:
         p = context.Process(target=_entry, name=f"cosim-agent-{slot}", daemon=True,
-                            args=(scenario, slot, spec, seed, frames, budget_bits, model))
+                            args=(scenario, slot, spec, seed, frames, budget_bits, model,
+                                  os.getpid()))
         p.start()
         processes.append(p)
     return processes
 
 
-def _entry(scenario, slot, spec, seed, frames, budget_bits, model) -> None:
+def _entry(scenario, slot, spec, seed, frames, budget_bits, model, parent: int) -> None:
     import torch
 
-    from cosim.core.runtime import flush_denormals
+    from cosim.core.runtime import end_with_parent, flush_denormals
 
+    end_with_parent(parent)       # a run killed outright takes its agents with it
     flush_denormals()
     torch.set_num_threads(1)  # L-1 of these share the machine with the ego
     serve(scenario, slot, spec, seed=seed, frames=frames, budget_bits=budget_bits, model=model)

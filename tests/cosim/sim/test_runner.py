@@ -1,5 +1,10 @@
 """End to end: real SUMO, LiDAR, a tiny real CoCMT, codec, channel and Zenoh sessions."""
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +12,7 @@ import pandas as pd
 import pytest
 import torch
 
+from cocmt.checkpoint import save_checkpoint
 from cocmt.config import ModelConfig
 from cocmt.model import build_model
 from cosim.core.config import load_scenario
@@ -206,3 +212,42 @@ def test_a_model_handed_to_run_is_checked_before_any_frame(model, cache, tmp_pat
     with pytest.raises(ConfigError, match="max_agents 5") as info:
         run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=1)
     assert info.value.path == "agents.max_agents"
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_run_killed_outright_takes_its_agent_processes_with_it(tmp_path, processes):
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16), 0))
+    sets = [f"--set={k}={v}" for k, v in {**FAST, "model.checkpoint": ckpt}.items()]
+    argv = [sys.executable, "-m", "cosim.cli", "run", str(SCENARIO), "--agents", "spawn",
+            "--frames", "400", "--out", str(tmp_path / "run"), "--quiet", *sets]
+    env = {**os.environ, "COSIM_CACHE": str(tmp_path / "cache")}
+    log = tmp_path / "stderr.txt"
+    with log.open("wb") as stderr:
+        run_process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr, env=env)
+    seen: set[int] = set()
+    try:
+        deadline = time.monotonic() + 200     # until the 4 agents and the ego's socket are up
+        while time.monotonic() < deadline and run_process.poll() is None:
+            seen |= processes.descendants(run_process.pid)
+            if len(processes.alive(seen)) >= 4 and processes.sockets([run_process.pid]):
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail(f"the run's agents were not seen ({run_process.poll()}): "
+                        f"{log.read_text()[-500:]}")
+        run_process.kill()
+        run_process.wait()
+        deadline = time.monotonic() + 30
+        while processes.alive(seen) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not processes.alive(seen), f"left running: {sorted(processes.alive(seen))}"
+    finally:
+        for pid in processes.alive(seen):
+            os.kill(pid, signal.SIGKILL)
+        run_process.kill()
+        run_process.wait()

@@ -63,43 +63,12 @@ def test_bad_budget_is_rejected_before_any_point(tmp_path, capsys):
     assert not (tmp_path / "results.csv").exists()
 
 
-def _children() -> dict[int, int]:
-    """PID -> parent PID of every live (not zombie) process."""
-    tree = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if fields[0] != "Z":
-            tree[int(stat.parent.name)] = int(fields[1])
-    return tree
-
-
-def _descendants(root: int) -> set[int]:
-    tree, found = _children(), {root}
-    while True:
-        more = {pid for pid, parent in tree.items() if parent in found} - found
-        if not more:
-            return found - {root}
-        found |= more
-
-
-def _alive(pids) -> set[int]:
-    tree = _children()
-    return {p for p in pids if p in tree}
-
-
-def _sockets(pids) -> list[Path]:
-    return [f for pid in pids for f in Path("/tmp").glob(f"*-{pid}-*.sock*")]
-
-
 @pytest.mark.slow
 @pytest.mark.sumo
 @pytest.mark.zenoh
 @pytest.mark.timeout(300)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_a_killed_sweep_takes_its_workers_runs_and_sockets_with_it(setup):
+def test_a_killed_sweep_takes_its_workers_runs_and_sockets_with_it(setup, processes):
     tmp_path, extra = setup
     argv = [sys.executable, "-m", "cosim.cli", "sweep", str(SCENARIO), "--workers", "2",
             "--bw", "0.01Mb,0.02Mb,0.05Mb,0.1Mb,0.2Mb,0.5Mb", "--out", str(tmp_path / "s"), *extra]
@@ -109,10 +78,10 @@ def test_a_killed_sweep_takes_its_workers_runs_and_sockets_with_it(setup):
         # Kill when a pool worker's `cosim run` holds its socket: the deepest the tree gets.
         deadline = time.monotonic() + 200
         while time.monotonic() < deadline and sweep_process.poll() is None:
-            below = _descendants(sweep_process.pid)
+            below = processes.descendants(sweep_process.pid)
             seen |= below
-            tree = _children()
-            if any(tree.get(pid) in below and _sockets([pid]) for pid in below):
+            tree = processes.children()
+            if any(tree.get(pid) in below and processes.sockets([pid]) for pid in below):
                 break
             time.sleep(0.02)
         else:
@@ -121,12 +90,12 @@ def test_a_killed_sweep_takes_its_workers_runs_and_sockets_with_it(setup):
         # Every process still holding the sweep's stdout must end for it to reach EOF.
         sweep_process.communicate(timeout=60)
         deadline = time.monotonic() + 30
-        while (_alive(seen) or _sockets(seen)) and time.monotonic() < deadline:
+        while (processes.alive(seen) or processes.sockets(seen)) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _alive(seen), f"left running: {sorted(_alive(seen))}"
-        assert not _sockets(seen), f"left behind: {_sockets(seen)}"
+        assert not processes.alive(seen), f"left running: {sorted(processes.alive(seen))}"
+        assert not processes.sockets(seen), f"left behind: {processes.sockets(seen)}"
     finally:
-        for pid in _alive(seen | {sweep_process.pid}):
+        for pid in processes.alive(seen | {sweep_process.pid}):
             os.kill(pid, signal.SIGKILL)
         sweep_process.kill()
         sweep_process.wait()
