@@ -145,7 +145,7 @@ def test_ego_goes_on_when_an_agent_process_stops(model, cache, tmp_path):
     context = multiprocessing.get_context("spawn")
     # Slot 1 leaves after two frames; slots 2-4 stay for all four.
     agents = [context.Process(target=_entry, args=(scenario, slot, spec, 0, 2 if slot == 1 else 4,
-                                                   0.15e6, model), daemon=True)
+                                                   0.15e6, model, os.getpid()), daemon=True)
               for slot in (1, 2, 3, 4)]
     for p in agents:
         p.start()
