@@ -266,3 +266,19 @@ def test_slots_that_overflow_are_dropped_before_attention_and_the_rest_is_unchan
     assert (out.scores[0, n:] == 0).all()
     torch.testing.assert_close(out.layer_codes[:, 0, :6], alone.layer_codes[:, 0, :6])
     torch.testing.assert_close(out.scores[0, :6], alone.scores[0, :6])
+
+
+def test_mln_aligns_the_cavs_queries_and_leaves_the_egos_as_sent():
+    fusion = build_fusion(CFG, 0).eval()
+    frame = [message(4, pose(0, 0, 0), 0), message(3, pose(6, 1, 0.3), 1, agent=1)]
+    with torch.no_grad():
+        before = fusion([frame])
+        fusion.mln.gamma.bias.mul_(-2.0)     # another alignment of the CAV's queries
+        after = fusion([frame])
+        alone = fusion([frame[:1]])
+    n = before.valid.shape[1] // 2
+    assert not torch.allclose(before.layer_codes[:, 0, n:n + 3], after.layer_codes[:, 0, n:n + 3])
+    # The ego's own queries skip MLN: alone, what it fuses does not depend on MLN's weights.
+    fresh = build_fusion(CFG, 0).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh([frame[:1]]).layer_codes, alone.layer_codes)

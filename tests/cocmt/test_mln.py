@@ -43,3 +43,28 @@ def test_learns_to_use_the_pose():
     a = m(q[:1], t[:1])
     b = m(q[:1], t[1:])
     assert not torch.allclose(a, b)
+
+
+def trained_mln() -> MotionLayerNorm:
+    """An MLN whose gamma and beta read the pose, as after training."""
+    m = mln()
+    g = torch.Generator().manual_seed(3)
+    torch.nn.init.normal_(m.gamma.weight, std=0.1, generator=g)
+    torch.nn.init.normal_(m.beta.weight, std=0.1, generator=g)
+    return m.eval()
+
+
+def test_each_query_is_aligned_on_its_own_and_only_its_pose_counts():
+    m = trained_mln()
+    g = torch.Generator().manual_seed(4)
+    q = torch.randn(2, 5, 32, generator=g)
+    t = torch.stack([transform(0.3, 10, 0), transform(0.3, 10, 0)])   # two agents, one pose
+    order = torch.randperm(5, generator=g)
+    with torch.no_grad():
+        out = m(q, t)
+        reordered = m(q[:, order], t)
+        rescaled = m(3.0 * q + 2.0, t)      # layer norm first: scale and offset do not count
+        same_pose = m(q[1:], t[:1])
+    torch.testing.assert_close(reordered, out[:, order])
+    torch.testing.assert_close(rescaled, out, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(same_pose, out[1:])    # the agent's index plays no part

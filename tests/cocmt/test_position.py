@@ -33,3 +33,14 @@ def test_embedding_shape_and_backward():
     assert out.shape == (5, 7, 32)
     out.sum().backward()
     assert xy.grad is not None
+
+
+def test_a_position_has_one_code_whatever_else_is_embedded_with_it():
+    torch.manual_seed(0)
+    pe = PositionEmbedding(width=32)
+    xy = torch.rand(6, 2)
+    with torch.no_grad():
+        together = pe(xy)
+        alone = torch.cat([pe(xy[i:i + 1]) for i in range(6)])
+    torch.testing.assert_close(together, alone)
+    assert not torch.allclose(together[0], together[1])   # and distinct positions differ

@@ -1,0 +1,63 @@
+"""The scenario's mask switches, read by the loader and applied by ``load_model``, reach
+the attention of the model they build (not only its config)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cocmt.checkpoint import save_checkpoint
+from cocmt.config import ModelConfig
+from cocmt.message import QueryMessage
+from cocmt.model import build_model
+from cosim.core.config import load_scenario
+from cosim.sim.runner import load_model
+
+SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> dict:
+    """A tiny checkpoint with the shipped masks (theta 0.2, tau 10 m) and residual co-heads,
+    and the overrides that point the scenario at it."""
+    path = tmp_path_factory.mktemp("model") / "tiny.pt"
+    save_checkpoint(path, build_model(ModelConfig.tiny(max_agents=5, cohead_residual=True), 0))
+    return {"model.checkpoint": str(path), "evaluation.range": "12.8m"}
+
+
+def message(centres: list[list[float]], scores: list[float], agent: int, width: int) -> QueryMessage:
+    g = torch.Generator().manual_seed(agent)
+    return QueryMessage(queries=torch.randn(len(scores), width, generator=g),
+                        centres=torch.tensor(centres), scores=torch.tensor(scores),
+                        pose=np.eye(4), agent_id=agent, frame=0)
+
+
+def pairs_blocked(overrides: dict) -> dict[str, bool]:
+    """Whether the ego's first query is blocked from each of three others, each of which
+    exactly one mask blocks under the checkpoint's settings (theta 0.2, tau 10 m)."""
+    model, _ = load_model(load_scenario(SCENARIO, overrides))
+    width = model.config.width
+    ego = message([[0.0, 0.0, -1.0], [3.0, 0.0, -1.0], [11.0, 0.0, -1.0]], [0.9, 0.1, 0.9], 0, width)
+    cav = message([[0.0, 2.0, -1.0]], [0.9], 1, width)   # its other slots are padding
+    with torch.no_grad():
+        fused = model.fuse(ego, [cav])
+    blocked, valid = fused.blocked[0], fused.valid[0]
+    cav_slot = int(valid.nonzero()[-1])
+    pad = int((~valid[cav_slot:]).nonzero()[0]) + cav_slot   # 1 m from the ego's first query
+    assert not blocked[0, cav_slot]                          # near, confident, real: allowed
+    return {"unconfident": bool(blocked[0, 1]), "far": bool(blocked[0, 2]),
+            "padding": bool(blocked[0, pad])}
+
+
+@pytest.mark.parametrize("overrides, allowed", [
+    ({}, set()),
+    ({"model.score_threshold": 0.05}, {"unconfident"}),
+    ({"model.use_score_mask": False}, {"unconfident"}),
+    ({"model.proximity": "20m"}, {"far"}),
+    ({"model.use_proximity_mask": False}, {"far"}),
+    ({"model.use_score_mask": False, "model.use_validity_mask": False}, {"unconfident", "padding"}),
+], ids=["as-saved", "theta", "no-score-mask", "tau", "no-proximity-mask", "no-validity-mask"])
+def test_each_mask_switch_reaches_the_attention_of_the_loaded_model(checkpoint, overrides, allowed):
+    got = pairs_blocked({**checkpoint, **overrides})
+    assert got == {pair: pair not in allowed for pair in ("unconfident", "far", "padding")}
