@@ -389,3 +389,56 @@ def test_shadowing_follows_the_vehicles_not_the_frame():
     assert len(same) == 1                                   # parked: one fade every frame
     far = send(chan, [offer(1, [10], x=150.0)], frame=0)[0].link.shadow_z
     assert far not in same
+
+
+# ---------------------------------------------------------------- the deadline, capture time
+
+
+@pytest.mark.parametrize("capture_s", [0.0, 41.5, 3600.25])
+def test_the_deadline_counts_from_the_frames_capture_time(capture_s):
+    """40 fragments of 1,000 B at 6 Mbps, 20 ms fixed latency, 50 ms deadline: the first
+    21 land within 30 ms of air after the stack delay, whenever the frame was captured."""
+    each = 40e-6 + (8000 + 240) / 6e6                     # 1.413333 ms per fragment
+    prop = 50.0 / ch.SPEED_OF_LIGHT_MPS
+    chan = Channel(seed=0, medium=Medium(6e6), latency=Latency(0.020, 0.0), deadline_s=0.05)
+    (out,) = send(chan, [offer(1, [8000] * 40)], capture_s=capture_s)
+    np.testing.assert_allclose(out.arrival_s, capture_s + 0.020 + prop + each * np.arange(1, 41),
+                               rtol=0, atol=1e-9)
+    on_time = int((0.05 - 0.020 - prop) // each)
+    assert on_time == 21                                  # 29.68 ms of air in, 31.09 ms out
+    assert out.fate.tolist() == [Fate.DELIVERED] * on_time + [Fate.LATE] * (40 - on_time)
+
+
+def test_a_later_capture_shifts_every_arrival_and_changes_no_fate():
+    """Jitter, loss and two senders: the same frame captured 97.3 s later keeps every
+    fate and every delay; only the clock moves."""
+    chan = Channel(seed=11, loss=Bernoulli(0.2), latency=Latency(0.010, 0.005), deadline_s=0.03)
+    offers = [offer(1, [9000] * 12), offer(2, [6000] * 9, x=80.0)]
+    at_zero = send(chan, offers, frame=3)
+    later = send(chan, offers, frame=3, capture_s=97.3)
+    for a, b in zip(at_zero, later):
+        assert b.fate.tolist() == a.fate.tolist()
+        np.testing.assert_allclose(b.arrival_s - 97.3, a.arrival_s, rtol=0, atol=1e-9)
+    fates = set(np.concatenate([o.fate for o in at_zero]).tolist())
+    assert fates == {Fate.DELIVERED, Fate.LOST, Fate.LATE}   # the case exercises all three
+
+
+def test_a_fragment_both_lost_and_late_counts_once_as_lost():
+    """A lost fragment never arrives (its arrival time is NaN), so it cannot be late:
+    where the loss draw and the deadline both strike, the fate is LOST, and every
+    fragment has exactly one fate. The loss draws do not depend on the deadline (common
+    random numbers), so a loss-free channel says who is late and a deadline-free one
+    who is lost."""
+    fragments = [offer(1, [8000] * 60)]
+    same = dict(seed=21, latency=Latency(0.020, 0.0))
+    timing = send(Channel(loss=NoLoss(), deadline_s=0.05, **same), fragments, capture_s=7.0)[0]
+    drops = send(Channel(loss=Bernoulli(0.3), deadline_s=1e3, **same), fragments, capture_s=7.0)[0]
+    (both,) = send(Channel(loss=Bernoulli(0.3), deadline_s=0.05, **same), fragments, capture_s=7.0)
+    late, lost = timing.fate == Fate.LATE, drops.fate == Fate.LOST
+    assert (late & lost).any() and (late & ~lost).any() and (lost & ~late).any()
+    expected = np.where(lost, Fate.LOST, np.where(late, Fate.LATE, Fate.DELIVERED))
+    assert both.fate.tolist() == expected.tolist()
+    assert np.isnan(both.arrival_s[lost]).all() and not np.isnan(both.arrival_s[~lost]).any()
+    counts = {fate: int((both.fate == fate).sum()) for fate in Fate}
+    assert sum(counts.values()) == 60
+    assert counts[Fate.LOST] == lost.sum() and counts[Fate.LATE] == (late & ~lost).sum()
