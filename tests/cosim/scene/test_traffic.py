@@ -3,7 +3,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import example, given, strategies as st
 
 from cosim.core.config import AgentsConfig, load_scenario
 from cosim.scene.traffic import Traffic, is_cav, select_cavs, sumo_to_box
@@ -26,6 +26,9 @@ def test_compass_to_yaw(angle, yaw):
 
 @given(st.floats(0, 360, exclude_max=True), st.floats(1, 20), st.floats(-500, 500),
        st.floats(-500, 500))
+@example(270.0, 4.5, 0.0, 0.0)                            # yaw -pi, where the wrap starts
+@example(math.nextafter(270.0, 360.0), 4.5, 0.0, 0.0)     # just past it: yaw stays below pi
+@example(math.nextafter(360.0, 0.0), 4.5, 0.0, 0.0)
 def test_front_bumper_is_half_a_length_ahead(angle, length, fx, fy):
     x, y, _, _, _, _, yaw = sumo_to_box(fx, fy, 0.0, angle, length, 2.0, 1.5)
     assert -math.pi <= yaw < math.pi

@@ -9,12 +9,13 @@ import struct
 import numpy as np
 import pytest
 
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from cosim.wire import checks
 
 from cosim import wire
 from cosim.wire import BoxPacket, QueryPacket, Reassembler
+from cosim.wire.format import MAX_COMPACT_POSITION_M
 from cosim.core.errors import PacketError
 from cosim.scene.world import pose_matrix
 
@@ -85,20 +86,44 @@ def test_a_fragment_holds_at_most_255_items():
     assert wire.fragment_count(600, precision="int8", width=1, mtu_bytes=65535) == 3
 
 
+def filled_mtu(k: int, kind: str, precision: str, width: int, layout: str, mtu: int) -> int:
+    """An MTU near ``mtu`` that every fragment (or every chunk but the last) of a k-item
+    message fills to the byte, from the documented sizes: 31 B a fragment, 10 B a chunk."""
+    item = wire.item_bytes(kind, precision, width)
+    if layout == "per_fragment":
+        return 31 + max(1, min(255, (mtu - 31) // item)) * item
+    record = 88 + k * item
+    chunks = -(-record // (mtu - 10))
+    return 10 + -(-record // chunks)
+
+
 @settings(max_examples=150, deadline=None)
 @given(k=st.integers(0, 120), width=st.integers(1, 300),
        precision=st.sampled_from(["fp32", "fp16", "int8"]),
        layout=st.sampled_from(["per_fragment", "whole_message", "message"]),
-       mtu=st.integers(100, 4000), boxes=st.booleans())
-def test_encoded_bits_is_exact(k, width, precision, layout, mtu, boxes):
+       mtu=st.integers(100, 4000), boxes=st.booleans(), snap=st.sampled_from([None, -1, 0, 1]))
+@example(k=3, width=16, precision="fp32", layout="per_fragment", mtu=31 + 2 * 96, boxes=False,
+         snap=None)                                  # two queries fill a fragment exactly
+@example(k=3, width=16, precision="fp32", layout="per_fragment", mtu=31 + 2 * 96 - 1,
+         boxes=False, snap=None)                     # one byte short of that
+@example(k=4, width=16, precision="fp32", layout="whole_message", mtu=10 + (88 + 4 * 96) // 2,
+         boxes=False, snap=None)                     # two chunks of exactly the MTU
+def test_encoded_bits_is_exact(k, width, precision, layout, mtu, boxes, snap):
     msg = make_boxes(k, seed=k) if boxes else make_queries(k, width, seed=k)
     kind, precision, width = ("box", "fp32", 7) if boxes else ("query", precision, width)
+    if snap is not None and layout != "message":     # random MTUs almost never land here
+        mtu = filled_mtu(k, kind, precision, width, layout, mtu) + snap
     if layout == "per_fragment" and wire.items_per_fragment(kind, precision, width, mtu) == 0:
         with pytest.raises(ValueError):
             wire.fragment(msg, precision, mtu_bytes=mtu, layout=layout)
         return
     packets = wire.fragment(msg, precision, mtu_bytes=mtu, layout=layout)
     assert all(len(p) <= mtu for p in packets) or layout == "message"
+    item = wire.item_bytes(kind, precision, width)
+    if layout == "per_fragment":     # no fragment but the last has room for one more item
+        assert all(len(p) + item > mtu or len(p) == 31 + 255 * item for p in packets[:-1])
+    if layout == "whole_message":    # every chunk but the last fills the MTU
+        assert all(len(p) == mtu for p in packets[:-1])
     assert 8 * sum(map(len, packets)) == wire.encoded_bits(
         k, kind=kind, precision=precision, width=width, layout=layout, mtu_bytes=mtu)
     assert len(packets) == wire.fragment_count(k, kind=kind, precision=precision, width=width,
@@ -107,9 +132,20 @@ def test_encoded_bits_is_exact(k, width, precision, layout, mtu, boxes):
 
 @settings(max_examples=80, deadline=None)
 @given(budget=st.floats(0, 2e6), k_max=st.integers(0, 200),
-       layout=st.sampled_from(["per_fragment", "whole_message"]),
-       precisions=st.sampled_from([("fp32",), ("fp16",), ("fp32", "fp16", "int8")]))
-def test_fit_k_is_the_largest_k_that_fits(budget, k_max, layout, precisions):
+       layout=st.sampled_from(["per_fragment", "whole_message", "message"]),
+       precisions=st.sampled_from([("fp32",), ("fp16",), ("fp32", "fp16", "int8")]),
+       exact=st.one_of(st.none(), st.tuples(st.integers(0, 200), st.integers(0, 2),
+                                            st.sampled_from([0, -1]))))
+@example(budget=0.0, k_max=50, layout="per_fragment", precisions=("fp32",),
+         exact=(26, 0, 0))                           # the size of 26 fp32 queries, exactly
+@example(budget=0.0, k_max=50, layout="whole_message", precisions=("fp32", "fp16", "int8"),
+         exact=(50, 0, 0))                           # fp32 carries all 50 at exactly its size
+@example(budget=0.0, k_max=50, layout="per_fragment", precisions=("fp32",), exact=(0, 0, 0))
+def test_fit_k_is_the_largest_k_that_fits(budget, k_max, layout, precisions, exact):
+    if exact is not None:            # a budget of exactly some k's size, or one bit below
+        size_of, which, offset = exact
+        budget = wire.encoded_bits(size_of, precision=precisions[which % len(precisions)],
+                                   layout=layout) + offset
     k, precision, bits = wire.fit_k(budget, k_max, precisions=precisions, layout=layout)
     assert precision in precisions and 0 <= k <= k_max
     if bits == 0:
@@ -141,6 +177,8 @@ def test_fit_k_stays_within_what_a_fragment_can_number():
 @settings(max_examples=60, deadline=None)
 @given(k=st.integers(0, 80), width=st.integers(0, 300),
        precision=st.sampled_from(["fp32", "fp16", "int8"]), seed=st.integers(0, 2**16))
+@example(k=0, width=0, precision="int8", seed=0)     # nothing at all, and no int8 scale
+@example(k=1, width=0, precision="int8", seed=1)     # a query of no features
 def test_round_trip_every_precision(k, width, precision, seed):
     msg = make_queries(k, width, seed)
     out = wire.decode(wire.encode(msg, precision, message_id=seed))
@@ -159,6 +197,8 @@ def test_round_trip_every_precision(k, width, precision, seed):
 
 @settings(max_examples=30, deadline=None)
 @given(n=st.integers(0, 200), layout=st.sampled_from(["per_fragment", "whole_message"]))
+@example(n=0, layout="per_fragment")                 # one empty fragment
+@example(n=43, layout="per_fragment")                # 42 boxes fill a fragment, then one more
 def test_box_round_trip(n, layout):
     msg = make_boxes(n, seed=n)
     got = wire.reassemble(wire.fragment(msg, layout=layout, message_id=4))[0][0]
@@ -278,6 +318,8 @@ def one_fragment_alone(msg, precision="fp32", **kw):
 @given(yaw=angles, pitch=st.one_of(st.floats(-math.pi / 2, math.pi / 2),
                                    st.sampled_from([math.pi / 2, -math.pi / 2, 1.5707963])),
        roll=angles, position=st.lists(st.floats(-8000, 8000), min_size=3, max_size=3))
+@example(yaw=math.pi, pitch=0.0, roll=-math.pi,      # the compact range's ends, to the mm
+         position=[MAX_COMPACT_POSITION_M, -MAX_COMPACT_POSITION_M, 0.0])
 def test_compact_pose_error_is_bounded(yaw, pitch, roll, position):
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = rotation(yaw, pitch, roll), position
