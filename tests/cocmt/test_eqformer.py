@@ -112,8 +112,8 @@ def test_a_score_crossing_the_configured_threshold_changes_what_the_others_fuse(
     assert not a.blocked[0, :3, 3].any() and b.blocked[0, :3, 3].all() and b.blocked[0, 3, :3].all()
     for i in range(3):                                      # every query that attended to it
         assert not torch.allclose(a.layer_codes[:, 0, i], b.layer_codes[:, 0, i])
-    # Below theta = 0.4 both scores are confident; without the score mask no score counts.
-    for net in (eqformer(score_threshold=0.4), eqformer(use_score_mask=False)):
+    # Under theta = 0.4 both scores are confident; without the score mask no score counts.
+    for net in (eqformer(score_threshold=0.4), eqformer(score_threshold=0.5, use_score_mask=False)):
         a, b = run(net, x, ref, valid, centres, above), run(net, x, ref, valid, centres, below)
         assert not a.blocked.any() and not b.blocked.any()
         assert torch.equal(a.layer_codes, b.layer_codes) and torch.equal(a.layer_logits, b.layer_logits)
