@@ -72,6 +72,7 @@ def test_stage2_trains_fusion_only_from_stage1(data, tmp_path):
     assert {"single", "val_ap50"} <= set(log.columns) and log.val_ap50.notna().sum() == 1
 
 
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
 def test_bad_state_and_missing_init_are_clear_errors(data, tmp_path):
     (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ModelLoadError, match="cannot resume"):
@@ -146,6 +147,7 @@ def test_stage2_detector_cache_changes_nothing_but_time(data, tmp_path):
     assert logs[0].loss.tolist() == logs[1].loss.tolist()
 
 
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
 def test_cav_messages_carry_cav_k_queries_and_the_ego_keeps_all_its_slots(data):
     from cocmt.config import ModelConfig
     from cocmt.model import build_model
@@ -224,6 +226,7 @@ def test_reg_weight_scales_the_box_term_of_the_logged_loss(data, tmp_path):
     assert b.loss > a.loss
 
 
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
 def test_own_box_target_adds_the_ego_to_the_fused_targets_only(data):
     import numpy as np
 

@@ -19,7 +19,10 @@ from cosim.core.config import load_scenario
 from cosim.sim.runner import load_model, run
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
-FAST = {"lidar.beams": 8, "traffic.warmup": "30s", "evaluation.range": "12.8m",
+# Seed 1, 40 s in: three vehicles inside the tiny model's 12.8 m square in every frame, so
+# AP is a number (with no ground truth it is NaN); the regimes themselves (detections
+# placed by hand, a deadline the load misses) are test_regimes.py's.
+FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range": "12.8m",
         "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
         "channel.loss.probability": 0.2, "channel.deadline": "1s"}
 
@@ -57,9 +60,10 @@ def test_bytes_cross_zenoh_and_ap_is_scored(model, cache, tmp_path):
     assert (links.bits_delivered <= links.bits_sent).all()
     assert links.bits_delivered.sum() > 0
     assert ((links.lost == links.fragments) <= (links.bits_delivered == 0)).all()
+    assert (frames["gt"] > 0).all()
     for m in ("no_fusion", "late", "cocmt", "cocmt_whole"):
         s = result.summary["methods"][m]
-        assert 0.0 <= s["ap50"] <= 1.0 or np.isnan(s["ap50"])
+        assert all(0.0 <= s[k] <= 1.0 for k in ("ap30", "ap50", "ap70"))    # never NaN
     assert set(frames.method) == {"no_fusion", "late", "cocmt", "cocmt_whole"}
     assert (frames[frames.method == "no_fusion"].bits_sent == 0).all()
     for name in ("frames.csv", "links.csv", "summary.json", "ap_vs_bandwidth.png",
@@ -121,10 +125,14 @@ def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_p
                "late", "bits_delivered", "items_held"]
     pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
     assert spawned.links.bits_delivered.sum() > 0
+    # what each fusion made of it, frame by frame, and how it scored
+    scored = ["frame", "method", "gt", "queries_fused", "detections", "tp30", "tp50", "tp70"]
+    pd.testing.assert_frame_equal(inline.frames[scored], spawned.frames[scored])
+    assert (inline.frames["gt"] > 0).all()
     for name, values in inline.summary["methods"].items():
         for key in ("ap30", "ap50", "ap70"):
-            assert values[key] == pytest.approx(spawned.summary["methods"][name][key], abs=1e-9,
-                                                nan_ok=True)
+            assert np.isfinite(values[key]), (name, key)
+            assert values[key] == pytest.approx(spawned.summary["methods"][name][key], abs=1e-9)
 
 
 @pytest.mark.slow
