@@ -1,4 +1,8 @@
-"""Figures of a run and of a sweep (matplotlib, written as PNG)."""
+"""Figures of a run and of a sweep (matplotlib, written as PNG).
+
+Each ``*_figure`` function draws and returns its Figure (open in pyplot until closed);
+the function of the same name without the suffix draws, writes the PNG and closes it.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
@@ -31,19 +36,30 @@ def _save(fig, path: Path) -> None:
 
 
 def plot_run(result, scenario) -> None:
-    out = result.directory
-    ap_vs_bandwidth(pd.DataFrame([{"method": m, "budget_bits": result.summary["budget_bits"], **v}
-                                  for m, v in result.summary["methods"].items()]),
-                    out / "ap_vs_bandwidth.png",
-                    title=f"{scenario.name}: AP vs bandwidth (budget "
-                          f"{result.summary['budget_bits'] / 1e6:g} Mb)")
-    bits_per_frame(result.links, result.summary["budget_bits"], out / "bits_per_frame.png")
+    for name, fig in run_figures(result, scenario).items():
+        _save(fig, result.directory / name)
+
+
+def run_figures(result, scenario) -> dict[str, Figure]:
+    """The run's figures by file name: AP vs bandwidth, bits per frame, the BEV frame."""
+    figures = {
+        "ap_vs_bandwidth.png": ap_vs_bandwidth_figure(
+            pd.DataFrame([{"method": m, "budget_bits": result.summary["budget_bits"], **v}
+                          for m, v in result.summary["methods"].items()]),
+            title=f"{scenario.name}: AP vs bandwidth (budget "
+                  f"{result.summary['budget_bits'] / 1e6:g} Mb)"),
+        "bits_per_frame.png": bits_per_frame_figure(result.links, result.summary["budget_bits"])}
     if result.bev:
-        bird_eye(result.bev, scenario.agents.comm_range_m, scenario.evaluation.range_m,
-                 out / "bev.png")
+        figures["bev.png"] = bird_eye_figure(result.bev, scenario.agents.comm_range_m,
+                                             scenario.evaluation.range_m)
+    return figures
 
 
 def ap_vs_bandwidth(points: pd.DataFrame, path: Path, *, title: str) -> None:
+    _save(ap_vs_bandwidth_figure(points, title=title), path)
+
+
+def ap_vs_bandwidth_figure(points: pd.DataFrame, *, title: str) -> Figure:
     """AP@0.5 and AP@0.7 of each method at the Mb per message it actually sent."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for ax, key in zip(axes, ("ap50", "ap70")):
@@ -59,10 +75,14 @@ def ap_vs_bandwidth(points: pd.DataFrame, path: Path, *, title: str) -> None:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(loc="lower right", fontsize=8)
     fig.suptitle(title)
-    _save(fig, path)
+    return fig
 
 
 def bits_per_frame(links: pd.DataFrame, budget_bits: float, path: Path) -> None:
+    _save(bits_per_frame_figure(links, budget_bits), path)
+
+
+def bits_per_frame_figure(links: pd.DataFrame, budget_bits: float) -> Figure:
     """Mean bits per CAV message per frame, each method against the budget."""
     fig, ax = plt.subplots(figsize=(9, 4))
     if len(links):
@@ -79,11 +99,16 @@ def bits_per_frame(links: pd.DataFrame, budget_bits: float, path: Path) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     ax.set_title("message size per frame against the budget")
-    _save(fig, path)
+    return fig
 
 
 def bird_eye(bev: dict, comm_range_m: float, eval_range_m: float, path: Path,
              method: str = "cocmt") -> None:
+    _save(bird_eye_figure(bev, comm_range_m, eval_range_m, method), path)
+
+
+def bird_eye_figure(bev: dict, comm_range_m: float, eval_range_m: float,
+                    method: str = "cocmt") -> Figure:
     """One frame from above, ego frame: ground truth green, CoCMT red, CAVs, the comm-range
     circle and the buildings."""
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
@@ -117,7 +142,7 @@ def bird_eye(bev: dict, comm_range_m: float, eval_range_m: float, path: Path,
     ax.set_xlabel("x, ego frame [m]")
     ax.set_ylabel("y, ego frame [m]")
     ax.set_title(f"frame {bev['frame']}: {bev['gt_only_cav']} objects only a CAV sees")
-    _save(fig, path)
+    return fig
 
 
 def _families(ax, points: pd.DataFrame, *, x: str, shade: str, key: str, x_scale: float,
@@ -134,8 +159,17 @@ def _families(ax, points: pd.DataFrame, *, x: str, shade: str, key: str, x_scale
 
 
 def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
-    """AP-vs-bandwidth (one curve per method and loss) and AP-vs-loss (per method and budget)."""
     paths = []
+    for name, fig in sweep_figures(points).items():
+        _save(fig, out / name)
+        paths.append(out / name)
+    return paths
+
+
+def sweep_figures(points: pd.DataFrame) -> dict[str, Figure]:
+    """By file name: AP-vs-bandwidth (one curve per method and loss) and AP-vs-loss (per
+    method and budget)."""
+    figures = {}
     for key in ("ap50", "ap70"):
         fig, ax = plt.subplots(figsize=(8, 5))
         _families(ax, points, x="budget_bits", shade="loss", key=key, x_scale=1e6,
@@ -147,9 +181,7 @@ def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=6, ncol=2)
         ax.set_title(f"AP@{int(key[2:]) / 100:.1f} vs bandwidth (fragment loss rates shaded)")
-        path = out / f"sweep_ap_vs_bandwidth_{key}.png"
-        _save(fig, path)
-        paths.append(path)
+        figures[f"sweep_ap_vs_bandwidth_{key}.png"] = fig
     fig, ax = plt.subplots(figsize=(8, 5))
     _families(ax, points, x="loss", shade="budget_bits", key="ap50", x_scale=1.0,
               alpha=(0.4, 1.0), label=lambda name, budget: f"{name}, {budget / 1e6:g} Mb")
@@ -159,7 +191,5 @@ def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
     ax.set_title("AP@0.5 vs fragment loss (budgets shaded)")
-    path = out / "sweep_ap_vs_loss.png"
-    _save(fig, path)
-    paths.append(path)
-    return paths
+    figures["sweep_ap_vs_loss.png"] = fig
+    return figures
