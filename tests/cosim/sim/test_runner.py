@@ -119,12 +119,15 @@ def test_budget_shapes_what_is_sent(model, cache, tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(600)
 def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_path):
-    inline = _run(model, tmp_path / "a", use_cache=False)
-    spawned = _run(model, tmp_path / "b", agents="spawn")
+    # 3 Mbps and a 40 ms deadline: some fragments are late, some lost, in both modes
+    tight = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms"}
+    inline = _run(model, tmp_path / "a", use_cache=False, overrides=tight)
+    spawned = _run(model, tmp_path / "b", agents="spawn", overrides=tight)
     columns = ["frame", "method", "slot", "vehicle", "items", "bits_sent", "fragments", "lost",
                "late", "bits_delivered", "items_held"]
     pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
     assert spawned.links.bits_delivered.sum() > 0
+    assert spawned.links.late.sum() > 0 and spawned.links.lost.sum() > 0
     # what each fusion made of it, frame by frame, and how it scored
     scored = ["frame", "method", "gt", "queries_fused", "detections", "tp30", "tp50", "tp70"]
     pd.testing.assert_frame_equal(inline.frames[scored], spawned.frames[scored])
