@@ -49,7 +49,8 @@ def message(kind: str, k: int, seed: int = 0):
 # ---------------------------------------------------------------- a budget equal to a size
 
 
-def sizes(kind, precision, layout, mtu=1398):
+def sizes(kind: str, precision: str, layout: str, mtu: int = 1398):
+    """k -> the exact bits of a k-item message."""
     def bits(k: int) -> int:
         return wire.encoded_bits(k, kind=kind, precision=precision, width=WIDTH, layout=layout,
                                  mtu_bytes=mtu)
@@ -60,8 +61,11 @@ def sizes(kind, precision, layout, mtu=1398):
 @pytest.mark.parametrize("kind, precision", KINDS)
 def test_fit_k_takes_a_budget_equal_to_an_encoded_size(kind, precision, layout):
     bits = sizes(kind, precision, layout)
-    fit = lambda budget, k_max: wire.fit_k(budget, k_max, precisions=(precision,), kind=kind,
-                                           width=WIDTH, layout=layout)
+
+    def fit(budget: float, k_max: int) -> tuple:
+        return wire.fit_k(budget, k_max, precisions=(precision,), kind=kind, width=WIDTH,
+                          layout=layout)
+
     # k = 1 and a few more, on both sides of a fragment boundary (fp32 16-wide: 14 a fragment)
     for k in (1, 2, 13, 14, 15, 28, 29, 40):
         exact = bits(k)
@@ -162,7 +166,8 @@ def test_the_reassembler_takes_a_packet_of_exactly_its_mtu_and_refuses_one_byte_
     k = 3
     per = FRAGMENT_OVERHEAD + item_size("query", "fp32")
     whole = RECORD_OVERHEAD + k * item_size("query", "fp32")
-    mtu = {"per_fragment": per, "whole_message": CHUNK_HEADER + whole // 2, "message": whole}[layout]
+    mtu = {"per_fragment": per, "whole_message": CHUNK_HEADER + whole // 2,
+           "message": whole}[layout]
     packets = wire.fragment(message("query", k), mtu_bytes=mtu, layout=layout)
     assert max(map(len, packets)) == mtu
     exactly = Reassembler(mtu_bytes=mtu)

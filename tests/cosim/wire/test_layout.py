@@ -201,7 +201,8 @@ def compact_fragment(kind: str, precision: str, first: int, n: int) -> bytes:
 def chunks(record: bytes, mtu: int, version: int = VERSION_4) -> list[bytes]:
     room = mtu - 10
     count = -(-len(record) // room)
-    return [bytes(pack(CHUNK_HEADER, {"magic": MAGIC_BYTE, "version_type": version << 4 | TYPE_CHUNK,
+    return [bytes(pack(CHUNK_HEADER, {"magic": MAGIC_BYTE,
+                                      "version_type": version << 4 | TYPE_CHUNK,
                                       "message_id": FULL_IDS["message_id"], "index": i,
                                       "count": count}))
             + record[i * room:(i + 1) * room] for i in range(count)]
