@@ -1,26 +1,29 @@
 """Cost of one frame through Zenoh in one process: send (fragments + marker) + collect.
 
     .venv/bin/python benchmarks/bench_transport.py [--frames 300] [--fragments 40] [--size 1398]
+    .venv/bin/python benchmarks/bench_transport.py --waits [--repeats 5]
 
 Each row opens a fresh Bus (hub + agent session, loopback only), warms up, then times
 ``send`` for every sender followed by ``collect`` of that frame, per frame.
+
+``--waits`` times how long each of the transport's waits lasts against what it was
+told to wait (the figures tests/cosim/link/test_transport.py only orders): a frame
+closed by markers or by a goodbye under a long timeout, a silent sender's timeout and
+the grace after it, a client's connect timeout, a peer's wait for a receiver.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import socket
 import time
+from collections.abc import Callable
 
 import numpy as np
 
-from cosim.link.transport import Bus
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from cosim.core.errors import TransportError
+from cosim.link.transport import AgentLink, Bus, Keys, LinkSpec, unique_socket_endpoint
 
 
 def measure(mode: str, listen: tuple[str, ...], senders: int, frames: int, fragments: int,
@@ -45,12 +48,103 @@ def measure(mode: str, listen: tuple[str, ...], senders: int, frames: int, fragm
     return np.asarray(times) * 1e3
 
 
+LONG_S = 30.0    # a timeout the waits that end on what was sent never reach
+
+
+def _closed_by_markers() -> float:
+    with Bus(sender_timeout_s=LONG_S) as bus:
+        a, b = bus.publisher(1), bus.publisher(2)
+        a.send(0, [])
+        b.send(0, [b"a", b"b"])
+        start = time.monotonic()
+        bus.receiver.collect(0, {1, 2})
+        return time.monotonic() - start
+
+
+def _closed_by_goodbye() -> float:
+    with Bus(sender_timeout_s=LONG_S) as bus:
+        leaving, staying = bus.publisher(1), bus.publisher(2)
+        bus.receiver.wait_alive({1, 2}, 5.0)
+        leaving.send(0, [b"x"])
+        staying.send(0, [b"x"])
+        leaving.close()
+        staying.send(1, [b"y"])
+        bus.receiver.collect(0, {1, 2})
+        start = time.monotonic()
+        bus.receiver.collect(1, {1, 2})
+        return time.monotonic() - start
+
+
+def _timeout_then_grace(timeout_s: float, grace_s: float) -> tuple[float, float]:
+    with Bus(sender_timeout_s=LONG_S, gone_grace_s=grace_s) as bus:
+        bus.publisher(1)                      # alive, never sends
+        fast = bus.publisher(2)
+        fast.send(0, [b"f"])
+        start = time.monotonic()
+        bus.receiver.collect(0, {1, 2}, timeout_s=timeout_s)
+        timed_out = time.monotonic() - start
+        fast.send(1, [b"f"])
+        start = time.monotonic()
+        bus.receiver.collect(1, {1, 2})
+        return timed_out, time.monotonic() - start
+
+
+def _failing(open_: Callable[[], object]) -> float:
+    start = time.monotonic()
+    try:
+        open_()
+    except TransportError:
+        return time.monotonic() - start
+    raise RuntimeError("expected a TransportError")
+
+
+def _connect_refused(timeout_s: float) -> float:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:   # bound, not listening
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        return _failing(lambda: Bus(connect=[f"tcp/127.0.0.1:{port}"], connect_timeout_s=timeout_s))
+
+
+def _no_receiver(timeout_s: float) -> float:
+    spec = LinkSpec((unique_socket_endpoint("nobody"),), "peer", Keys("cosim", "bench"),
+                    connect_timeout_s=timeout_s, receiver_timeout_s=timeout_s)
+    with AgentLink(spec) as link:
+        sender = link.publisher(1)
+        return _failing(lambda: sender.send(0, [b"x"]))
+
+
+def waits(repeats: int) -> None:
+    timeout_s, grace_s, connect_s = 0.2, 0.05, 0.3
+    logging.getLogger("cosim.link.transport").setLevel(logging.ERROR)   # timeouts are the point
+    rows = {"closed by markers": ([], LONG_S), "closed by goodbye": ([], LONG_S),
+            "silent sender timeout": ([], timeout_s), "grace after a timeout": ([], grace_s),
+            "client connect refused": ([], connect_s), "peer, no receiver": ([], connect_s)}
+    for _ in range(repeats):
+        rows["closed by markers"][0].append(_closed_by_markers())
+        rows["closed by goodbye"][0].append(_closed_by_goodbye())
+        timed_out, grace = _timeout_then_grace(timeout_s, grace_s)
+        rows["silent sender timeout"][0].append(timed_out)
+        rows["grace after a timeout"][0].append(grace)
+        rows["client connect refused"][0].append(_connect_refused(connect_s))
+        rows["peer, no receiver"][0].append(_no_receiver(connect_s))
+    print(f"{repeats} repeats")
+    print(f"{'wait':<24} {'told ms':>8} {'median ms':>10} {'max ms':>8}")
+    for name, (seconds, told) in rows.items():
+        ms = np.asarray(seconds) * 1e3
+        print(f"{name:<24} {told * 1e3:>8g} {np.median(ms):>10.2f} {np.max(ms):>8.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--fragments", type=int, default=40)
     parser.add_argument("--size", type=int, default=1398)
+    parser.add_argument("--waits", action="store_true", help="time the waits instead")
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
+    if args.waits:
+        waits(args.repeats)
+        return
     rows = [
         ("client/router", "unix socket", (), 1),
         ("client/router", "unix socket", (), 4),
@@ -64,7 +158,7 @@ def main() -> None:
     for mode_name, link, listen, senders in rows:
         mode = "client" if mode_name.startswith("client") else "peer"
         if listen is None:
-            listen = (f"tcp/127.0.0.1:{_free_port()}",)
+            listen = ("tcp/127.0.0.1:0",)   # the hub binds a free port and reports it
         ms = measure(mode, listen, senders, args.frames, args.fragments, args.size)
         per_frag_us = np.mean(ms) * 1e3 / (senders * args.fragments)
         mbps = senders * args.fragments * args.size / (np.mean(ms) * 1e-3) / 1e6

@@ -86,7 +86,42 @@ def make_config(mode: Literal["router", "peer", "client"], *, listen: Sequence[s
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("transport/shared_memory/enabled", "false")
+    if any(_port_zero(e) for e in listen):
+        # Read-only, as by default: the admin space is the only place the session says
+        # which port it bound (see _bound_endpoints).
+        cfg.insert_json5("adminspace/enabled", "true")
     return cfg
+
+
+def _port_zero(endpoint: str) -> bool:
+    """Whether ``endpoint`` asks for any free port (``tcp/127.0.0.1:0``)."""
+    return re.split(r"[?#]", endpoint, maxsplit=1)[0].endswith(":0")
+
+
+def _bound_endpoints(session: zenoh.Session, mode: Literal["router", "peer"],
+                    listen: Sequence[str]) -> tuple[str, ...]:
+    """``listen`` with every port-0 endpoint replaced by the locator ``session`` bound.
+
+    The caller's code binds the port and reports it, so no port is picked first and
+    released (another process could take it in between).
+    """
+    if not any(_port_zero(e) for e in listen):
+        return tuple(listen)
+    locators: list[str] = []
+    for reply in session.get(f"@/{session.zid()}/{mode}", timeout=5.0):
+        if reply.ok is not None:
+            locators = json.loads(reply.ok.payload.to_string()).get("locators", [])
+    endpoints = []
+    for endpoint in listen:
+        if _port_zero(endpoint):
+            host = re.split(r"[?#]", endpoint, maxsplit=1)[0][:-1]   # "tcp/127.0.0.1:"
+            found = [loc for loc in locators if loc.startswith(host) and loc not in endpoints]
+            if not found:
+                raise TransportError(f"Zenoh {mode} session listening on {endpoint} "
+                                     f"does not report its port (locators: {locators})")
+            endpoint = found[0]
+        endpoints.append(endpoint)
+    return tuple(endpoints)
 
 
 def unique_socket_endpoint(tag: str = "cosim") -> str:
@@ -549,7 +584,7 @@ class Bus:
 
     ``connect`` empty: the run hosts the hub (a router for client agents, a listening
     peer for peer agents) on ``listen`` or on a fresh unix socket, and agents connect
-    to :attr:`endpoints`. ``connect`` set: the ego joins that router like any agent.
+    to :attr:`endpoints` (where a port 0 in ``listen`` is the port the hub bound). ``connect`` set: the ego joins that router like any agent.
     In-process agents share one agent-side session, so their bytes cross a real Zenoh
     link to the ego exactly as a ``cosim agent`` process's would.
     """
@@ -571,9 +606,13 @@ class Bus:
             if not listen:
                 listen = (unique_socket_endpoint(),)
                 self._owned_socket = Path(listen[0][len(_SOCKET_PREFIX):])
-            self.endpoints = tuple(listen)
-            self._hub = _open("router" if mode == "client" else "peer", listen=self.endpoints,
-                              connect_timeout_s=connect_timeout_s)
+            hub_mode = "router" if mode == "client" else "peer"
+            self._hub = _open(hub_mode, listen=listen, connect_timeout_s=connect_timeout_s)
+            try:
+                self.endpoints = _bound_endpoints(self._hub, hub_mode, listen)
+            except BaseException:
+                self._shutdown()
+                raise
         self.spec = LinkSpec.joining(self.endpoints, mode, self.keys,
                                      sender_timeout_s=sender_timeout_s,
                                      connect_timeout_s=connect_timeout_s)

@@ -1,13 +1,22 @@
-"""Real Zenoh sessions on unix sockets / 127.0.0.1 only; every test bounded in time."""
+"""Real Zenoh sessions on unix sockets / 127.0.0.1 only; every test bounded in time.
+
+No test bounds a wait by a wall-clock figure of its own (how long waits take is
+benchmarks/bench_transport.py's): a wait that must end early runs under a timeout it
+never reaches (LONG_S) and is checked to end before half of it, a wait that must last
+is checked to last at least its timeout, and what ended a wait shows in the delivery
+(closed, gone or timed out). Ports are bound by the code under test (port 0).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import runpy
 import signal
 import socket
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -24,10 +33,22 @@ def _fragments(rng: np.random.Generator, count: int, size: int = 1398) -> list[b
     return [rng.integers(0, 256, size, dtype=np.uint8).tobytes() for _ in range(count)]
 
 
-def _free_port() -> int:
+# A sender timeout no test waits out: a wait under it that ends before LONG_S / 2 ended
+# on what the test sent (markers, a goodbye, a grace), ~1000 times what that takes.
+LONG_S = 30.0
+
+
+def _ended_early(start: float) -> bool:
+    return time.monotonic() - start < LONG_S / 2
+
+
+@contextlib.contextmanager
+def _refusing_port() -> Iterator[int]:
+    """A loopback TCP port that refuses connections: bound (so no one else can listen
+    there) but never listening, for as long as the block runs."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        yield s.getsockname()[1]
 
 
 # ---------------------------------------------------------------- configs
@@ -43,6 +64,27 @@ def test_every_config_scouts_nothing_and_uses_only_given_endpoints():
         assert endpoint in cfg.get_json("connect/endpoints")
     assert endpoint.startswith("unixsock-stream//tmp/")
     assert endpoint != unique_socket_endpoint("cfgtest")
+
+
+def test_only_a_listener_on_port_0_opens_the_admin_space_and_only_to_read_it():
+    assert make_config("router", listen=[unique_socket_endpoint("cfgtest")]).get_json(
+        "adminspace/enabled") == "false"
+    assert make_config("peer", connect=["tcp/127.0.0.1:0"]).get_json("adminspace/enabled") == "false"
+    cfg = make_config("router", listen=["tcp/127.0.0.1:7447", "tcp/127.0.0.1:0"])
+    assert cfg.get_json("adminspace/enabled") == "true"
+    assert cfg.get_json("adminspace/permissions/write") == "false"
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_a_hub_on_port_0_reports_the_ports_it_bound_in_the_order_asked():
+    with Bus(listen=["tcp/127.0.0.1:0", "tcp/127.0.0.1:0"], sender_timeout_s=10.0) as bus:
+        ports = [int(e.rsplit(":", 1)[1]) for e in bus.endpoints]
+        assert len(set(ports)) == 2 and 0 not in ports
+        for frame, endpoint in enumerate(bus.endpoints):    # each reaches the hub
+            with AgentLink(LinkSpec((endpoint,), "client", bus.keys, 3.0, 10.0)) as link:
+                link.publisher(9).send(frame, [endpoint.encode()])
+            assert bus.receiver.collect(frame, {9}).fragments == {9: (endpoint.encode(),)}
 
 
 def test_transport_section_parses_units_and_lists(tmp_path):
@@ -101,13 +143,13 @@ def test_bytes_cross_intact_and_in_order_for_several_senders():
 @pytest.mark.zenoh
 @pytest.mark.timeout(60)
 def test_end_of_frame_closes_at_once_even_with_zero_fragments():
-    with Bus(sender_timeout_s=20.0) as bus:
+    with Bus(sender_timeout_s=LONG_S) as bus:
         quiet, busy = bus.publisher(1), bus.publisher(2)
         quiet.send(0, [])
         busy.send(0, [b"a", b"b"], note=b"2 items")
         start = time.monotonic()
         got = bus.receiver.collect(0, {1, 2})
-        assert time.monotonic() - start < 5.0       # closed by markers, not the 20 s timeout
+        assert _ended_early(start)                  # closed by markers, not the timeout
         assert got.fragments == {1: (), 2: (b"a", b"b")}
         assert got.notes == {1: b"", 2: b"2 items"}   # the marker's note, unchanged
         assert got.missing == frozenset() and got.total_bytes == 2
@@ -134,7 +176,7 @@ def test_frames_sent_ahead_wait_and_late_data_is_dropped():
 @pytest.mark.zenoh
 @pytest.mark.timeout(60)
 def test_closed_sender_is_reported_gone_for_later_frames_without_waiting():
-    with Bus(sender_timeout_s=20.0) as bus:
+    with Bus(sender_timeout_s=LONG_S) as bus:
         leaving, staying = bus.publisher(1), bus.publisher(2)
         assert bus.receiver.wait_alive({1, 2}, 5.0) == {1, 2}
         leaving.send(0, [b"last words"])
@@ -144,7 +186,7 @@ def test_closed_sender_is_reported_gone_for_later_frames_without_waiting():
         start = time.monotonic()
         first = bus.receiver.collect(0, {1, 2})
         second = bus.receiver.collect(1, {1, 2})
-        assert time.monotonic() - start < 5.0
+        assert _ended_early(start)                  # the goodbye counts at once
         assert first.fragments == {1: (b"last words",), 2: (b"x",)}   # sent before closing
         assert second.fragments == {2: (b"y",)}
         assert second.gone == {1} and second.timed_out == frozenset()
@@ -155,17 +197,17 @@ def test_closed_sender_is_reported_gone_for_later_frames_without_waiting():
 @pytest.mark.zenoh
 @pytest.mark.timeout(60)
 def test_silent_sender_times_out_once_then_rejoins_when_it_sends():
-    with Bus(sender_timeout_s=1.0, gone_grace_s=0.05) as bus:
+    with Bus(sender_timeout_s=LONG_S, gone_grace_s=0.05) as bus:
         slow, fast = bus.publisher(1), bus.publisher(2)
         fast.send(0, [b"f0"])
         start = time.monotonic()
-        got = bus.receiver.collect(0, {1, 2})
-        assert 1.0 <= time.monotonic() - start < 3.0
+        got = bus.receiver.collect(0, {1, 2}, timeout_s=1.0)
+        assert time.monotonic() - start >= 1.0      # waited out the timeout
         assert got.timed_out == {1} and got.fragments == {2: (b"f0",)}
         fast.send(1, [b"f1"])
         start = time.monotonic()
         got = bus.receiver.collect(1, {1, 2})       # waited for a grace, not the timeout
-        assert time.monotonic() - start < 0.6 and got.timed_out == {1}
+        assert _ended_early(start) and got.timed_out == {1}
         slow.send(2, [b"s2"])
         fast.send(2, [b"f2"])
         got = bus.receiver.collect(2, {1, 2}, timeout_s=10.0)
@@ -208,7 +250,10 @@ def test_a_joining_agent_waits_for_the_ego_as_long_as_the_ego_waits_for_it():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("mode", ["client", "peer"])
 def test_hub_and_separate_agent_session_over_tcp_loopback(mode):
-    with Bus(mode=mode, listen=[f"tcp/127.0.0.1:{_free_port()}"], sender_timeout_s=10.0) as bus:
+    with Bus(mode=mode, listen=["tcp/127.0.0.1:0"], sender_timeout_s=10.0) as bus:
+        (endpoint,) = bus.endpoints                 # the port the hub bound
+        assert endpoint.startswith("tcp/127.0.0.1:") and not endpoint.endswith(":0")
+        assert bus.spec.endpoints == (endpoint,)
         with AgentLink(bus.spec) as link:
             sender = link.publisher(4)
             assert bus.receiver.wait_alive({4, 5}, 0.5) == {4}
@@ -232,15 +277,18 @@ def test_runs_sharing_an_existing_router_stay_apart():
 @pytest.mark.zenoh
 @pytest.mark.timeout(60)
 def test_build_bus_follows_the_transport_section():
-    cfg = TransportConfig(key_prefix="lab/cosim", run_id="r7", sender_timeout_s=0.2)
+    cfg = TransportConfig(key_prefix="lab/cosim", run_id="r7", sender_timeout_s=0.2,
+                          connect_timeout_s=0.1)
     with build_bus(cfg) as bus:
         assert bus.keys == Keys("lab/cosim", "r7")
         assert bus.spec.endpoints[0].startswith("unixsock-stream//tmp/")
+        assert (bus.spec.connect_timeout_s, bus.spec.receiver_timeout_s) == (0.1, 0.2)
         bus.publisher(0).send(0, [b"k"])
         assert bus.receiver.collect(0, {0}).fragments == {0: (b"k",)}
         start = time.monotonic()
         assert bus.receiver.collect(1, {0}).timed_out == {0}
-        assert time.monotonic() - start < 2.0       # the section's 200 ms, not the default
+        # at least the section's 200 ms, and over before the default would be
+        assert 0.2 <= time.monotonic() - start < TransportConfig().sender_timeout_s
 
 
 # ---------------------------------------------------------------- failures
@@ -255,18 +303,19 @@ def test_unreachable_endpoint_fails_quickly_with_one_clear_line():
     start = time.monotonic()
     with pytest.raises(TransportError) as info:
         AgentLink(spec)
-    assert 0.45 <= time.monotonic() - start < 5.0
+    assert time.monotonic() - start >= 0.5          # it retried for its connect timeout
     message = str(info.value)
     assert endpoint in message and "\n" not in message
-    with pytest.raises(TransportError, match=f"tcp/127.0.0.1:{(port := _free_port())}"):
-        Bus(connect=[f"tcp/127.0.0.1:{port}"], connect_timeout_s=0.3)
+    with _refusing_port() as port:
+        with pytest.raises(TransportError, match=f"tcp/127.0.0.1:{port} within 0.3 s"):
+            Bus(connect=[f"tcp/127.0.0.1:{port}"], connect_timeout_s=0.3)
 
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(30)
 def test_hub_endpoint_already_taken_is_a_transport_error():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    with Bus(listen=[endpoint]):
+    with Bus(listen=["tcp/127.0.0.1:0"]) as hub:
+        (endpoint,) = hub.endpoints
         with pytest.raises(TransportError, match=f"cannot listen on {endpoint}"):
             Bus(listen=[endpoint])
 
@@ -282,8 +331,8 @@ def test_peer_with_nobody_listening_fails_on_send_not_hangs():
         start = time.monotonic()
         with pytest.raises(TransportError, match="no receiver subscribed") as info:
             sender.send(0, [b"x"])
-        assert time.monotonic() - start < 5.0
-        assert endpoint in str(info.value)
+        assert time.monotonic() - start >= 0.5      # it waited as long as told, then failed
+        assert endpoint in str(info.value) and "within 0.5 s" in str(info.value)
 
 
 @pytest.mark.zenoh
@@ -327,7 +376,7 @@ with AgentLink(spec) as link:
 def test_spawned_agent_process_delivers_and_its_death_is_noticed(tmp_path):
     script = tmp_path / "agent.py"
     script.write_text(_AGENT_SCRIPT)
-    with Bus(sender_timeout_s=20.0) as bus:
+    with Bus(sender_timeout_s=LONG_S) as bus:
         process = multiprocessing.get_context("spawn").Process(
             target=runpy.run_path, args=(str(script),),
             kwargs={"init_globals": {"spec": bus.spec, "agent_id": 6, "frames": 3}},
@@ -341,8 +390,8 @@ def test_spawned_agent_process_delivers_and_its_death_is_noticed(tmp_path):
             os.kill(process.pid, signal.SIGKILL)    # no goodbye: only liveliness tells
             start = time.monotonic()
             got = bus.receiver.collect(3, {6})
-            assert got.gone == {6}
-            assert time.monotonic() - start < 10.0
+            assert got.gone == {6} and got.timed_out == frozenset()
+            assert _ended_early(start)
         finally:
             if process.is_alive():
                 os.kill(process.pid, signal.SIGKILL)
