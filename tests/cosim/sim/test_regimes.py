@@ -21,7 +21,7 @@ from cosim.sim.runner import run
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
 FRAMES = 4
-# Seed 1, 40 s in: three vehicles queue ahead of and beside the ego, inside the tiny
+# Seed 1, 40 s in: three vehicles ahead of, beside and behind the ego lie inside the tiny
 # model's 12.8 m square in every one of the first four frames.
 SCENE = {"seed": 1, "traffic.warmup": "40s", "lidar.beams": 8, "evaluation.range": "12.8m",
          "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
