@@ -584,7 +584,8 @@ class Bus:
 
     ``connect`` empty: the run hosts the hub (a router for client agents, a listening
     peer for peer agents) on ``listen`` or on a fresh unix socket, and agents connect
-    to :attr:`endpoints` (where a port 0 in ``listen`` is the port the hub bound). ``connect`` set: the ego joins that router like any agent.
+    to :attr:`endpoints` (where a port 0 in ``listen`` is the port the hub bound).
+    ``connect`` set: the ego joins that router like any agent.
     In-process agents share one agent-side session, so their bytes cross a real Zenoh
     link to the ego exactly as a ``cosim agent`` process's would.
     """

@@ -116,7 +116,8 @@ def test_a_score_crossing_the_configured_threshold_changes_what_the_others_fuse(
     for net in (eqformer(score_threshold=0.4), eqformer(score_threshold=0.5, use_score_mask=False)):
         a, b = run(net, x, ref, valid, centres, above), run(net, x, ref, valid, centres, below)
         assert not a.blocked.any() and not b.blocked.any()
-        assert torch.equal(a.layer_codes, b.layer_codes) and torch.equal(a.layer_logits, b.layer_logits)
+        assert torch.equal(a.layer_codes, b.layer_codes)
+        assert torch.equal(a.layer_logits, b.layer_logits)
 
 
 def test_an_unconfident_query_gets_exactly_zero_weight_and_sees_only_itself():
@@ -148,7 +149,8 @@ def test_the_configured_proximity_decides_which_pairs_are_blocked():
         assert torch.equal(a.layer_codes[:, 0, :3], b.layer_codes[:, 0, :3]) == blocked
     net = eqformer(proximity_m=5.0, use_proximity_mask=False)
     a, b = run(net, x, ref, valid, centres, scores), run(net, y, ref, valid, centres, scores)
-    assert not a.blocked.any() and not torch.allclose(a.layer_codes[:, 0, :3], b.layer_codes[:, 0, :3])
+    assert not a.blocked.any()
+    assert not torch.allclose(a.layer_codes[:, 0, :3], b.layer_codes[:, 0, :3])
 
 
 def test_without_the_validity_mask_padded_content_reaches_real_queries():

@@ -69,7 +69,8 @@ def test_every_config_scouts_nothing_and_uses_only_given_endpoints():
 def test_only_a_listener_on_port_0_opens_the_admin_space_and_only_to_read_it():
     assert make_config("router", listen=[unique_socket_endpoint("cfgtest")]).get_json(
         "adminspace/enabled") == "false"
-    assert make_config("peer", connect=["tcp/127.0.0.1:0"]).get_json("adminspace/enabled") == "false"
+    connecting = make_config("peer", connect=["tcp/127.0.0.1:0"])
+    assert connecting.get_json("adminspace/enabled") == "false"
     cfg = make_config("router", listen=["tcp/127.0.0.1:7447", "tcp/127.0.0.1:0"])
     assert cfg.get_json("adminspace/enabled") == "true"
     assert cfg.get_json("adminspace/permissions/write") == "false"

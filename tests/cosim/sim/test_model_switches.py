@@ -26,7 +26,8 @@ def checkpoint(tmp_path_factory) -> dict:
     return {"model.checkpoint": str(path), "evaluation.range": "12.8m"}
 
 
-def message(centres: list[list[float]], scores: list[float], agent: int, width: int) -> QueryMessage:
+def message(centres: list[list[float]], scores: list[float], agent: int,
+            width: int) -> QueryMessage:
     g = torch.Generator().manual_seed(agent)
     return QueryMessage(queries=torch.randn(len(scores), width, generator=g),
                         centres=torch.tensor(centres), scores=torch.tensor(scores),
@@ -38,7 +39,8 @@ def pairs_blocked(overrides: dict) -> dict[str, bool]:
     exactly one mask blocks under the checkpoint's settings (theta 0.2, tau 10 m)."""
     model, _ = load_model(load_scenario(SCENARIO, overrides))
     width = model.config.width
-    ego = message([[0.0, 0.0, -1.0], [3.0, 0.0, -1.0], [11.0, 0.0, -1.0]], [0.9, 0.1, 0.9], 0, width)
+    ego = message([[0.0, 0.0, -1.0], [3.0, 0.0, -1.0], [11.0, 0.0, -1.0]], [0.9, 0.1, 0.9], 0,
+                  width)
     cav = message([[0.0, 2.0, -1.0]], [0.9], 1, width)   # its other slots are padding
     with torch.no_grad():
         fused = model.fuse(ego, [cav])

@@ -28,7 +28,8 @@ def close_figures():
 
 def curves(ax) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Every labelled line of ``ax``: label -> (x, y)."""
-    return {line.get_label(): (np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float))
+    return {line.get_label(): (np.asarray(line.get_xdata(), float),
+                               np.asarray(line.get_ydata(), float))
             for line in ax.get_lines() if not line.get_label().startswith("_")}
 
 
@@ -45,7 +46,8 @@ def links() -> pd.DataFrame:
             for slot in (1, 2):
                 sent = (mb + 0.01 * frame + 0.002 * slot) * 1e6
                 rows.append({"frame": frame, "method": method, "slot": slot, "fragments": 3,
-                             "bits_sent": sent, "bits_delivered": 0.5 * sent if slot == 2 else sent})
+                             "bits_sent": sent,
+                             "bits_delivered": 0.5 * sent if slot == 2 else sent})
         rows.append({"frame": frame, "method": "no_fusion", "slot": 1, "fragments": 0,
                      "bits_sent": 0.0, "bits_delivered": 0.0})
     return pd.DataFrame(rows)
@@ -53,12 +55,14 @@ def links() -> pd.DataFrame:
 
 def bev() -> dict:
     ego = pose(100.0, 50.0, 0.3)
-    return {"frame": 7, "gt_only_cav": 2, "agents": [ego, pose(120.0, 40.0, 1.0), pose(80.0, 70.0, -2.0)],
+    return {"frame": 7, "gt_only_cav": 2,
+            "agents": [ego, pose(120.0, 40.0, 1.0), pose(80.0, 70.0, -2.0)],
             "buildings": np.array([[110.0, 60.0, 5.0, 10.0, 8.0, 10.0, 0.2]]),
             "gt_boxes": np.array([[5.0, 2.0, -1.0, 4.5, 1.8, 1.6, 0.1],
                                   [-10.0, 8.0, -1.0, 4.5, 1.8, 1.6, 1.2],
                                   [20.0, -15.0, -1.0, 4.5, 1.8, 1.6, -0.4]]),
-            "detections": {"late": (np.array([[5.2, 2.1, -1.0, 4.4, 1.8, 1.6, 0.1]]), np.array([0.9])),
+            "detections": {"late": (np.array([[5.2, 2.1, -1.0, 4.4, 1.8, 1.6, 0.1]]),
+                                    np.array([0.9])),
                            "cocmt": (np.array([[5.1, 2.0, -1.0, 4.5, 1.8, 1.6, 0.1],
                                                [-9.8, 8.1, -1.0, 4.5, 1.8, 1.6, 1.2]]),
                                      np.array([0.9, 0.6]))}}
@@ -86,7 +90,8 @@ def test_ap_vs_bandwidth_draws_each_method_at_what_it_sent():
     assert len(axes) == 2
     for ax, key, name in zip(axes, (1, 2), ("AP@0.5", "AP@0.7")):
         assert ax.get_ylabel() == name and ax.get_ylim() == (0.0, 1.0)
-        assert ax.get_xlabel().startswith("bits sent per CAV message [Mb]") and ax.get_xscale() == "log"
+        assert ax.get_xlabel().startswith("bits sent per CAV message [Mb]")
+        assert ax.get_xscale() == "log"
         drawn = curves(ax)
         assert list(drawn) == [LABELS[m] for m in SENT]
         for method, values in SENT.items():
@@ -115,7 +120,8 @@ def test_bits_per_frame_draws_sent_and_delivered_per_sending_method_and_the_budg
     assert ax.get_ylim()[0] == 0.0
     drawn = curves(ax)
     assert sorted(drawn) == sorted(["budget", "late fusion: sent", "late fusion: delivered",
-                                    "CoCMT (per-fragment): sent", "CoCMT (per-fragment): delivered"])
+                                    "CoCMT (per-fragment): sent",
+                                    "CoCMT (per-fragment): delivered"])
     frames = np.arange(5)
     for method, mb in (("late", 0.012), ("cocmt", 0.28)):
         sent = mb + 0.01 * frames + 0.003           # the mean of slots 1 and 2
@@ -140,7 +146,7 @@ def test_bits_per_frame_without_links_draws_only_the_budget():
 def _polygons(ax, colour: str, *, filled: bool) -> list[np.ndarray]:
     return [p.get_xy()[:-1] for p in ax.patches
             if isinstance(p, Polygon) and p.get_fill() == filled
-            and np.allclose(p.get_edgecolor() if not filled else p.get_facecolor(), to_rgba(colour))]
+            and np.allclose(p.get_facecolor() if filled else p.get_edgecolor(), to_rgba(colour))]
 
 
 def _same_corners(drawn: list[np.ndarray], boxes: np.ndarray) -> None:
@@ -160,14 +166,16 @@ def test_bird_eye_draws_the_frame_in_the_egos_frame():
     _same_corners(_polygons(ax, "tab:red", filled=False), frame["detections"]["cocmt"][0])
     ego_inv = np.linalg.inv(frame["agents"][0])
     _same_corners(_polygons(ax, "0.85", filled=True), transform_boxes(frame["buildings"], ego_inv))
-    markers = [(line.get_marker(), line.get_xdata()[0], line.get_ydata()[0]) for line in ax.get_lines()]
+    markers = [(line.get_marker(), line.get_xdata()[0], line.get_ydata()[0])
+               for line in ax.get_lines()]
     assert [m for m, _, _ in markers] == ["*", "P", "P"]
     for (_, x, y), agent in zip(markers, frame["agents"]):
         np.testing.assert_allclose([x, y], (ego_inv @ agent)[:2, 3], atol=1e-9)
     (circle,) = [p for p in ax.patches if isinstance(p, Circle)]
     assert circle.get_radius() == 70.0 and tuple(circle.center) == (0.0, 0.0)
     (square,) = [p for p in ax.patches if type(p) is Rectangle]
-    assert (square.get_xy(), square.get_width(), square.get_height()) == ((-51.2, -51.2), 102.4, 102.4)
+    assert square.get_xy() == (-51.2, -51.2)
+    assert (square.get_width(), square.get_height()) == (102.4, 102.4)
     texts = [t.get_text() for t in ax.get_legend().get_texts()]
     assert texts == ["ground truth", "CoCMT (per-fragment)", "ego", "CAV", "70 m comm range",
                      "evaluation range", "building"]
@@ -219,12 +227,14 @@ def test_sweep_draws_one_ap_vs_bandwidth_curve_per_method_and_loss():
                 np.testing.assert_allclose(x, [0.1, 0.5, 2.0])
                 np.testing.assert_allclose(y, base + 0.1 * i + 0.05 * np.arange(3) - loss / 2)
         alphas = {line.get_label(): line.get_alpha() for line in ax.get_lines()}
-        assert alphas["late fusion, loss 0"] == 1.0 and alphas["late fusion, loss 0.2"] == pytest.approx(0.4)
+        assert alphas["late fusion, loss 0"] == 1.0
+        assert alphas["late fusion, loss 0.2"] == pytest.approx(0.4)
 
 
 def test_sweep_draws_one_ap_vs_loss_curve_per_method_and_budget():
     (ax,) = sweep_figures(sweep_points())["sweep_ap_vs_loss.png"].get_axes()
-    assert ax.get_xlabel() == "fragment loss probability (Bernoulli)" and ax.get_ylabel() == "AP@0.5"
+    assert ax.get_xlabel() == "fragment loss probability (Bernoulli)"
+    assert ax.get_ylabel() == "AP@0.5"
     drawn = curves(ax)
     assert len(drawn) == 9
     for i, method in enumerate(SENT):
