@@ -57,6 +57,10 @@ Environment = Literal["urban", "highway"]
 
 
 class Fate(enum.IntEnum):
+    """What became of one fragment. A fragment the channel drops never arrives, so it is
+    LOST even when its airtime ends past the deadline: LOST wins over LATE, and each
+    fragment counts once."""
+
     DELIVERED = 0
     LOST = 1          # the channel dropped it
     LATE = 2          # it arrived after the fusion deadline

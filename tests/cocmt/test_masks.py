@@ -70,3 +70,13 @@ def test_each_mask_switches_off():
     assert only_far.tolist() == [[[False, True], [True, False]]]
     assert not attention_mask(valid, centres, scores, tau_m=float("inf"), theta=None, use_validity=False).any()
     assert combine_masks(size=3, batch=2).shape == (2, 3, 3)
+
+
+def test_thresholds_at_their_exact_values():
+    # tau blocks only beyond it: a pair exactly tau apart (a 3-4-5 triangle) may attend
+    centres = torch.tensor([[[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]]])
+    assert not proximity_mask(centres, 5.0).any()
+    assert proximity_mask(centres, 4.999)[0, 0, 1] and proximity_mask(centres, 4.999)[0, 1, 0]
+    # theta needs a score above it: a score exactly theta is not confident
+    scores = torch.tensor([[0.25, 0.5]])
+    assert score_mask(scores, 0.25)[0, 0, 1] and not score_mask(scores, 0.2)[0, 0, 1]
