@@ -1,8 +1,28 @@
-"""Process trees of the sweep and agent tests: who is alive below a PID, and their sockets."""
+"""Fixtures of the end-to-end tests: a tiny real CoCMT, a private perception cache, and
+process trees (who is alive below a PID, and their sockets)."""
 
 from pathlib import Path
 
 import pytest
+import torch
+
+from cocmt.config import ModelConfig
+from cocmt.model import build_model
+
+
+@pytest.fixture(scope="module")
+def model():
+    """Untrained but real; residual co-heads, as the shipped weights, so the ego's own box
+    codes go through the perception cache."""
+    torch.manual_seed(0)
+    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
+                                        detection_threshold=0.0, cohead_residual=True), 0).eval()
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
 
 
 class ProcessTree:

@@ -9,11 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from cocmt.boxes import bev_iou, relative_pose, transform_boxes
-from cocmt.config import ModelConfig
-from cocmt.model import CoCMT, build_model
+from cocmt.model import CoCMT
 from cosim import wire
 from cosim.core.config import load_scenario
 from cosim.scene.perception import Perception
@@ -27,19 +25,6 @@ SCENE = {"seed": 1, "traffic.warmup": "40s", "lidar.beams": 8, "evaluation.range
          "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
          "channel.loss.probability": 0.5, "channel.deadline": "1s"}
 NOTHING = (np.zeros((0, 7)), np.zeros(0))
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
-                                        detection_threshold=0.0, cohead_residual=True), 0).eval()
-
-
-@pytest.fixture
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
-    return tmp_path / "cache"
 
 
 class PlacedDetections(CoCMT):

@@ -27,20 +27,6 @@ FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range"
         "channel.loss.probability": 0.2, "channel.deadline": "1s"}
 
 
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    # residual co-heads, as the shipped weights: the ego's own box codes go through the cache
-    return build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
-                                   detection_threshold=0.0, cohead_residual=True), 0).eval()
-
-
-@pytest.fixture
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
-    return tmp_path / "cache"
-
-
 def _run(model, out, **kw):
     scenario = load_scenario(SCENARIO, {**FAST, **kw.pop("overrides", {})})
     return run(scenario, out=out, model=model, checkpoint_hash="tiny", frames=4,
