@@ -18,6 +18,7 @@ import struct
 import numpy as np
 import pytest
 import xxhash
+from scipy.spatial.transform import Rotation
 
 from cosim import wire
 from cosim.core.errors import PacketError
@@ -128,13 +129,8 @@ FRAGMENT_IDS = {"message_id": 70_001, "agent_id": 203, "frame": 70_007}   # wrap
 
 
 def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    """Z-Y'-X'': Rz(yaw) Ry(pitch) Rx(roll)."""
-    cy, sy, cp, sp, cr, sr = (math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch),
-                              math.cos(roll), math.sin(roll))
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return rz @ ry @ rx
+    """Z-Y'-X'' (intrinsic): Rz(yaw) Ry(pitch) Rx(roll), from scipy, independent of the wire."""
+    return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
 
 
 def sender_pose() -> np.ndarray:
