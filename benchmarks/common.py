@@ -14,10 +14,10 @@ SCENARIO = ROOT / "scenarios" / "intersection.yaml"
 # Held-out test split (README: train 0-5, val 100, test 200-204): five egos' drives.
 TEST_SEEDS = (200, 201, 202, 203, 204)
 
-# An ideal link, so AP measures the model alone: no loss, the fastest 802.11p rate,
-# a deadline no message misses.
+# An ideal link, so AP measures the model alone: no loss, a collision-free schedule at
+# the fastest 802.11p rate, a deadline no message misses.
 IDEAL_CHANNEL = {"channel.loss.model": "none", "channel.medium.rate": "27Mbps",
-                 "channel.deadline": "10s"}
+                 "channel.medium.access": "scheduled", "channel.deadline": "10s"}
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:

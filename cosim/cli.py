@@ -89,11 +89,12 @@ def format_summary(summary: dict) -> str:
     lines = [f"{summary['scenario']}: {summary['frames']} frames, seed {summary['seed']}, "
              f"budget {summary['budget_bits'] / 1e6:g} Mb per CAV message",
              f"{'method':<13}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb sent':>9}{'Mb dlvd':>9}"
-             f"{'items':>7}{'loss':>7}{'late':>7}"]
+             f"{'items':>7}{'loss':>7}{'coll.':>7}{'late':>7}"]
     for name, m in summary["methods"].items():
         lines.append(f"{name:<13}{m['ap30']:>8.3f}{m['ap50']:>8.3f}{m['ap70']:>8.3f}"
                      f"{m['mb_sent_per_message']:>9.3f}{m['mb_delivered_per_message']:>9.3f}"
-                     f"{m['items_per_message']:>7.1f}{m['loss_share']:>7.1%}{m['late_share']:>7.1%}")
+                     f"{m['items_per_message']:>7.1f}{m['loss_share']:>7.1%}"
+                     f"{m['collision_share']:>7.1%}{m['late_share']:>7.1%}")
     return "\n".join(lines)
 
 
@@ -219,7 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = scenario_command("run", "run the co-simulation and score every method")
     p.add_argument("--bw", help="budget per CAV message: a size (0.5Mb, 64KB) or a rate "
                    "(5Mbps, divided by the frame rate); a negative one as --bw=-1Mb")
-    p.add_argument("--loss", type=float, help="Bernoulli fragment loss probability")
+    p.add_argument("--loss", type=float,
+                   help="Bernoulli fragment loss probability (collisions come on top)")
     p.add_argument("--latency", help="fixed latency on top of airtime, e.g. 20ms")
     p.add_argument("--frames", type=int)
     p.add_argument("--seed", type=int, default=None)

@@ -23,3 +23,6 @@ agents:
   area_radius: 400m
 evaluation:
   range: 51.2m
+channel:
+  physical:
+    environment: highway      # TR 37.885 highway path loss: LOS, or NLOSv behind vehicles

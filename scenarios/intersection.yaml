@@ -39,16 +39,16 @@ channel:
   deadline: 100ms             # fusion deadline after capture
   medium:
     rate: 6Mbps               # 802.11p, 10 MHz: 3, 4.5, 6, 9, 12, 18, 24 or 27 Mbps
-    frame_overhead: 40us
+    frame_overhead: 40us      # PLCP preamble + SIGNAL; data in whole 8 us OFDM symbols
     mac_header: 30B
-    scheduling: interleave    # senders take turns fragment by fragment
-    order: round_robin
+    access: edca              # broadcast CSMA/CA: AIFS, backoff, collisions (or scheduled)
+    access_category: AC_BE    # AIFSN 6, CWmin 15
   loss:
     model: physical           # none | bernoulli | gilbert_elliott | physical
     probability: 0.0          # bernoulli p, or gilbert_elliott mean loss
     burst_length: 4           # gilbert_elliott mean burst, fragments
   physical:
-    environment: urban
+    environment: urban        # TR 37.885 urban path loss (highway: the highway's)
     carrier_frequency: 5.9GHz
     tx_power: 23dBm
     noise_floor: -95dBm

@@ -26,3 +26,6 @@ agents:
   area_radius: 100m
 evaluation:
   range: 51.2m
+channel:
+  physical:
+    environment: urban        # TR 37.885 urban path loss, NLOS behind buildings

@@ -173,10 +173,15 @@ class MediumConfig:
     """The one 802.11p channel every CAV shares to reach the ego."""
 
     rate_bps: float = quantity("rate", 6e6, lo=3e6, hi=27e6)   # Veins' default MCS
-    frame_overhead_s: float = quantity("duration", 40e-6, lo=0.0, hi=1e-2)  # preamble, access
+    # PLCP preamble (32 us) + SIGNAL symbol (8 us) of a 10 MHz channel, before the data
+    frame_overhead_s: float = quantity("duration", 40e-6, lo=0.0, hi=1e-2)
     mac_header_bits: float = quantity("size", 240.0, lo=0.0, hi=8000.0)  # ~30 B MAC/LLC/GN
-    scheduling: Literal["interleave", "sequential"] = "interleave"  # fragment or message turns
-    order: Literal["round_robin", "sender_id"] = "round_robin"      # who sends first
+    # edca: 802.11p broadcast contention (AIFS, backoff, collisions); scheduled: an
+    # ideal collision-free schedule with no access delay, for measuring models alone
+    access: Literal["edca", "scheduled"] = "edca"
+    access_category: Literal["AC_VO", "AC_VI", "AC_BE", "AC_BK"] = "AC_BE"   # edca
+    scheduling: Literal["interleave", "sequential"] = "interleave"  # scheduled: turns by
+    order: Literal["round_robin", "sender_id"] = "round_robin"      # fragment or message
 
     def problem(self) -> tuple[str, str] | None:
         if not any(math.isclose(self.rate_bps, r) for r in DOT11P_RATES_BPS):
@@ -211,9 +216,10 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class PhysicalConfig:
-    """The link budget of the physical loss model (3GPP TR 37.885 + 802.11p PER)."""
+    """The link budget of the physical loss model (3GPP TR 37.885 + NIST 802.11p PER)."""
 
-    environment: Literal["urban", "highway"] = "urban"
+    # TR 37.885's urban or highway path loss; auto: highway on a highway network
+    environment: Literal["auto", "urban", "highway"] = "auto"
     carrier_frequency_hz: float = quantity("frequency", 5.9e9, lo=1e9, hi=1e11)  # ITS band
     tx_power_dbm: float = quantity("power", 23.0, lo=-30.0, hi=50.0)
     noise_floor_dbm: float = quantity("power", -95.0, lo=-130.0, hi=-50.0)  # 10 MHz, NF 9 dB
@@ -406,6 +412,14 @@ class Scenario:
     @property
     def dt_s(self) -> float:
         return 1.0 / self.frame_rate_hz
+
+    @property
+    def channel_environment(self) -> Literal["urban", "highway"]:
+        """The path-loss environment the channel uses: as stated, else by the network."""
+        stated = self.channel.physical.environment
+        if stated != "auto":
+            return stated
+        return "highway" if self.network.kind == "highway" else "urban"
 
     @property
     def content_hash(self) -> str:

@@ -138,7 +138,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
                             use_cache=use_cache,
                             stage1_slots=None if agents == "inline" else {0})
-    channel = build_channel(scenario.channel, seed)
+    channel = build_channel(scenario.channel, seed, scenario.channel_environment)
     thresholds = scenario.evaluation.iou_thresholds
     accumulators = {m.name: APAccumulator(thresholds) for m in methods}
     frame_rows, link_rows, timing_rows = [], [], []
@@ -246,6 +246,7 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
                      "items": n_items, "precision": precision,
                      "bits_sent": 8 * sum(map(len, fragments)), "fragments": len(fragments),
                      "lost": int((fate.fate == Fate.LOST).sum()) if fate else 0,
+                     "collided": int(fate.collided.sum()) if fate else 0,
                      "late": int((fate.fate == Fate.LATE).sum()) if fate else 0,
                      "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
                      "malformed": malformed.get(slot, 0), "items_held": held,
@@ -287,6 +288,7 @@ def _summary(scenario: Scenario, seed: int, budget: float, methods: list[Method]
             "items_per_message": float(messages["items"].mean()) if len(messages) else 0.0,
             "loss_share": float(mine.lost.sum() / sent) if sent else 0.0,
             "late_share": float(mine.late.sum() / sent) if sent else 0.0,
+            "collision_share": float(mine.collided.sum() / sent) if sent else 0.0,
             "queries_fused_per_frame":
                 float(frames[frames.method == m.name].queries_fused.mean()) if len(frames) else 0.0,
         }

@@ -1,5 +1,5 @@
-"""The channel model: medium timing, loss statistics, physics, common random numbers,
-and the ``channel:`` section of the scenario files."""
+"""The channel model: timing on the medium, loss statistics, collisions and capture,
+physics, common random numbers, and the ``channel:`` section of the scenario files."""
 
 from __future__ import annotations
 
@@ -11,13 +11,16 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from cosim.link import channel as ch
-from cosim.link.channel import (Bernoulli, Channel, Fate, GilbertElliott, Latency, Link, Medium,
-                           NoLoss, Offer, Physical, Scene)
+from cosim.link.channel import (Bernoulli, Channel, Fate, GilbertElliott, Latency, Link, NoLoss,
+                                Offer, OnAir, Physical)
+from cosim.link.medium import Medium, backoff_slots
+from cosim.link.propagation import Scene, link_condition
 from cosim.core.config import ChannelConfig, load_scenario, parse_override, to_dict
 from cosim.core.errors import ConfigError
 
 ORIGIN = np.array([0.0, 0.0, 1.9])
 NO_DELAY = Latency(0.0, 0.0)
+SCHEDULED = Medium(access="scheduled")      # back to back, no access delay, no collisions
 
 
 def offer(sender: int, bits, x: float = 50.0) -> Offer:
@@ -33,18 +36,20 @@ def send(chan: Channel, offers, frame: int = 0, scene=None, capture_s: float = 0
 
 
 def test_airtime_and_queueing_by_hand():
-    """Two senders, 6 Mbps, interleaved: A0, B0, A1 in turn, each after the one before."""
-    a = 40e-6 + (8000 + 240) / 6e6          # 1,000 B fragment: 1.413333 ms
-    b = 40e-6 + (4000 + 240) / 6e6          # 500 B fragment:   0.746667 ms
-    chan = Channel(seed=1, medium=Medium(6e6, order="sender_id"), latency=NO_DELAY,
-                   deadline_s=10.0)
+    """Two senders, 6 Mbps, scheduled and interleaved: A0, B0, A1 in turn, each after the
+    one before. A 1,000 B fragment + 30 B MAC header is 16 + 8,240 + 6 bits: 173 symbols;
+    500 B is 4,262 bits: 89 symbols."""
+    a = 40e-6 + 173 * 8e-6                  # 1.424 ms
+    b = 40e-6 + 89 * 8e-6                   # 0.752 ms
+    chan = Channel(seed=1, medium=Medium(6e6, access="scheduled", order="sender_id"),
+                   latency=NO_DELAY, deadline_s=10.0)
     out_a, out_b = send(chan, [offer(1, [8000, 8000]), offer(2, [4000])])
     prop = 50.0 / ch.SPEED_OF_LIGHT_MPS
     np.testing.assert_allclose(out_a.arrival_s, [a + prop, a + b + a + prop], rtol=0, atol=1e-12)
     np.testing.assert_allclose(out_b.arrival_s, [a + b + prop], rtol=0, atol=1e-12)
     # sequential turns: all of A, then B
-    seq = Channel(seed=1, medium=Medium(6e6, scheduling="sequential", order="sender_id"),
-                  latency=NO_DELAY, deadline_s=10.0)
+    seq = Channel(seed=1, medium=Medium(6e6, access="scheduled", scheduling="sequential",
+                                        order="sender_id"), latency=NO_DELAY, deadline_s=10.0)
     out_a, out_b = send(seq, [offer(1, [8000, 8000]), offer(2, [4000])])
     np.testing.assert_allclose(out_b.arrival_s, [2 * a + b + prop], rtol=0, atol=1e-12)
 
@@ -56,10 +61,10 @@ def test_round_robin_rotates_who_goes_first():
 
 
 def test_fragments_past_the_deadline_are_late():
-    # 50 fp32 fragments of 1,124 B at 6 Mbps: 1.5787 ms each; 20 ms fixed, no jitter
-    each = 40e-6 + (1124 * 8 + 240) / 6e6
+    # 50 fp32 fragments of 1,124 B at 6 Mbps: 193 symbols, 1.584 ms each; 20 ms fixed
+    each = 40e-6 + 193 * 8e-6
     room = 0.1 - 0.020 - 50 / ch.SPEED_OF_LIGHT_MPS        # 80 ms of air before the deadline
-    chan = Channel(seed=0, latency=Latency(0.020, 0.0), deadline_s=0.1)
+    chan = Channel(seed=0, medium=SCHEDULED, latency=Latency(0.020, 0.0), deadline_s=0.1)
     (alone,) = send(chan, [offer(1, [1124 * 8] * 50)])
     assert 50 * each < room and (alone.fate == Fate.DELIVERED).all()
     two = send(chan, [offer(1, [1124 * 8] * 50), offer(2, [1124 * 8] * 50)])
@@ -81,16 +86,21 @@ def test_load_grows_queueing():
 @settings(max_examples=60, deadline=None)
 @given(sizes=st.lists(st.lists(st.integers(0, 12_000), min_size=1, max_size=8), min_size=1,
                       max_size=4),
-       growth=st.data(), scheduling=st.sampled_from(["interleave", "sequential"]),
+       growth=st.data(),
+       access=st.sampled_from([("edca", "interleave"), ("scheduled", "interleave"),
+                               ("scheduled", "sequential")]),
        frame=st.integers(0, 10))
-def test_delay_never_falls_as_payload_grows(sizes, growth, scheduling, frame):
-    chan = Channel(seed=3, medium=Medium(scheduling=scheduling), latency=Latency(0.01, 0.005),
-                   deadline_s=10.0)
+def test_delay_never_falls_as_payload_grows(sizes, growth, access, frame):
+    chan = Channel(seed=3, medium=Medium(access=access[0], scheduling=access[1]),
+                   latency=Latency(0.01, 0.005), deadline_s=10.0)
     bigger = [[b + growth.draw(st.integers(0, 5000)) for b in bits] for bits in sizes]
     base = send(chan, [offer(i, bits) for i, bits in enumerate(sizes)], frame)
     grown = send(chan, [offer(i, bits) for i, bits in enumerate(bigger)], frame)
     for small, large in zip(base, grown):
-        assert (large.arrival_s >= small.arrival_s).all()
+        # who collides on EDCA is the backoffs' doing, not the frames' lengths
+        lost = np.isnan(small.arrival_s)
+        assert np.isnan(large.arrival_s).tolist() == lost.tolist()
+        assert (large.arrival_s[~lost] >= small.arrival_s[~lost]).all()
 
 
 # ---------------------------------------------------------------- loss statistics
@@ -141,7 +151,9 @@ def test_no_loss_loses_nothing():
 
 @pytest.mark.parametrize("loss", [Bernoulli(0.3), GilbertElliott.from_loss(0.3, 3.0)])
 def test_same_pattern_for_same_count_and_a_prefix_for_fewer(loss):
-    chan = Channel(seed=9, loss=loss, latency=NO_DELAY, deadline_s=10.0)
+    """The link errors' draws; the scheduled medium keeps collisions out of the picture
+    (on EDCA a sender's collisions do depend on the others, as contention does)."""
+    chan = Channel(seed=9, medium=SCHEDULED, loss=loss, latency=NO_DELAY, deadline_s=10.0)
     big = send(chan, [offer(1, [9000] * 40), offer(2, [9000] * 40)], frame=5)
     small = send(chan, [offer(1, [2000] * 40), offer(2, [500] * 12)], frame=5)
     assert (big[0].fate == Fate.LOST).tolist() == (small[0].fate == Fate.LOST).tolist()
@@ -151,6 +163,57 @@ def test_same_pattern_for_same_count_and_a_prefix_for_fewer(loss):
     assert other.tolist() != big[0].fate.tolist()
     alone = send(chan, [offer(1, [9000] * 40)], frame=5)[0].fate  # other senders do not matter
     assert (alone == Fate.LOST).tolist() == (big[0].fate == Fate.LOST).tolist()
+
+
+# ---------------------------------------------------------------- collisions and capture
+
+
+def colliding_frame(seed: int, a: int, b: int) -> int:
+    """The first frame in which senders a and b draw the same first backoff (AC_BE)."""
+    return next(f for f in range(1000)
+                if backoff_slots(seed, f, a, 1, 15)[0] == backoff_slots(seed, f, b, 1, 15)[0])
+
+
+@pytest.mark.parametrize("loss", [NoLoss(), Bernoulli(0.0), Physical(shadowing=False)])
+def test_two_senders_whose_backoffs_collide_lose_both_frames(loss):
+    """Equal power from 50 m either side: SINR ~ 0 dB, and a 1,398 B frame needs 7 dB;
+    the models without a power budget lose every frame of a collision."""
+    frame = colliding_frame(13, 1, 2)
+    chan = Channel(seed=13, loss=loss, latency=NO_DELAY, deadline_s=1.0)
+    one, two = send(chan, [offer(1, [1398 * 8]), offer(2, [1398 * 8], x=-50.0)], frame=frame)
+    assert one.collided.tolist() == two.collided.tolist() == [True]
+    assert one.fate.tolist() == two.fate.tolist() == [Fate.LOST]
+    assert one.error_rate == pytest.approx(1.0) and two.error_rate == pytest.approx(1.0)
+    # the same frames a frame later, with backoffs that differ, both arrive
+    later = next(f for f in range(frame + 1, 1000)
+                 if backoff_slots(13, f, 1, 1, 15)[0] != backoff_slots(13, f, 2, 1, 15)[0])
+    for out in send(chan, [offer(1, [1398 * 8]), offer(2, [1398 * 8], x=-50.0)], frame=later):
+        assert out.fate.tolist() == [Fate.DELIVERED] and out.collided.tolist() == [False]
+
+
+def test_the_stronger_frame_of_a_collision_can_survive_capture():
+    """10 m against 300 m (urban LOS): the near frame's SINR is 24.7 dB over the far
+    one's power, the far frame's -24.7 dB: the near one is decoded, the far one lost."""
+    frame = colliding_frame(13, 1, 2)
+    phy = Physical(shadowing=False)
+    chan = Channel(seed=13, loss=phy, latency=NO_DELAY, deadline_s=1.0)
+    near, far = send(chan, [offer(1, [1398 * 8], x=10.0), offer(2, [1398 * 8], x=300.0)],
+                     frame=frame)
+    assert near.collided.tolist() == far.collided.tolist() == [True]
+    assert near.fate.tolist() == [Fate.DELIVERED] and far.fate.tolist() == [Fate.LOST]
+    gap = phy.rx_power_dbm(near.link) - phy.rx_power_dbm(far.link)
+    assert gap == pytest.approx(16.7 * math.log10(30.0))
+    assert near.error_rate < 1e-9 and far.error_rate == pytest.approx(1.0)
+
+
+def test_interference_enters_the_sinr_as_added_power():
+    phy = Physical(shadowing=False)
+    lk = Link(100.0, "LOS", 1.9, 1.9, 0.0, 0.0, 0.0)
+    noise_mw = 10 ** (-95 / 10)
+    assert float(phy.sinr_db(lk, np.array([0.0]))[0]) == pytest.approx(phy.snr_db(lk))
+    # an interferer as strong as the noise halves the SINR: -3.01 dB
+    assert float(phy.sinr_db(lk, np.array([noise_mw]))[0]) == pytest.approx(
+        phy.snr_db(lk) - 10 * math.log10(2))
 
 
 def test_duplicate_senders_are_refused():
@@ -165,25 +228,16 @@ def link(d: float, condition="LOS", blocker=0.0, shadow=0.0, block=0.0) -> Link:
     return Link(d, condition, 1.9, 1.9, blocker, shadow, block)
 
 
-def test_path_loss_matches_the_3gpp_formula():
-    assert float(ch.path_loss_db(70.0, "LOS")) == pytest.approx(
-        38.77 + 16.7 * math.log10(70) + 18.2 * math.log10(5.9))
-    assert float(ch.path_loss_db(100.0, "NLOS")) == pytest.approx(
-        36.85 + 30 * 2 + 18.9 * math.log10(5.9))
-    assert float(ch.path_loss_db(100.0, "LOS", "highway")) == pytest.approx(
-        32.4 + 40 + 20 * math.log10(5.9))
-
-
-def test_per_table_points_and_log_interpolation():
-    np.testing.assert_allclose(ch.per_from_snr(ch.PER_TABLE_SNR_DB), ch.PER_TABLE)
-    assert ch.per_from_snr(12.5) == pytest.approx(math.sqrt(0.4 * 1.5e-2))
-    assert ch.per_from_snr(-10) == 1.0 and ch.per_from_snr(60) == pytest.approx(1e-3)
+def per(model: Physical, link: Link, payload_bytes: int = 1398, rate_bps: float = 6e6) -> float:
+    """One fragment's PER on ``link``, alone on the air."""
+    air = OnAir(np.array([payload_bytes * 8 + 240.0]), rate_bps, np.zeros(1))
+    return float(model.error_rates(link, air)[0])
 
 
 def test_per_rises_with_distance():
     phy = Physical(shadowing=False)
     for condition in ("LOS", "NLOSv", "NLOS"):
-        pers = [phy.error_rate(link(d, condition, blocker=3.0)) for d in np.linspace(5, 1500, 300)]
+        pers = [per(phy, link(d, condition, blocker=3.0)) for d in np.linspace(5, 1500, 300)]
         assert (np.diff(pers) >= 0).all()
         assert pers[-1] > pers[0]
 
@@ -191,49 +245,22 @@ def test_per_rises_with_distance():
 def test_per_rises_with_blockage():
     phy = Physical(shadowing=False)
     for d in (30.0, 70.0, 150.0, 300.0):
-        los = phy.error_rate(link(d))
-        car = phy.error_rate(link(d, "NLOSv", blocker=1.6))   # antennas above a car: 0 dB
-        truck = phy.error_rate(link(d, "NLOSv", blocker=3.0))
-        building = phy.error_rate(link(d, "NLOS"))
+        los = per(phy, link(d))
+        car = per(phy, link(d, "NLOSv", blocker=1.6))   # antennas above a car: 0 dB
+        truck = per(phy, link(d, "NLOSv", blocker=3.0))
+        building = per(phy, link(d, "NLOS"))
         assert los == car <= truck <= building
-    assert phy.error_rate(link(300.0, "NLOSv", 3.0)) > phy.error_rate(link(300.0))
-    assert phy.error_rate(link(70.0, "NLOS")) > 50 * phy.error_rate(link(70.0))
-
-
-def test_blockage_loss_by_antenna_height():
-    assert ch.blockage_db(50, 2.0, 2.0, 1.6, 0.0) == 0.0
-    assert ch.blockage_db(50, 1.5, 1.5, 3.0, 0.0) == 9.0          # both below: mu 9 dB
-    assert ch.blockage_db(50, 3.5, 1.5, 3.0, 1.0) == 5.0 + 4.0     # one below: mu 5, sigma 4
-    assert ch.blockage_db(50, 1.5, 1.5, 3.0, -5.0) == 0.0          # clipped at 0
-    assert ch.blockage_db(1000, 1.5, 1.5, 3.0, 0.0) == pytest.approx(9 + 15 * 3 - 41)
+    # 300 m at 27 Mbps (64-QAM 3/4): LOS 23.8 dB in the waterfall, a truck's 9 dB beyond it
+    assert per(phy, link(300.0, "NLOSv", 3.0), rate_bps=27e6) > 10 * per(phy, link(300.0),
+                                                                          rate_bps=27e6) > 0
+    # 70 m urban: LOS at 33.7 dB loses nothing; behind a building 11.2 dB is 4 dB above
+    # the waterfall, and a fade of one shadowing sigma (4 dB) puts it there
+    assert per(phy, link(70.0)) < per(phy, link(70.0, "NLOS")) < 1e-9
+    assert 0.01 < per(Physical(), link(70.0, "NLOS", shadow=1.0)) < 0.5
 
 
 def box(x, y, z, l, w, h, yaw=0.0):
     return np.array([[x, y, z, l, w, h, yaw]], dtype=float)
-
-
-def test_segment_against_oriented_boxes():
-    a, b = np.array([0.0, 0.0, 1.0]), np.array([10.0, 0.0, 1.0])
-    assert ch.segment_hits_boxes(a, b, box(5, 0, 1, 1, 1, 2))[0]
-    assert not ch.segment_hits_boxes(a, b, box(5, 3, 1, 1, 1, 2))[0]          # beside
-    assert not ch.segment_hits_boxes(a, b, box(5, 0, 0.25, 1, 1, 0.5))[0]     # below the line
-    assert not ch.segment_hits_boxes(a, b, box(12, 0, 1, 1, 1, 2))[0]         # beyond the end
-    # a long thin box 1.2 m beside the line: missed when aligned, hit when turned across
-    assert not ch.segment_hits_boxes(a, b, box(5, 1.2, 1, 4, 0.5, 2, 0.0))[0]
-    assert ch.segment_hits_boxes(a, b, box(5, 1.2, 1, 4, 0.5, 2, math.pi / 2))[0]
-    assert ch.segment_hits_boxes(a, a + [0, 0, 0], box(0, 0, 1, 1, 1, 1))[0]  # a point inside
-    assert ch.segment_hits_boxes(a, b, np.zeros((0, 7))).shape == (0,)
-
-
-@settings(max_examples=100, deadline=None)
-@given(t=st.floats(0.05, 0.95), yaw=st.floats(-math.pi, math.pi),
-       ends=st.lists(st.floats(-50, 50), min_size=4, max_size=4))
-def test_a_box_around_a_point_of_the_segment_is_hit(t, yaw, ends):
-    a = np.array([ends[0], ends[1], 1.0])
-    b = np.array([ends[2], ends[3], 2.0])
-    p = a + t * (b - a)
-    assert ch.segment_hits_boxes(a, b, box(*p, 0.2, 0.2, 0.2, yaw))[0]
-    assert ch.segment_hits_boxes(b, a, box(*p, 0.2, 0.2, 0.2, yaw))[0]
 
 
 def test_scene_geometry_decides_the_link_condition():
@@ -242,17 +269,19 @@ def test_scene_geometry_decides_the_link_condition():
     building = box(30, 0, 7.5, 20, 20, 15)
     car = box(30, 0, 0.75, 4.5, 1.8, 1.5)
     empty = np.zeros((0, 7))
-    assert ch.link_condition(tx, rx, Scene(empty, truck)) == ("NLOSv", 3.0)
-    assert ch.link_condition(tx, rx, Scene(building, truck))[0] == "NLOS"
-    assert ch.link_condition(tx, rx, Scene(empty, truck), exclude=[0]) == ("LOS", 0.0)
+    assert link_condition(tx, rx, Scene(empty, truck)) == ("NLOSv", 3.0)
+    assert link_condition(tx, rx, Scene(building, truck))[0] == "NLOS"
+    assert link_condition(tx, rx, Scene(empty, truck), exclude=[0]) == ("LOS", 0.0)
     phy = Physical(shadowing=False)
     chan = Channel(seed=0, loss=phy, latency=NO_DELAY, deadline_s=1.0)
-    per = {name: chan.transmit(frame=0, capture_s=0.0, receiver=0, receiver_position_m=rx,
-                               offers=[Offer(1, tx, np.array([8000]))],
-                               scene=Scene(b, v))[0].error_rate
-           for name, b, v in (("los", empty, car), ("truck", empty, truck),
-                              ("building", building, empty))}
-    assert per["los"] < per["truck"] < per["building"]
+    links = {name: chan.transmit(frame=0, capture_s=0.0, receiver=0, receiver_position_m=rx,
+                                 offers=[Offer(1, tx, np.array([8000]))],
+                                 scene=Scene(b, v))[0].link
+             for name, b, v in (("los", empty, car), ("truck", empty, truck),
+                                ("building", building, empty))}
+    assert [links[n].condition for n in ("los", "truck", "building")] == ["LOS", "NLOSv", "NLOS"]
+    snr = {name: phy.snr_db(lk) for name, lk in links.items()}
+    assert snr["los"] > snr["truck"] > snr["building"]
 
 
 def test_without_geometry_the_los_probability_decides():
@@ -263,9 +292,9 @@ def test_without_geometry_the_los_probability_decides():
 
 
 def test_jitter_mean_is_the_configured_mean():
-    chan = Channel(seed=5, latency=Latency(0.01, 0.02), deadline_s=10.0)
+    chan = Channel(seed=5, medium=SCHEDULED, latency=Latency(0.01, 0.02), deadline_s=10.0)
     delays = [send(chan, [offer(1, [0], x=0.0)], frame=f)[0].arrival_s[0] for f in range(4000)]
-    excess = np.array(delays) - 0.01 - (40e-6 + 240 / 6e6)
+    excess = np.array(delays) - 0.01 - float(SCHEDULED.airtime_s(0.0))
     assert excess.min() >= 0
     assert abs(excess.mean() - 0.02) < 4 * 0.02 / math.sqrt(2) / math.sqrt(4000)
 
@@ -277,14 +306,35 @@ def test_intersection_names_the_defaults():
     scenario = load_scenario("scenarios/intersection.yaml")
     # equal up to decimal parsing ("40us" is 3.9999999999999996e-05 s)
     got, want = flat(scenario.channel), flat(ChannelConfig())
+    assert want["physical.environment"] == "auto" and got["physical.environment"] == "urban"
+    want["physical.environment"] = "urban"                # stated, as every scenario does
     assert got.keys() == want.keys()
     for key, value in want.items():
         assert got[key] == (pytest.approx(value, rel=1e-12) if isinstance(value, float)
                             else value), key
     assert scenario.channel.medium.rate_bps == 6e6 and scenario.channel.deadline_s == 0.1
     assert scenario.channel.codec.mtu_bytes == 1398
-    built = ch.build_channel(scenario.channel, scenario.seed)
+    built = ch.build_channel(scenario.channel, scenario.seed, scenario.channel_environment)
     assert isinstance(built.loss, Physical) and built.medium.mac_header_bits == 240
+    assert built.medium.access == "edca" and built.medium.aifs_s == pytest.approx(110e-6)
+    assert built.loss.environment == built.environment == "urban"
+
+
+@pytest.mark.parametrize("path, environment", [
+    ("scenarios/intersection.yaml", "urban"), ("scenarios/urban_grid.yaml", "urban"),
+    ("scenarios/highway.yaml", "highway")])
+def test_each_scenario_states_its_channel_environment(path, environment):
+    scenario = load_scenario(path)
+    assert scenario.channel.physical.environment == environment == scenario.channel_environment
+    built = ch.build_channel(scenario.channel, 0, scenario.channel_environment)
+    assert built.loss.environment == built.environment == environment
+
+
+def test_an_unstated_environment_follows_the_network():
+    highway = load_scenario("scenarios/highway.yaml", {"channel.physical.environment": "auto"})
+    assert highway.channel_environment == "highway"
+    city = load_scenario("scenarios/intersection.yaml", {"channel.physical.environment": "auto"})
+    assert city.channel_environment == "urban"
 
 
 def flat(cfg) -> dict:
@@ -308,13 +358,13 @@ def overridden(*pairs: str) -> ChannelConfig:
 def test_overrides_select_each_loss_model():
     ge = overridden("channel.loss.model=gilbert_elliott", "channel.loss.probability=0.1",
                     "channel.loss.burst_length=4")
-    model = ch.build_channel(ge, 0).loss
+    model = ch.build_channel(ge, 0, "urban").loss
     assert isinstance(model, GilbertElliott) and model.r == 0.25
     explicit = overridden("channel.loss.model=gilbert_elliott", "channel.loss.p_good_bad=0.05",
                           "channel.loss.p_bad_good=0.5")
-    assert ch.build_channel(explicit, 0).loss == GilbertElliott(0.05, 0.5)
+    assert ch.build_channel(explicit, 0, "urban").loss == GilbertElliott(0.05, 0.5)
     bern = overridden("channel.loss.model=bernoulli", "channel.loss.probability=0.2")
-    assert ch.build_channel(bern, 0).loss == Bernoulli(0.2)
+    assert ch.build_channel(bern, 0, "urban").loss == Bernoulli(0.2)
     fast = overridden("channel.medium.rate=27Mbps", "channel.latency.fixed=2ms")
     assert fast.medium.rate_bps == 27e6 and fast.latency.fixed_s == pytest.approx(0.002)
 
@@ -333,6 +383,9 @@ def test_overrides_select_each_loss_model():
     ("channel.codec.precisions=[]", "channel.codec.precisions"),
     ("channel.codec.layout=zip", "channel.codec.layout"),
     ("channel.medium.rates=6Mbps", "channel.medium.rates"),
+    ("channel.medium.access=tdma", "channel.medium.access"),
+    ("channel.medium.access_category=AC_XX", "channel.medium.access_category"),
+    ("channel.physical.environment=rural", "channel.physical.environment"),
 ])
 def test_bad_channel_values_name_their_key(pair, path):
     with pytest.raises(ConfigError) as info:
@@ -345,42 +398,6 @@ def test_gilbert_elliott_needs_a_reachable_mean_loss():
         overridden("channel.loss.model=gilbert_elliott", "channel.loss.probability=0.9",
                    "channel.loss.burst_length=2")
     assert info.value.path == "channel.loss.burst_length"
-
-
-@settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**16), segments=st.integers(1, 6))
-def test_batched_segment_test_equals_one_at_a_time(seed, segments):
-    rng = np.random.default_rng(seed)
-    starts = rng.uniform(-30, 30, (segments, 3))
-    ends = rng.uniform(-30, 30, (segments, 3))
-    boxes = np.column_stack([rng.uniform(-30, 30, (20, 3)), rng.uniform(0.5, 10, (20, 3)),
-                             rng.uniform(-np.pi, np.pi, 20)])
-    batched = ch.segment_hits_boxes(starts, ends, boxes)
-    assert batched.shape == (segments, 20)
-    for s in range(segments):
-        np.testing.assert_array_equal(batched[s], ch.segment_hits_boxes(starts[s], ends[s], boxes))
-        # an independent reference: points along the segment found inside a box mean a hit
-        points = starts[s] + np.linspace(0, 1, 2001)[:, None] * (ends[s] - starts[s])
-        d = points[:, None, :] - boxes[None, :, :3]                       # (P, N, 3)
-        c, sn = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-        local = np.stack([c * d[..., 0] + sn * d[..., 1], c * d[..., 1] - sn * d[..., 0],
-                          d[..., 2]], axis=-1)
-        inside = (np.abs(local) <= boxes[:, 3:6] / 2).all(axis=-1).any(axis=0)
-        assert not (inside & ~batched[s]).any()
-
-
-def test_shadowing_is_a_spatially_correlated_standard_normal():
-    """Over many links: unit variance, the same value in place, exp(-d / 10 m) correlation
-    when both ends move d, and the same fade in both directions of a link."""
-    a, b = np.array([3.0, 4.0, 1.9]), np.array([60.0, -20.0, 1.9])
-    links = range(3000)
-    at = np.array([ch.shadow_z(7, i, 10_000, a, b, 10.0) for i in links])
-    assert abs(at.mean()) < 4 / math.sqrt(3000) and abs(at.var() - 1) < 0.12
-    assert ch.shadow_z(7, 5, 9, a, b, 10.0) == ch.shadow_z(7, 9, 5, b, a, 10.0)
-    for d in (2.0, 10.0, 30.0):
-        shift = np.array([d, 0.0, 0.0])
-        moved = np.array([ch.shadow_z(7, i, 10_000, a + shift, b + shift, 10.0) for i in links])
-        assert abs(np.corrcoef(at, moved)[0, 1] - math.exp(-d / 10.0)) < 0.07
 
 
 def test_shadowing_follows_the_vehicles_not_the_frame():
@@ -398,14 +415,14 @@ def test_shadowing_follows_the_vehicles_not_the_frame():
 def test_the_deadline_counts_from_the_frames_capture_time(capture_s):
     """40 fragments of 1,000 B at 6 Mbps, 20 ms fixed latency, 50 ms deadline: the first
     21 land within 30 ms of air after the stack delay, whenever the frame was captured."""
-    each = 40e-6 + (8000 + 240) / 6e6                     # 1.413333 ms per fragment
+    each = 40e-6 + 173 * 8e-6                             # 1.424 ms per fragment
     prop = 50.0 / ch.SPEED_OF_LIGHT_MPS
-    chan = Channel(seed=0, medium=Medium(6e6), latency=Latency(0.020, 0.0), deadline_s=0.05)
+    chan = Channel(seed=0, medium=SCHEDULED, latency=Latency(0.020, 0.0), deadline_s=0.05)
     (out,) = send(chan, [offer(1, [8000] * 40)], capture_s=capture_s)
     np.testing.assert_allclose(out.arrival_s, capture_s + 0.020 + prop + each * np.arange(1, 41),
                                rtol=0, atol=1e-9)
     on_time = int((0.05 - 0.020 - prop) // each)
-    assert on_time == 21                                  # 29.68 ms of air in, 31.09 ms out
+    assert on_time == 21                                  # 29.90 ms of air in, 31.33 ms out
     assert out.fate.tolist() == [Fate.DELIVERED] * on_time + [Fate.LATE] * (40 - on_time)
 
 

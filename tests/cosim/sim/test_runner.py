@@ -61,7 +61,9 @@ def test_bytes_cross_zenoh_and_ap_is_scored(model, cache, tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(300)
 def test_per_fragment_keeps_more_queries_than_whole_message_under_loss(model, cache, tmp_path):
-    links = _run(model, tmp_path / "a", overrides={"channel.loss.probability": 0.5}).links
+    # fragment loss alone: the scheduled medium has no collisions to add to it
+    links = _run(model, tmp_path / "a", overrides={"channel.loss.probability": 0.5,
+                                                   "channel.medium.access": "scheduled"}).links
     held = links.groupby("method").items_held.sum()
     sent = links.groupby("method")["items"].sum()
     frags = links[links.method == "cocmt_whole"].fragments

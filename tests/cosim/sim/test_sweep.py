@@ -43,7 +43,11 @@ def test_sweep_runs_every_point_once_and_resumes(setup):
     assert len(results) == 4 * 4  # 4 points x 4 methods
     cocmt = results[results.method == "cocmt"].set_index(["budget_bits", "loss"])
     assert cocmt.loc[(0.1e6, 0.0), "mb_sent_per_message"] > cocmt.loc[(0.02e6, 0.0), "mb_sent_per_message"]
-    assert cocmt.loc[(0.1e6, 0.5), "loss_share"] > 0.2 and cocmt.loc[(0.1e6, 0.0), "loss_share"] == 0
+    # --loss is the links' Bernoulli errors; the EDCA medium's collisions come on top, so
+    # at 0 every lost fragment is one that collided
+    clean = cocmt.loc[(0.1e6, 0.0)]
+    assert cocmt.loc[(0.1e6, 0.5), "loss_share"] > 0.2 + clean.loss_share
+    assert clean.loss_share == clean.collision_share < 0.5
     for name in ("sweep_ap_vs_bandwidth_ap50.png", "sweep_ap_vs_loss.png"):
         assert (out / name).stat().st_size > 0
     # A sweep that was stopped: drop one finished point from the table, run again.
