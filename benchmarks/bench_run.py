@@ -1,11 +1,13 @@
 """Wall time per frame by stage for the intersection (ego + 4 CAVs), the real-time
-factor, and the speed-up of a re-run at another budget from the perception cache.
+factor, the speed-up of a re-run from the perception cache, and what the budget
+ladder (AP against bandwidth from one run) costs against a single budget.
 
     .venv/bin/python benchmarks/bench_run.py [--frames 50]
 
-The first run starts from an empty cache (SUMO, LiDAR and stage 1 all run); the
-second, at another budget and loss rate, reads stage-1 outputs back. Both in one
-process, one after the other, so the ratio is measured under the same load.
+Four runs in one process, one after the other, so every ratio is measured under the
+same load: a single budget from an empty cache (SUMO, LiDAR and stage 1 all run), the
+default ladder of five budgets from another empty cache, then both again at another
+budget and loss rate, reading stage-1 outputs back.
 """
 
 from __future__ import annotations
@@ -31,29 +33,37 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        os.environ["COSIM_CACHE"] = str(Path(tmp) / "cache")
-        walls = {}
-        tables = {}
+        walls, tables = {}, {}
         for label, bw, loss in (("cold", 0.5e6, 0.0), ("cached", 0.2e6, 0.1)):
-            overrides = {"channel.loss.model": "bernoulli", "channel.loss.probability": loss}
-            scenario = load_scenario(SCENARIO, overrides)
-            t0 = time.perf_counter()
-            result = run(scenario, out=Path(tmp) / label, budget_bits=bw, frames=args.frames)
-            walls[label] = time.perf_counter() - t0
-            tables[label] = result.timings
-        frames = len(tables["cold"])
-    print(f"intersection, {frames} frames, ego + up to 4 CAVs, {args.threads} torch threads")
-    print(f"{'stage':<10}{'cold ms/frame':>15}{'cached ms/frame':>17}")
+            for ladder in ((1.0,), None):
+                kind = "single" if ladder else "ladder"
+                name = f"{label} {kind}"
+                os.environ["COSIM_CACHE"] = str(Path(tmp) / f"cache-{kind}")
+                overrides = {"channel.loss.model": "bernoulli", "channel.loss.probability": loss}
+                if ladder:
+                    overrides["run.ladder"] = list(ladder)
+                scenario = load_scenario(SCENARIO, overrides)
+                t0 = time.perf_counter()
+                result = run(scenario, out=Path(tmp) / name.replace(" ", "-"), budget_bits=bw,
+                             frames=args.frames)
+                walls[name] = time.perf_counter() - t0
+                tables[name] = result.timings
+        frames = len(tables["cold single"])
+    budgets = len(scenario.run.ladder)
+    print(f"intersection, {frames} frames, ego + up to 4 CAVs, {args.threads} torch threads; "
+          f"ladder of {budgets} budgets")
+    print(f"{'stage':<10}" + "".join(f"{n + ' ms/frame':>23}" for n in walls))
     for stage in STAGES:
-        cold = tables["cold"][stage].mean() * 1e3
-        warm = tables["cached"][stage].mean() * 1e3
-        print(f"{stage[:-2]:<10}{cold:>15.1f}{warm:>17.1f}")
+        print(f"{stage[:-2]:<10}" + "".join(f"{t[stage].mean() * 1e3:>23.1f}"
+                                             for t in tables.values()))
     sim_s = frames * 0.1
-    print(f"{'wall total':<10}{walls['cold'] / frames * 1e3:>15.1f}{walls['cached'] / frames * 1e3:>17.1f}")
-    print(f"real-time factor (sim s / wall s): cold {sim_s / walls['cold']:.2f}, "
-          f"cached {sim_s / walls['cached']:.2f}")
-    print(f"cached re-run speed-up: {walls['cold'] / walls['cached']:.1f}x")
-
+    print(f"{'wall total':<10}" + "".join(f"{w / frames * 1e3:>23.1f}" for w in walls.values()))
+    print("real-time factor (sim s / wall s): " + ", ".join(
+        f"{n} {sim_s / w:.2f}" for n, w in walls.items()))
+    print(f"cached re-run speed-up (single budget): "
+          f"{walls['cold single'] / walls['cached single']:.1f}x")
+    print(f"ladder / single wall time: cold {walls['cold ladder'] / walls['cold single']:.2f}x, "
+          f"cached {walls['cached ladder'] / walls['cached single']:.2f}x")
 
 if __name__ == "__main__":
     main()

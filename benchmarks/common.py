@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -36,6 +37,8 @@ def run_seeds(scenario: Scenario, seeds: tuple[int, ...], frames: int, *,
     The pooled AP comes from every seed's frames matched together, as one test set;
     the per-message figures are means over the seeds weighted by their frames.
     """
+    # one budget per run: these tables are AP at a message size, not a ladder
+    scenario = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, ladder=(1.0,)))
     pooled: dict[str, APAccumulator] = {}
     per_seed: dict[int, dict] = {}
     for seed in seeds:

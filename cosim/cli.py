@@ -67,6 +67,8 @@ def _run_overrides(args: argparse.Namespace) -> dict:
         overrides["run.budget"] = args.bw
     if args.frames is not None:
         overrides["run.frames"] = args.frames
+    if args.no_ladder:
+        overrides["run.ladder"] = [1.0]
     return overrides
 
 
@@ -95,6 +97,14 @@ def format_summary(summary: dict) -> str:
                      f"{m['mb_sent_per_message']:>9.3f}{m['mb_delivered_per_message']:>9.3f}"
                      f"{m['items_per_message']:>7.1f}{m['loss_share']:>7.1%}"
                      f"{m['collision_share']:>7.1%}{m['late_share']:>7.1%}")
+    ladder = summary.get("ladder", [])
+    if len(ladder) > 1:
+        names = list(ladder[-1]["methods"])
+        lines.append(f"AP@0.7 by budget (the ladder):\n{'Mb':>9}" +
+                     "".join(f"{n:>13}" for n in names))
+        for point in ladder:
+            lines.append(f"{point['budget_bits'] / 1e6:>9.4g}" + "".join(
+                f"{point['methods'][n]['ap70']:>13.3f}" for n in names))
     return "\n".join(lines)
 
 
@@ -108,6 +118,8 @@ def _agent(args: argparse.Namespace) -> int:
         overrides["run.budget"] = args.bw
     if args.frames is not None:
         overrides["run.frames"] = args.frames
+    if args.no_ladder:
+        overrides["run.ladder"] = [1.0]
     scenario = load_scenario(args.scenario, overrides)
     problem = scenario.transport.endpoint_problem(args.connect)
     if problem:
@@ -228,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
     p.add_argument("--agents", choices=("inline", "spawn", "external"), default="inline",
                    help="CAVs in this process, one process each, or `cosim agent` elsewhere")
+    p.add_argument("--no-ladder", action="store_true",
+                   help="the budget alone, not the ladder of fractions of it (run.ladder)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run)
 
@@ -238,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bw")
     p.add_argument("--frames", type=int)
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--no-ladder", action="store_true", help="as the run it joins")
     p.set_defaults(func=_agent)
 
     p = scenario_command("sweep", "run a grid of budgets x loss rates, resumable")

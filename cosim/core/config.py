@@ -313,8 +313,20 @@ class RunConfig:
     budget_bits: float = quantity("budget", 0.5e6, lo=0.0, hi=1e10)  # per CAV message, per frame
     frames: int = bounded(100, lo=1, hi=10**6)
     methods: tuple[str, ...] = DEFAULT_METHODS
+    # Fractions of the budget evaluated on the same frames, perception and channel
+    # streams, so one run draws AP against bandwidth; [1] (--no-ladder) is the budget alone.
+    ladder: tuple[float, ...] = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0)
+
+    def ladder_bits(self, budget_bits: float) -> tuple[float, ...]:
+        """The budgets a run evaluates, ascending; the last is ``budget_bits`` itself."""
+        return tuple(sorted({budget_bits * f for f in self.ladder if f < 1} | {budget_bits}))
 
     def problem(self) -> tuple[str, str] | None:
+        for i, f in enumerate(self.ladder):
+            if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f <= 1:
+                return f"ladder[{i}]", "a fraction of the budget in (0, 1]"
+        if 1 not in self.ladder:
+            return "ladder", "must hold 1, the budget itself"
         for i, name in enumerate(self.methods):
             if name not in METHODS:
                 return f"methods[{i}]", f"{name!r} is not a method (accepted: {', '.join(METHODS)})"

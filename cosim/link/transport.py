@@ -225,15 +225,17 @@ class LinkSpec:
                    receiver_timeout_s=max(sender_timeout_s, connect_timeout_s))
 
 
-def transport_frame(frame: int, method: int, methods: int) -> int:
-    """The transport frame of the ``method``-th of ``methods`` methods in sim frame ``frame``.
+def transport_frame(frame: int, variant: int, variants: int) -> int:
+    """The transport frame of the ``variant``-th of ``variants`` (budget, method) pairs a
+    run evaluates in sim frame ``frame``.
 
-    Every method of every sim frame is its own transport frame, numbered in the order
-    the run's loop handles them, because the ego collects frames in increasing order.
+    Every method at every budget of every sim frame is its own transport frame,
+    numbered in the order the run's loop handles them, because the ego collects frames
+    in increasing order.
     """
-    if not 0 <= method < methods:
-        raise ValueError(f"method {method} is not one of {methods}")
-    return frame * methods + method
+    if not 0 <= variant < variants:
+        raise ValueError(f"variant {variant} is not one of {variants}")
+    return frame * variants + variant
 
 
 # ---------------------------------------------------------------- sending

@@ -27,20 +27,22 @@ log = logging.getLogger(__name__)
 
 def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: int,
           budget_bits: float, model: CoCMT) -> int:
-    """Publish slot ``slot``'s messages for every frame; returns the frames sent."""
+    """Publish slot ``slot``'s messages for every frame, method and budget of the run's
+    ladder (``budget_bits`` its top); returns the frames sent."""
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
                             k_max=scenario.model.k_max, range_m=scenario.evaluation.range_m)
     perception = Perception(scenario, model, seed=seed, checkpoint_hash="-", use_cache=False,
                             stage1_slots={slot})
+    variants = [(b, m) for b in scenario.run.ladder_bits(budget_bits) for m in methods]
     sent = 0
     with AgentLink(spec) as link, link.publisher(slot) as sender:
         sender.wait_for_receiver()
         for fp in perception.frames(frames):
-            for mi, method in enumerate(methods):
-                frame = transport_frame(fp.frame, mi, len(methods))
+            for vi, (budget, method) in enumerate(variants):   # the ego's order
+                frame = transport_frame(fp.frame, vi, len(variants))
                 if slot < len(fp.agents):   # else no CAV holds this slot now: close the frame
                     offer = method.offer(fp.agents[slot], slot, fp.frame, fp.time_s,
-                                         budget_bits, message_id=message_id(frame))
+                                         budget, message_id=message_id(frame))
                     sender.send(frame, offer.fragments, note=offer_note(offer))
                 else:
                     sender.send(frame, [])

@@ -57,23 +57,23 @@ class Traffic:
 
 
 class Exchange(Protocol):
-    def __call__(self, fp: FramePerception, method: Method, transport_frame: int,
-                 timings: dict) -> Traffic: ...
+    def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
+                 transport_frame: int, timings: dict) -> Traffic: ...
 
 
 class InProcess:
     """CAVs simulated in this process, each publishing on its own Zenoh key."""
 
-    def __init__(self, bus: Bus, slots: list[int], channel: Channel, budget_bits: float):
-        self.bus, self.slots, self.channel, self.budget_bits = bus, slots, channel, budget_bits
+    def __init__(self, bus: Bus, slots: list[int], channel: Channel):
+        self.bus, self.slots, self.channel = bus, slots, channel
         self.senders: dict[int, Sender] = {s: bus.publisher(s) for s in slots}
         for sender in self.senders.values():
             sender.wait_for_receiver()
 
-    def __call__(self, fp: FramePerception, method: Method, transport_frame: int,
-                 timings: dict) -> Traffic:
+    def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
+                 transport_frame: int, timings: dict) -> Traffic:
         t0 = time.perf_counter()
-        offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, self.budget_bits,
+        offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, budget_bits,
                                      message_id=message_id(transport_frame))
                   for slot, agent in enumerate(fp.agents[1:], start=1)}
         offered = {slot: o.fragments for slot, o in offers.items()}
@@ -90,13 +90,14 @@ class InProcess:
 
 
 class AgentProcesses:
-    """CAVs in ``cosim agent`` processes (:mod:`cosim.sim.agent`), which publish all they offer."""
+    """CAVs in ``cosim agent`` processes (:mod:`cosim.sim.agent`), which publish all they
+    offer; they size each message for its budget themselves (the run's ladder)."""
 
     def __init__(self, bus: Bus, slots: list[int], channel: Channel):
         self.bus, self.slots, self.channel = bus, slots, channel
 
-    def __call__(self, fp: FramePerception, method: Method, transport_frame: int,
-                 timings: dict) -> Traffic:
+    def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
+                 transport_frame: int, timings: dict) -> Traffic:
         t0 = time.perf_counter()
         delivery = self.bus.receiver.collect(transport_frame, self.slots, timeout_s=AGENT_WAIT_S)
         timings["zenoh_s"] += time.perf_counter() - t0
@@ -113,8 +114,9 @@ def message_id(transport_frame: int) -> int:
     """The wire's 32-bit message id of a sender's message in ``transport_frame``.
 
     Each sender sends one message per transport frame, so its ids are unique for 2^32
-    transport frames (a run of 5 methods wraps after 859 million frames), and the ego
-    reassembles each transport frame on its own, so no reassembler sees a sender's id
+    transport frames (5 methods on a ladder of 5 budgets wrap after 171 million sim
+    frames), and the ego reassembles each transport frame on its own, so no reassembler
+    sees a sender's id
     twice: the wire does not make ids unique itself (cosim.wire.format, "Message ids").
     """
     return transport_frame & 0xFFFFFFFF

@@ -41,18 +41,39 @@ def plot_run(result, scenario) -> None:
 
 
 def run_figures(result, scenario) -> dict[str, Figure]:
-    """The run's figures by file name: AP vs bandwidth, bits per frame, the BEV frame."""
+    """The run's figures by file name: AP against the budget ladder and against the bits
+    delivered, bits per frame, delivery against distance, the BEV frame."""
+    points = ladder_points(result.summary)
+    top = result.summary["budget_bits"]
     figures = {
         "ap_vs_bandwidth.png": ap_vs_bandwidth_figure(
-            pd.DataFrame([{"method": m, "budget_bits": result.summary["budget_bits"], **v}
-                          for m, v in result.summary["methods"].items()]),
-            title=f"{scenario.name}: AP vs bandwidth (budget "
-                  f"{result.summary['budget_bits'] / 1e6:g} Mb)"),
-        "bits_per_frame.png": bits_per_frame_figure(result.links, result.summary["budget_bits"])}
+            points, title=f"{scenario.name}: AP vs bandwidth (budgets up to {top / 1e6:g} Mb)"),
+        "ap_vs_delivered.png": ap_vs_delivered_figure(
+            points, title=f"{scenario.name}: AP vs bits delivered"),
+        "bits_per_frame.png": bits_per_frame_figure(
+            _at_budget(result.links, top), top)}
+    links = _at_budget(result.links, top)
+    if len(links) and (links.fragments > 0).any():
+        figures["pdr_vs_distance.png"] = pdr_vs_distance_figure(
+            links, title=f"{scenario.name}: fragment delivery vs distance ({top / 1e6:g} Mb)")
     if result.bev:
         figures["bev.png"] = bird_eye_figure(result.bev, scenario.agents.comm_range_m,
                                              scenario.evaluation.range_m)
     return figures
+
+
+def ladder_points(summary: dict) -> pd.DataFrame:
+    """One row per (budget, method) of a run's summary, from its ladder."""
+    ladder = summary.get("ladder") or [{"budget_bits": summary["budget_bits"],
+                                        "methods": summary["methods"]}]
+    return pd.DataFrame([{"method": m, "budget_bits": p["budget_bits"], **v}
+                         for p in ladder for m, v in p["methods"].items()])
+
+
+def _at_budget(links: pd.DataFrame, budget: float) -> pd.DataFrame:
+    if not len(links) or "budget_bits" not in links:
+        return links
+    return links[links.budget_bits == budget]
 
 
 def ap_vs_bandwidth(points: pd.DataFrame, path: Path, *, title: str) -> None:
@@ -60,21 +81,56 @@ def ap_vs_bandwidth(points: pd.DataFrame, path: Path, *, title: str) -> None:
 
 
 def ap_vs_bandwidth_figure(points: pd.DataFrame, *, title: str) -> Figure:
-    """AP@0.5 and AP@0.7 of each method at the Mb per message it actually sent."""
+    """AP@0.5 and AP@0.7 of each method against the budget per CAV message."""
+    return _ap_against(points, "budget_bits", "budget per CAV message [Mb] (log)", title)
+
+
+def ap_vs_delivered_figure(points: pd.DataFrame, *, title: str) -> Figure:
+    """AP against the bits that arrived in time per CAV message (no fusion drawn at 1e-4)."""
+    return _ap_against(points, "mb_delivered_per_message",
+                       "bits delivered per CAV message [Mb] (log; no fusion at 1e-4)", title)
+
+
+def _ap_against(points: pd.DataFrame, x_key: str, x_label: str, title: str) -> Figure:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    scale = 1e6 if x_key == "budget_bits" else 1.0
     for ax, key in zip(axes, ("ap50", "ap70")):
         for method, rows in points.groupby("method", sort=False):
             colour, marker, label = _style(method)
-            rows = rows.sort_values("mb_sent_per_message")
-            x = np.maximum(rows["mb_sent_per_message"].to_numpy(), 1e-4)  # no fusion sends 0
-            ax.plot(x, rows[key], marker=marker, color=colour, label=label, lw=1.5, ms=7)
+            rows = rows.sort_values([x_key, "budget_bits"])
+            x = np.maximum(rows[x_key].to_numpy() / scale, 1e-4)
+            ax.plot(x, rows[key], marker=marker, color=colour, label=label, lw=1.5, ms=6)
         ax.set_xscale("log")
-        ax.set_xlabel("bits sent per CAV message [Mb] (log; no fusion drawn at 1e-4)")
+        ax.set_xlabel(x_label)
         ax.set_ylabel(f"AP@{int(key[2:]) / 100:.1f}")
         ax.set_ylim(0, 1)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(loc="lower right", fontsize=8)
     fig.suptitle(title)
+    return fig
+
+
+def pdr_vs_distance_figure(links: pd.DataFrame, *, title: str, bin_m: float = 10.0) -> Figure:
+    """Share of offered fragments the channel did not drop (packet delivery ratio, the
+    TR 37.885 view) and the share that also arrived in time, by link distance and
+    condition; every method's fragments pooled, as they meet one channel."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    sent = links[links.fragments > 0]
+    bins = np.floor(sent.distance_m / bin_m) * bin_m + bin_m / 2
+    colours = {"LOS": "tab:green", "NLOSv": "tab:orange", "NLOS": "tab:red"}
+    for condition, rows in sent.groupby("condition"):
+        by = rows.groupby(bins[rows.index])[["fragments", "lost", "late"]].sum()
+        colour = colours.get(condition, "black")
+        ax.plot(by.index, 1 - by.lost / by.fragments, marker="o", color=colour,
+                label=f"{condition}: not dropped ({int(by.fragments.sum())} fragments)")
+        ax.plot(by.index, 1 - (by.lost + by.late) / by.fragments, ls=":", color=colour,
+                label=f"{condition}: in time")
+    ax.set_xlabel("sender-ego distance [m]")
+    ax.set_ylabel("share of offered fragments")
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title)
     return fig
 
 

@@ -55,7 +55,9 @@ class RunResult:
     links: pd.DataFrame       # one row per (frame, method, CAV slot): deterministic
     timings: pd.DataFrame     # one row per frame: wall-clock seconds per stage
     bev: dict                 # the frame kept for the bird's-eye plot
-    accumulators: dict        # method name -> APAccumulator: runs over several seeds pool these
+    accumulators: dict        # method name -> APAccumulator at the top budget: runs over
+                              # several seeds pool these
+    ladder: dict              # budget bits -> method name -> APAccumulator, every budget
 
 
 def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
@@ -140,7 +142,9 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                             stage1_slots=None if agents == "inline" else {0})
     channel = build_channel(scenario.channel, seed, scenario.channel_environment)
     thresholds = scenario.evaluation.iou_thresholds
-    accumulators = {m.name: APAccumulator(thresholds) for m in methods}
+    budgets = scenario.run.ladder_bits(budget)
+    variants = [(b, m) for b in budgets for m in methods]     # the agents' order too
+    ladder = {b: {m.name: APAccumulator(thresholds) for m in methods} for b in budgets}
     frame_rows, link_rows, timing_rows = [], [], []
     bev: dict = {}
     slots = list(range(1, scenario.agents.max_agents))
@@ -149,7 +153,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     with build_bus(scenario.transport) as bus:
         exchange: Exchange
         if agents == "inline":
-            exchange = InProcess(bus, slots, channel, budget)
+            exchange = InProcess(bus, slots, channel)
         else:
             exchange = AgentProcesses(bus, slots, channel)
             if agents == "spawn":
@@ -162,26 +166,35 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
             for fp in perception.frames(count):
                 timings = {k: 0.0 for k in STAGES}
                 timings.update(fp.timings_s)
-                fused_boxes = {}
-                for mi, method in enumerate(methods):
-                    traffic = exchange(fp, method, transport_frame(fp.frame, mi, len(methods)),
+                fused_boxes, seen = {}, {}
+                for vi, (b, method) in enumerate(variants):
+                    traffic = exchange(fp, method, b, transport_frame(fp.frame, vi, len(variants)),
                                        timings)
-                    fused, rows = _one_method(fp, method, traffic, timings,
-                                              mtu_bytes=scenario.channel.codec.mtu_bytes)
-                    if scenario.evaluation.drop_self:
-                        fused = without_own_box(fused, fp)
-                    t0 = time.perf_counter()
-                    match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
-                    accumulators[method.name].add_match(match)
-                    timings["scoring_s"] += time.perf_counter() - t0
+                    # A message that fits a lower budget whole is the same at a higher one:
+                    # the same offers meet the same channel, so what the ego makes of them
+                    # is what it made before (the channel is a pure function of the offers).
+                    key = _signature(traffic)
+                    if method.name in seen and seen[method.name][0] == key:
+                        _, fused, match, rows = seen[method.name]
+                    else:
+                        fused, rows = _one_method(fp, method, traffic, timings,
+                                                  mtu_bytes=scenario.channel.codec.mtu_bytes)
+                        if scenario.evaluation.drop_self:
+                            fused = without_own_box(fused, fp)
+                        t0 = time.perf_counter()
+                        match = match_frame(fused.boxes, fused.scores, fp.gt_boxes, thresholds)
+                        timings["scoring_s"] += time.perf_counter() - t0
+                        seen[method.name] = (key, fused, match, rows)
+                    ladder[b][method.name].add_match(match)
                     frame_rows.append({"frame": fp.frame, "time_s": fp.time_s, "method": method.name,
-                                       "agents": len(fp.agents), "budget_bits": budget,
+                                       "agents": len(fp.agents), "budget_bits": b,
                                        **_frame_totals(rows), "queries_fused": fused.items_fused,
                                        "detections": len(fused.scores), "gt": len(fp.gt_boxes),
                                        "gt_only_cav": int(fp.gt_only_cav.sum()),
                                        **{f"tp{int(t * 100)}": int(match.tp[t].sum()) for t in thresholds}})
-                    link_rows += rows
-                    fused_boxes[method.name] = (fused.boxes, fused.scores)
+                    link_rows += [{**r, "budget_bits": b} for r in rows]
+                    if b == budget:
+                        fused_boxes[method.name] = (fused.boxes, fused.scores)
                 if not bev or int(fp.gt_only_cav.sum()) > bev["gt_only_cav"]:
                     bev = {"frame": fp.frame, "gt_only_cav": int(fp.gt_only_cav.sum()),
                            "gt_boxes": fp.gt_boxes, "detections": fused_boxes,
@@ -193,10 +206,9 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
             _stop(processes)
     bar.close()
     frames_df, links_df = pd.DataFrame(frame_rows), pd.DataFrame(link_rows)
-    summary = _summary(scenario, seed, budget, methods, accumulators, frames_df, links_df,
-                       perception)
+    summary = _summary(scenario, seed, budget, methods, ladder, frames_df, links_df, perception)
     result = RunResult(Path(out), summary, frames_df, links_df, pd.DataFrame(timing_rows), bev,
-                       accumulators)
+                       ladder[budget], ladder)
     ran = dataclasses.replace(scenario, seed=seed,
                               run=dataclasses.replace(scenario.run, budget_bits=budget, frames=count))
     write_run(result, ran, {"seed": seed, "budget_bits": budget, "frames": count,
@@ -239,7 +251,7 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
         held = sum(len(r.indices) for r in received.get(slot, []) if r.packet is not None)
         n_items, precision = traffic.items.get(slot, NO_OFFER)
         fragments = offered.get(slot, [])
-        rows.append({"frame": fp.frame, "method": method.name, "slot": slot,
+        rows.append({"frame": fp.frame, "method": method.name, "budget_bits": np.nan, "slot": slot,
                      "vehicle": fp.agents[slot].vehicle_id,
                      "distance_m": round(fate.link.distance_m, 6) if fate else np.nan,
                      "condition": fate.link.condition if fate else "",
@@ -272,29 +284,50 @@ def _frame_totals(rows: list[dict]) -> dict:
 
 
 def _summary(scenario: Scenario, seed: int, budget: float, methods: list[Method],
-             accumulators: dict, frames: pd.DataFrame, links: pd.DataFrame,
+             ladder: dict, frames: pd.DataFrame, links: pd.DataFrame,
              perception: Perception) -> dict:
-    per_method = {}
-    for m in methods:
-        ap = accumulators[m.name].ap()
-        mine = links[links.method == m.name] if len(links) else links
-        messages = mine[mine.fragments > 0] if len(mine) else mine
-        sent = int(mine.fragments.sum()) if len(mine) else 0
-        per_method[m.name] = {
-            **{f"ap{int(t * 100)}": ap[t] for t in ap},
-            "mb_sent_per_message": float(messages.bits_sent.mean() / 1e6) if len(messages) else 0.0,
-            "mb_delivered_per_message":
-                float(messages.bits_delivered.mean() / 1e6) if len(messages) else 0.0,
-            "items_per_message": float(messages["items"].mean()) if len(messages) else 0.0,
-            "loss_share": float(mine.lost.sum() / sent) if sent else 0.0,
-            "late_share": float(mine.late.sum() / sent) if sent else 0.0,
-            "collision_share": float(mine.collided.sum() / sent) if sent else 0.0,
-            "queries_fused_per_frame":
-                float(frames[frames.method == m.name].queries_fused.mean()) if len(frames) else 0.0,
-        }
+    """``methods``: the figures at the top budget; ``ladder``: at every budget, ascending."""
+    points = []
+    for b, accumulators in ladder.items():
+        at_b = {m.name: _method_summary(accumulators[m.name],
+                                        _rows(links, m.name, b), _rows(frames, m.name, b))
+                for m in methods}
+        points.append({"budget_bits": b, "methods": at_b})
     return {"scenario": scenario.name, "seed": seed, "budget_bits": budget,
             "frames": int(frames.frame.nunique()) if len(frames) else 0,
-            "perception_cache_hits": perception.cache_hits, "methods": per_method}
+            "perception_cache_hits": perception.cache_hits, "methods": points[-1]["methods"],
+            "ladder": points}
+
+
+def _rows(table: pd.DataFrame, method: str, budget: float) -> pd.DataFrame:
+    if not len(table):
+        return table
+    return table[(table.method == method) & (table.budget_bits == budget)]
+
+
+def _method_summary(accumulator: APAccumulator, links: pd.DataFrame,
+                    frames: pd.DataFrame) -> dict:
+    ap = accumulator.ap()
+    messages = links[links.fragments > 0] if len(links) else links
+    sent = int(links.fragments.sum()) if len(links) else 0
+    return {
+        **{f"ap{int(t * 100)}": ap[t] for t in ap},
+        "mb_sent_per_message": float(messages.bits_sent.mean() / 1e6) if len(messages) else 0.0,
+        "mb_delivered_per_message":
+            float(messages.bits_delivered.mean() / 1e6) if len(messages) else 0.0,
+        "items_per_message": float(messages["items"].mean()) if len(messages) else 0.0,
+        "loss_share": float(links.lost.sum() / sent) if sent else 0.0,
+        "collision_share": float(links.collided.sum() / sent) if sent else 0.0,
+        "late_share": float(links.late.sum() / sent) if sent else 0.0,
+        "queries_fused_per_frame": float(frames.queries_fused.mean()) if len(frames) else 0.0,
+    }
+
+
+def _signature(traffic: Traffic) -> tuple:
+    """What decides the ego's result for one method: what was offered and what arrived."""
+    return (tuple(sorted((s, tuple(f)) for s, f in traffic.offered.items())),
+            tuple(sorted((s, tuple(f)) for s, f in traffic.arrived.items())),
+            tuple(sorted(traffic.items.items())))
 
 
 def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = None) -> None:

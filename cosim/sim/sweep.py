@@ -56,7 +56,8 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str]) -> di
     """One sweep point in a fresh interpreter; returns its summary (raises on failure)."""
     directory = Path(out) / "points" / point.name
     argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
-            "--loss", str(point.loss), "--out", str(directory), "--quiet", *extra]
+            "--loss", str(point.loss), "--out", str(directory), "--quiet", "--no-ladder",
+            *extra]
     # The child arms its own parent-death signal (``cosim`` reads the variable at start):
     # after exec, not in a preexec_fn, which is unsafe in a process with threads.
     env = {**os.environ, END_WITH_PARENT_ENV: str(os.getpid())}

@@ -75,6 +75,17 @@ def test_a_run_records_what_ran_and_takes_a_rate_budget(tiny, tmp_path, capsys):
     ran = record["invocation"]
     assert ran["seed"] == 1 and ran["frames"] == 2 and ran["agents"] == "inline"
     assert ran["overrides"]["lidar.dropout"] == 0.1 and ran["overrides"]["run.budget"] == "5Mbps"
+    # the default ladder: five budgets up to the one asked for, each in the summary
+    ladder = json.loads((out / "summary.json").read_text())["ladder"]
+    assert [p["budget_bits"] for p in ladder] == [0.5e6 / 16, 0.5e6 / 8, 0.5e6 / 4, 0.5e6 / 2,
+                                                   0.5e6]
+    assert "AP@0.7 by budget (the ladder):" in capsys.readouterr().out
+    single = tmp_path / "single"
+    assert main(["run", str(SCENARIOS / "intersection.yaml"), *tiny, "--bw", "0.2Mb",
+                 "--frames", "1", "--out", str(single), "--quiet", "--no-ladder"]) == 0
+    summary = json.loads((single / "summary.json").read_text())
+    assert [p["budget_bits"] for p in summary["ladder"]] == [0.2e6]
+    assert yaml.safe_load((single / "config.yaml").read_text())["run"]["ladder"] == [1.0]
 
 
 def _not_a_directory(tmp_path: Path) -> Path:

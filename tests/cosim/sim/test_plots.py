@@ -15,8 +15,11 @@ from cosim.sim.plots import (bird_eye_figure, bits_per_frame_figure, plot_run, r
                              sweep_curves, sweep_figures)
 
 LABELS = {"no_fusion": "no fusion", "late": "late fusion", "cocmt": "CoCMT (per-fragment)"}
-# method -> Mb sent per message, AP@0.5, AP@0.7
-SENT = {"no_fusion": (0.0, 0.41, 0.22), "late": (0.012, 0.55, 0.31), "cocmt": (0.28, 0.71, 0.44)}
+# budget (Mb) -> method -> (Mb delivered per message, AP@0.5, AP@0.7): a two-rung ladder
+LADDER = {0.25: {"no_fusion": (0.0, 0.41, 0.22), "late": (0.010, 0.55, 0.31),
+                 "cocmt": (0.12, 0.63, 0.38)},
+          0.5: {"no_fusion": (0.0, 0.41, 0.22), "late": (0.012, 0.55, 0.31),
+                "cocmt": (0.28, 0.71, 0.44)}}
 BUDGET_BITS = 0.5e6
 
 
@@ -39,18 +42,27 @@ def pose(x: float, y: float, yaw: float) -> np.ndarray:
 
 
 def links() -> pd.DataFrame:
-    """Five frames, two CAV slots; late and CoCMT send, no fusion sends nothing."""
+    """Five frames, two CAV slots at the top budget; late and CoCMT send, no fusion
+    sends nothing. Slot 1 is 15 m away in LOS and loses nothing; slot 2 is 62 m away
+    behind a building and loses one of its 3 fragments, late in frames 0 and 1."""
     rows = []
     for frame in range(5):
         for method, mb in (("late", 0.012), ("cocmt", 0.28)):
             for slot in (1, 2):
                 sent = (mb + 0.01 * frame + 0.002 * slot) * 1e6
-                rows.append({"frame": frame, "method": method, "slot": slot, "fragments": 3,
-                             "bits_sent": sent,
-                             "bits_delivered": 0.5 * sent if slot == 2 else sent})
-        rows.append({"frame": frame, "method": "no_fusion", "slot": 1, "fragments": 0,
-                     "bits_sent": 0.0, "bits_delivered": 0.0})
-    return pd.DataFrame(rows)
+                rows.append({"frame": frame, "method": method, "budget_bits": BUDGET_BITS,
+                             "slot": slot, "fragments": 3, "bits_sent": sent,
+                             "bits_delivered": 0.5 * sent if slot == 2 else sent,
+                             "distance_m": 15.0 if slot == 1 else 62.0,
+                             "condition": "LOS" if slot == 1 else "NLOS",
+                             "lost": 0 if slot == 1 else 1,
+                             "late": 1 if slot == 2 and frame < 2 else 0})
+        rows.append({"frame": frame, "method": "no_fusion", "budget_bits": BUDGET_BITS,
+                     "slot": 1, "fragments": 0, "bits_sent": 0.0, "bits_delivered": 0.0,
+                     "distance_m": 15.0, "condition": "LOS", "lost": 0, "late": 0})
+    frame = pd.DataFrame(rows)
+    lower = frame.assign(budget_bits=BUDGET_BITS / 2, lost=3)   # another rung, not drawn
+    return pd.concat([lower, frame], ignore_index=True)
 
 
 def bev() -> dict:
@@ -69,9 +81,12 @@ def bev() -> dict:
 
 
 def run_result(directory, with_bev: bool = True) -> SimpleNamespace:
-    summary = {"budget_bits": BUDGET_BITS,
-               "methods": {m: {"mb_sent_per_message": mb, "ap50": a50, "ap70": a70, "frames": 5}
-                           for m, (mb, a50, a70) in SENT.items()}}
+    ladder = [{"budget_bits": mb * 1e6,
+               "methods": {m: {"mb_sent_per_message": mb if m != "no_fusion" else 0.0,
+                               "mb_delivered_per_message": dlvd, "ap50": a50, "ap70": a70}
+                           for m, (dlvd, a50, a70) in methods.items()}}
+              for mb, methods in LADDER.items()]
+    summary = {"budget_bits": BUDGET_BITS, "methods": ladder[-1]["methods"], "ladder": ladder}
     return SimpleNamespace(directory=directory, summary=summary, links=links(),
                            bev=bev() if with_bev else {})
 
@@ -83,34 +98,60 @@ SCENARIO = SimpleNamespace(name="intersection", agents=SimpleNamespace(comm_rang
 # ---------------------------------------------------------------- one run
 
 
-def test_ap_vs_bandwidth_draws_each_method_at_what_it_sent():
+def test_ap_vs_bandwidth_draws_a_curve_per_method_over_the_ladder():
     fig = run_figures(run_result(None), SCENARIO)["ap_vs_bandwidth.png"]
-    assert fig.get_suptitle() == "intersection: AP vs bandwidth (budget 0.5 Mb)"
+    assert fig.get_suptitle() == "intersection: AP vs bandwidth (budgets up to 0.5 Mb)"
     axes = fig.get_axes()
     assert len(axes) == 2
     for ax, key, name in zip(axes, (1, 2), ("AP@0.5", "AP@0.7")):
         assert ax.get_ylabel() == name and ax.get_ylim() == (0.0, 1.0)
-        assert ax.get_xlabel().startswith("bits sent per CAV message [Mb]")
+        assert ax.get_xlabel().startswith("budget per CAV message [Mb]")
         assert ax.get_xscale() == "log"
         drawn = curves(ax)
-        assert list(drawn) == [LABELS[m] for m in SENT]
-        for method, values in SENT.items():
+        assert list(drawn) == [LABELS[m] for m in LADDER[0.5]]
+        for method in LADDER[0.5]:
             x, y = drawn[LABELS[method]]
-            np.testing.assert_array_equal(x, [max(values[0], 1e-4)])   # no fusion at 1e-4
-            np.testing.assert_array_equal(y, [values[key]])
-    assert [t.get_text() for t in axes[0].get_legend().get_texts()] == [LABELS[m] for m in SENT]
+            np.testing.assert_allclose(x, [0.25, 0.5])
+            np.testing.assert_array_equal(y, [LADDER[b][method][key] for b in (0.25, 0.5)])
+    assert [t.get_text() for t in axes[0].get_legend().get_texts()] == [
+        LABELS[m] for m in LADDER[0.5]]
 
 
-def test_ap_vs_bandwidth_joins_a_methods_points_in_order_of_bits_sent():
+def test_ap_vs_delivered_draws_each_point_at_the_bits_that_arrived():
+    fig = run_figures(run_result(None), SCENARIO)["ap_vs_delivered.png"]
+    for ax, key in zip(fig.get_axes(), (1, 2)):
+        assert ax.get_xlabel().startswith("bits delivered per CAV message [Mb]")
+        for method in LADDER[0.5]:
+            x, y = curves(ax)[LABELS[method]]
+            np.testing.assert_allclose(x, [max(LADDER[b][method][0], 1e-4) for b in (0.25, 0.5)])
+            np.testing.assert_array_equal(y, [LADDER[b][method][key] for b in (0.25, 0.5)])
+
+
+def test_ap_vs_bandwidth_joins_a_methods_points_in_order_of_budget():
     from cosim.sim.plots import ap_vs_bandwidth_figure
 
-    points = pd.DataFrame([{"method": "cocmt", "mb_sent_per_message": mb, "ap50": a, "ap70": a / 2}
+    points = pd.DataFrame([{"method": "cocmt", "budget_bits": mb * 1e6, "ap50": a, "ap70": a / 2}
                            for mb, a in ((0.3, 0.7), (0.1, 0.5), (0.2, 0.6))])
     (ax50, ax70) = ap_vs_bandwidth_figure(points, title="t").get_axes()
     x, y = curves(ax50)[LABELS["cocmt"]]
-    np.testing.assert_array_equal(x, [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(x, [0.1, 0.2, 0.3])
     np.testing.assert_array_equal(y, [0.5, 0.6, 0.7])
     np.testing.assert_array_equal(curves(ax70)[LABELS["cocmt"]][1], [0.25, 0.3, 0.35])
+
+
+def test_pdr_vs_distance_draws_the_share_not_dropped_and_in_time_per_condition():
+    fig = run_figures(run_result(None), SCENARIO)["pdr_vs_distance.png"]
+    (ax,) = fig.get_axes()
+    assert ax.get_xlabel() == "sender-ego distance [m]"
+    drawn = curves(ax)
+    # the top budget only: 10 messages of 3 fragments per condition (no fusion sends none)
+    assert sorted(drawn) == sorted(["LOS: not dropped (30 fragments)", "LOS: in time",
+                                    "NLOS: not dropped (30 fragments)", "NLOS: in time"])
+    np.testing.assert_array_equal(drawn["LOS: not dropped (30 fragments)"][0], [15.0])
+    np.testing.assert_array_equal(drawn["LOS: not dropped (30 fragments)"][1], [1.0])
+    np.testing.assert_array_equal(drawn["NLOS: not dropped (30 fragments)"][0], [65.0])
+    np.testing.assert_allclose(drawn["NLOS: not dropped (30 fragments)"][1], [20 / 30])
+    np.testing.assert_allclose(drawn["NLOS: in time"][1], [(20 - 4) / 30])
 
 
 def test_bits_per_frame_draws_sent_and_delivered_per_sending_method_and_the_budget():
@@ -190,11 +231,12 @@ def test_bird_eye_draws_the_method_asked_for():
 
 def test_a_run_without_a_kept_frame_has_no_bird_eye_and_plot_run_writes_what_it_draws(tmp_path):
     assert list(run_figures(run_result(None, with_bev=False), SCENARIO)) == [
-        "ap_vs_bandwidth.png", "bits_per_frame.png"]
+        "ap_vs_bandwidth.png", "ap_vs_delivered.png", "bits_per_frame.png", "pdr_vs_distance.png"]
     plt.close("all")
     plot_run(run_result(tmp_path), SCENARIO)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ap_vs_bandwidth.png", "bev.png",
-                                                         "bits_per_frame.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "ap_vs_bandwidth.png", "ap_vs_delivered.png", "bev.png", "bits_per_frame.png",
+        "pdr_vs_distance.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in tmp_path.iterdir())
     assert plt.get_fignums() == []           # every figure written is closed
 
@@ -207,7 +249,7 @@ def sweep_points() -> pd.DataFrame:
     return pd.DataFrame([{"method": m, "budget_bits": b, "loss": loss,
                           "ap50": 0.3 + 0.1 * i + 0.05 * j - loss / 2,
                           "ap70": 0.2 + 0.1 * i + 0.05 * j - loss / 2}
-                         for i, m in enumerate(SENT) for j, b in enumerate((0.1e6, 0.5e6, 2e6))
+                         for i, m in enumerate(LABELS) for j, b in enumerate((0.1e6, 0.5e6, 2e6))
                          for loss in (0.0, 0.2)]).sample(frac=1.0, random_state=0)  # any row order
 
 
@@ -221,7 +263,7 @@ def test_sweep_draws_one_ap_vs_bandwidth_curve_per_method_and_loss():
         assert ax.get_xlabel() == "bandwidth budget per CAV message [Mb] (log)"
         drawn = curves(ax)
         assert len(drawn) == 6
-        for i, method in enumerate(SENT):
+        for i, method in enumerate(LABELS):
             for loss in (0.0, 0.2):
                 x, y = drawn[f"{LABELS[method]}, loss {loss:g}"]
                 np.testing.assert_allclose(x, [0.1, 0.5, 2.0])
@@ -237,7 +279,7 @@ def test_sweep_draws_one_ap_vs_loss_curve_per_method_and_budget():
     assert ax.get_ylabel() == "AP@0.5"
     drawn = curves(ax)
     assert len(drawn) == 9
-    for i, method in enumerate(SENT):
+    for i, method in enumerate(LABELS):
         for j, mb in enumerate((0.1, 0.5, 2.0)):
             x, y = drawn[f"{LABELS[method]}, {mb:g} Mb"]
             np.testing.assert_allclose(x, [0.0, 0.2])

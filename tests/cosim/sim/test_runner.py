@@ -24,7 +24,8 @@ SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yam
 # placed by hand, a deadline the load misses) are test_regimes.py's.
 FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range": "12.8m",
         "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
-        "channel.loss.probability": 0.2, "channel.deadline": "1s"}
+        "channel.loss.probability": 0.2, "channel.deadline": "1s",
+        "run.ladder": [1.0]}     # one budget; the ladder's own tests ask for it
 
 
 def _run(model, out, **kw):
@@ -250,3 +251,31 @@ def test_a_run_killed_outright_takes_its_agent_processes_with_it(tmp_path, proce
             os.kill(pid, signal.SIGKILL)
         run_process.kill()
         run_process.wait()
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_the_ladder_scores_every_budget_as_its_own_run_would(model, cache, tmp_path):
+    """One run over budgets 1/4, 1/2 and 1 of 0.15 Mb: each rung's tables and AP are those
+    of a run at that budget alone, the top rung is the summary's headline, and a method
+    whose message is the same at two rungs (late fusion's few boxes) scores the same."""
+    ladder = _run(model, tmp_path / "ladder", overrides={"run.ladder": [0.25, 0.5, 1.0]})
+    budgets = [p["budget_bits"] for p in ladder.summary["ladder"]]
+    assert budgets == [0.0375e6, 0.075e6, 0.15e6]
+    assert ladder.summary["methods"] == ladder.summary["ladder"][-1]["methods"]
+    for budget in (0.15e6, 0.0375e6):
+        alone = _run(model, tmp_path / f"alone-{budget:g}", budget_bits=budget)
+        rung = next(p for p in ladder.summary["ladder"] if p["budget_bits"] == budget)
+        assert rung["methods"] == alone.summary["methods"]
+        for table in ("links", "frames"):
+            mine = getattr(ladder, table)
+            mine = mine[mine.budget_bits == budget].reset_index(drop=True)
+            pd.testing.assert_frame_equal(mine, getattr(alone, table))
+    cocmt = [p["methods"]["cocmt"] for p in ladder.summary["ladder"]]
+    assert [c["items_per_message"] for c in cocmt] == sorted(c["items_per_message"] for c in cocmt)
+    assert cocmt[0]["items_per_message"] < cocmt[-1]["items_per_message"]
+    late = [p["methods"]["late"] for p in ladder.summary["ladder"]]
+    assert late[1] == late[2]                # the same boxes fit both: the same everything
+    assert set(ladder.accumulators) == {"no_fusion", "late", "cocmt", "cocmt_whole"}
+    assert sorted(ladder.ladder) == budgets
