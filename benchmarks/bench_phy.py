@@ -86,7 +86,7 @@ def distance_table(draws: int) -> None:
 
 
 def capacity(senders: int, access: str, frames: int) -> tuple[float, float]:
-    medium = Medium(rate_bps=6e6, mac_header_bits=MAC_HEADER_BITS, access=access)
+    medium = Medium(rate_bps=6e6, header_bits=MAC_HEADER_BITS, access=access)
     got = collided = sent = 0
     for f in range(frames):
         s = medium.schedule([np.full(80, 1398 * 8.0)] * senders, list(range(senders)),

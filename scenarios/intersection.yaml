@@ -40,9 +40,21 @@ channel:
   medium:
     rate: 6Mbps               # 802.11p, 10 MHz: 3, 4.5, 6, 9, 12, 18, 24 or 27 Mbps
     frame_overhead: 40us      # PLCP preamble + SIGNAL; data in whole 8 us OFDM symbols
-    mac_header: 30B
     access: edca              # broadcast CSMA/CA: AIFS, backoff, collisions (or scheduled)
     access_category: AC_BE    # AIFSN 6, CWmin 15
+  stack:                      # headers on every fragment (ITS-G5): 169 B on 1,398 B
+    btp: 4B
+    geonetworking: 36B
+    security: 93B             # signed with a digest (~140 B with a certificate)
+    llc: 8B
+    mac: 28B                  # 802.11 header + FCS
+  background:                 # other V2X traffic: beacons (CAMs) of the stations around
+    enabled: false
+    range: 300m
+    senders: connected        # connected vehicles, or all
+    size_min: 300B
+    size_max: 800B
+    rate: 10Hz
   loss:
     model: physical           # none | bernoulli | gilbert_elliott | physical
     probability: 0.0          # bernoulli p, or gilbert_elliott mean loss

@@ -175,7 +175,6 @@ class MediumConfig:
     rate_bps: float = quantity("rate", 6e6, lo=3e6, hi=27e6)   # Veins' default MCS
     # PLCP preamble (32 us) + SIGNAL symbol (8 us) of a 10 MHz channel, before the data
     frame_overhead_s: float = quantity("duration", 40e-6, lo=0.0, hi=1e-2)
-    mac_header_bits: float = quantity("size", 240.0, lo=0.0, hi=8000.0)  # ~30 B MAC/LLC/GN
     # edca: 802.11p broadcast contention (AIFS, backoff, collisions); scheduled: an
     # ideal collision-free schedule with no access delay, for measuring models alone
     access: Literal["edca", "scheduled"] = "edca"
@@ -187,6 +186,44 @@ class MediumConfig:
         if not any(math.isclose(self.rate_bps, r) for r in DOT11P_RATES_BPS):
             accepted = ", ".join(f"{r / 1e6:g}Mbps" for r in DOT11P_RATES_BPS)
             return "rate", f"{self.rate_bps / 1e6:g}Mbps is not an 802.11p rate ({accepted})"
+        return None
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """The headers every fragment carries on the air above its payload, by layer. The
+    defaults are ITS-G5's (ETSI EN 302 636-5/-4, TS 103 097, IEEE 802.11): 169 B, so a
+    1,398 B fragment costs 1,567 B of air."""
+
+    btp_bits: float = quantity("size", 4 * 8.0, lo=0.0, hi=8000.0)              # BTP-B
+    geonetworking_bits: float = quantity("size", 36 * 8.0, lo=0.0, hi=8000.0)   # single hop
+    # signed with a digest; a frame that carries the signer's certificate needs ~140 B
+    security_bits: float = quantity("size", 93 * 8.0, lo=0.0, hi=8000.0)
+    llc_bits: float = quantity("size", 8 * 8.0, lo=0.0, hi=8000.0)              # LLC/SNAP
+    mac_bits: float = quantity("size", 28 * 8.0, lo=0.0, hi=8000.0)             # header, FCS
+
+    @property
+    def total_bits(self) -> float:
+        return (self.btp_bits + self.geonetworking_bits + self.security_bits + self.llc_bits
+                + self.mac_bits)
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """Other V2X traffic on the channel: every connected vehicle (or every vehicle)
+    within ``range`` of the ego sends a beacon (a CAM) of uniform random size at
+    ``rate``, each at its own phase in the frame."""
+
+    enabled: bool = False
+    range_m: float = quantity("distance", 300.0, lo=1.0, hi=5000.0)   # carrier sense
+    senders: Literal["connected", "all"] = "connected"
+    size_min_bits: float = quantity("size", 300 * 8.0, lo=8.0, hi=1398 * 8.0)
+    size_max_bits: float = quantity("size", 800 * 8.0, lo=8.0, hi=1398 * 8.0)
+    rate_hz: float = quantity("frequency", 10.0, lo=0.1, hi=100.0)
+
+    def problem(self) -> tuple[str, str] | None:
+        if self.size_max_bits < self.size_min_bits:
+            return "size_max", "must be at least size_min"
         return None
 
 
@@ -268,6 +305,8 @@ class ChannelConfig:
     """The V2V channel between the CAVs and the ego, and the wire format on it."""
 
     medium: MediumConfig = MediumConfig()
+    stack: StackConfig = StackConfig()
+    background: BackgroundConfig = BackgroundConfig()
     loss: LossConfig = LossConfig()
     physical: PhysicalConfig = PhysicalConfig()
     latency: LatencyConfig = LatencyConfig()

@@ -68,6 +68,7 @@ class Offer:
     position_m: np.ndarray          # (3,) antenna, world frame
     fragment_bits: np.ndarray       # (F,) payload bits per fragment, in send order
     vehicle: int | None = None
+    ready_s: np.ndarray | None = None   # (F,) handed to the MAC, after the medium opens
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,17 @@ class Outcome:
     @property
     def delivered(self) -> np.ndarray:
         return self.fate == Fate.DELIVERED
+
+
+@dataclass(frozen=True, eq=False)
+class Delivery:
+    """One frame on the channel: an Outcome per offer, in offer order, and the channel
+    busy ratio (CBR) of the frame's first ``cbr_window`` (every station hears every
+    other, so the ego and each sender sense the same)."""
+
+    outcomes: list[Outcome]
+    cbr: float
+    background_frames: int          # other V2X frames that shared the medium
 
 
 # ---------------------------------------------------------------- loss models
@@ -246,8 +258,10 @@ class Channel:
 
     def __init__(self, *, seed: int, medium: Medium = Medium(), loss: LossModel = NoLoss(),
                  latency: Latency = Latency(), deadline_s: float = 0.1,
-                 environment: Environment = "urban", use_geometry: bool = True):
+                 environment: Environment = "urban", use_geometry: bool = True,
+                 cbr_window_s: float = 0.1):
         self.seed = seed
+        self.cbr_window_s = cbr_window_s
         self.medium = medium
         self.loss = loss
         self.latency = latency
@@ -257,22 +271,31 @@ class Channel:
 
     def transmit(self, *, frame: int, capture_s: float, receiver: int,
                  receiver_position_m: np.ndarray, offers: Sequence[Offer],
-                 scene: Scene | None = None, receiver_vehicle: int | None = None
-                 ) -> list[Outcome]:
-        """Fates and arrival times of every offered fragment, one Outcome per offer."""
-        senders = [o.sender for o in offers]
+                 scene: Scene | None = None, receiver_vehicle: int | None = None,
+                 background: Sequence[Offer] = ()) -> Delivery:
+        """Fates and arrival times of every offered fragment, one Outcome per offer.
+
+        ``background`` frames (other V2X traffic, e.g. beacons) hold the medium and
+        interfere at the receiver like any frame, and get no Outcome.
+        """
+        every = [*offers, *background]
+        senders = [o.sender for o in every]
         if len(set(senders)) != len(senders):
             raise ValueError("each sender may make one offer per frame")
-        bits = [np.asarray(o.fragment_bits, dtype=np.float64) for o in offers]
-        on_air = self.medium.schedule(bits, senders, seed=self.seed, frame=frame)
+        bits = [np.asarray(o.fragment_bits, dtype=np.float64) for o in every]
+        ready = None
+        if any(o.ready_s is not None for o in every):
+            ready = [np.zeros(len(b)) if o.ready_s is None else np.asarray(o.ready_s, float)
+                     for o, b in zip(every, bits)]
+        on_air = self.medium.schedule(bits, senders, seed=self.seed, frame=frame, ready_s=ready)
         rx = np.asarray(receiver_position_m, dtype=np.float64)
-        tx = np.array([np.asarray(o.position_m, dtype=np.float64) for o in offers]).reshape(-1, 3)
+        tx = np.array([np.asarray(o.position_m, dtype=np.float64) for o in every]).reshape(-1, 3)
         geometry = None
-        if self.use_geometry and scene is not None and offers:
-            own = [[i for i in (o.vehicle, receiver_vehicle) if i is not None] for o in offers]
+        if self.use_geometry and scene is not None and every:
+            own = [[i for i in (o.vehicle, receiver_vehicle) if i is not None] for o in every]
             geometry = link_conditions(tx, rx, scene, own)
         links, delays, draws = [], [], []
-        for s, offer in enumerate(offers):
+        for s, offer in enumerate(every):
             rng = link_generator(self.seed, frame, offer.sender, receiver)
             blockage_z, los_u = rng.standard_normal(), rng.random()
             delays.append(self.latency.delay_s(rng.gamma(2.0)))
@@ -289,14 +312,14 @@ class Channel:
             links.append(Link(distance, condition, float(tx[s, 2]), float(rx[2]), blocker,
                               shadow, blockage_z))
         collided = on_air.collided()
-        if self.loss.captures and offers:
+        if self.loss.captures and every:
             power_mw = [10.0 ** (self.loss.rx_power_dbm(link) / 10.0) for link in links]
             interference = on_air.overlap_sum(np.array(power_mw))
         else:
             interference = [np.zeros(len(b)) for b in bits]
         outcomes = []
         for s, (offer, link) in enumerate(zip(offers, links)):
-            air = OnAir(bits[s] + self.medium.mac_header_bits, self.medium.rate_bps,
+            air = OnAir(bits[s] + self.medium.header_bits, self.medium.rate_bps,
                         interference[s])
             arrival = (capture_s + delays[s] + link.distance_m / SPEED_OF_LIGHT_MPS
                        + on_air.end_s[s])
@@ -309,14 +332,15 @@ class Channel:
             fate = np.where(lost, Fate.LOST, fate).astype(np.int8)
             outcomes.append(Outcome(offer.sender, fate, np.where(lost, np.nan, arrival), link,
                                     float(rates.mean()) if len(rates) else 0.0, collided[s]))
-        return outcomes
+        return Delivery(outcomes, on_air.busy_share(self.cbr_window_s),
+                        sum(len(b) for b in bits[len(offers):]))
 
 
-def build_channel(cfg, seed: int, environment: Environment) -> Channel:
+def build_channel(cfg, seed: int, environment: Environment, frame_s: float = 0.1) -> Channel:
     """A Channel from a ``ChannelConfig`` (the one place that reads it), in the scenario's
-    resolved path-loss ``environment``."""
+    resolved path-loss ``environment``; its CBR is measured over each ``frame_s``."""
     m = cfg.medium
-    medium = Medium(m.rate_bps, m.frame_overhead_s, m.mac_header_bits, m.access,
+    medium = Medium(m.rate_bps, m.frame_overhead_s, cfg.stack.total_bits, m.access,
                     m.access_category, m.scheduling, m.order)
     loss_cfg, phy = cfg.loss, cfg.physical
     if loss_cfg.model == "none":
@@ -333,4 +357,4 @@ def build_channel(cfg, seed: int, environment: Environment) -> Channel:
     return Channel(seed=seed, medium=medium, loss=loss,
                    latency=Latency(cfg.latency.fixed_s, cfg.latency.jitter_mean_s),
                    deadline_s=cfg.deadline_s, environment=environment,
-                   use_geometry=phy.geometry)
+                   use_geometry=phy.geometry, cbr_window_s=frame_s)

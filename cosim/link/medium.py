@@ -26,11 +26,14 @@ schedule they make depends on every sender, as contention does.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import numpy as np
 
+from cosim.core.config import StackConfig
 from cosim.link import phy
 
 SLOT_S = 13e-6                  # 802.11p at 10 MHz
@@ -61,6 +64,19 @@ class Schedule:
         counts = np.bincount(np.concatenate(self.event))
         return [counts[e] > 1 for e in self.event]
 
+    def busy_share(self, window_s: float) -> float:
+        """Share of [0, window) with a frame on the air (the channel busy ratio)."""
+        if not any(map(len, self.start_s)):
+            return 0.0
+        start = np.concatenate(self.start_s)
+        end = np.concatenate(self.end_s)
+        order = np.argsort(start)
+        start, end = np.minimum(start[order], window_s), np.minimum(end[order], window_s)
+        reach = np.maximum.accumulate(end)                 # the busy period so far ends here
+        gap_before = np.maximum(0.0, start[1:] - reach[:-1])
+        busy = reach[-1] - start[0] - gap_before.sum()
+        return float(busy / window_s)
+
     def overlap_sum(self, value: np.ndarray) -> list[np.ndarray]:
         """Per sender and frame, the sum of ``value`` (one per sender position) over the
         other frames of its event: what overlapped it, e.g. their received power."""
@@ -79,7 +95,7 @@ class Medium:
 
     rate_bps: float = 6e6
     plcp_s: float = phy.PREAMBLE_S + phy.SIGNAL_S
-    mac_header_bits: float = 240.0
+    header_bits: float = StackConfig().total_bits    # every layer above the PHY, per frame
     access: Access = "edca"
     access_category: AccessCategory = "AC_BE"
     scheduling: Literal["interleave", "sequential"] = "interleave"   # scheduled access only
@@ -94,8 +110,8 @@ class Medium:
         return ACCESS_CATEGORIES[self.access_category][1]
 
     def airtime_s(self, payload_bits: np.ndarray | float) -> np.ndarray:
-        """Air one frame of ``payload_bits`` holds: payload + MAC header, whole symbols."""
-        mpdu = np.asarray(payload_bits, dtype=np.float64) + self.mac_header_bits
+        """Air one frame of ``payload_bits`` holds: payload + headers, in whole symbols."""
+        mpdu = np.asarray(payload_bits, dtype=np.float64) + self.header_bits
         return phy.airtime_s(mpdu, self.rate_bps, self.plcp_s)
 
     def turn_order(self, senders: Sequence[int], frame: int) -> list[int]:
@@ -107,14 +123,17 @@ class Medium:
         return ranked
 
     def schedule(self, fragment_bits: Sequence[np.ndarray], senders: Sequence[int], *,
-                 seed: int, frame: int) -> Schedule:
-        """When each sender's frames (payload bits, in send order) are on the air."""
+                 seed: int, frame: int,
+                 ready_s: Sequence[np.ndarray] | None = None) -> Schedule:
+        """When each sender's frames (payload bits, in send order) are on the air;
+        ``ready_s``: when each is handed to the MAC (default: all at once, when the
+        medium opens). The scheduled ideal serves every frame from the start."""
         airtimes = [self.airtime_s(np.asarray(b, dtype=np.float64)) for b in fragment_bits]
         if self.access == "scheduled":
             return self._scheduled(airtimes, self.turn_order(senders, frame))
         backoffs = [backoff_slots(seed, frame, s, len(b), self.cw_min)
                     for s, b in zip(senders, fragment_bits)]
-        return contend(airtimes, backoffs, self.aifs_s)
+        return contend(airtimes, backoffs, self.aifs_s, ready_s=ready_s)
 
     def _scheduled(self, airtimes: list[np.ndarray], turns: Sequence[int]) -> Schedule:
         rank = {s: i for i, s in enumerate(turns)}
@@ -145,13 +164,17 @@ def backoff_slots(seed: int, frame: int, sender: int, count: int, cw_min: int) -
 
 
 def contend(airtimes: Sequence[np.ndarray], backoffs: Sequence[np.ndarray],
-            aifs_s: float, slot_s: float = SLOT_S) -> Schedule:
+            aifs_s: float, slot_s: float = SLOT_S,
+            ready_s: Sequence[np.ndarray] | None = None) -> Schedule:
     """CSMA/CA broadcast with frozen backoff: who transmits when, and who together.
 
-    Each round the medium has been idle since ``idle``; every sender with a frame left
-    waits AIFS and counts its backoff down, and the ones whose counters end first
-    transmit in that slot, together if several. The others keep what is left of theirs.
-    The medium is busy until the longest frame of the round ends.
+    A sender's frame is handed to the MAC at its ``ready_s`` (default: every frame at
+    0, a queue) and never before the sender's previous frame ended. From the later of
+    that and the end of the last busy period, the sender waits AIFS, then counts its
+    backoff down, one slot at a time. The sender whose count ends first transmits; any
+    other whose count ends within the same slot cannot yet sense it and transmits too
+    (a collision: one event). The others freeze what is left of their counters. The
+    medium is busy until the longest frame of the event ends.
     """
     n = len(airtimes)
     start = [np.empty(len(a)) for a in airtimes]
@@ -159,25 +182,34 @@ def contend(airtimes: Sequence[np.ndarray], backoffs: Sequence[np.ndarray],
     event = [np.empty(len(a), dtype=np.int64) for a in airtimes]
     air = [a.tolist() for a in airtimes]
     draws = [b.tolist() for b in backoffs]
+    ready = ([np.asarray(r, dtype=np.float64).tolist() for r in ready_s] if ready_s is not None
+             else [[0.0] * len(a) for a in air])
     next_frame = [0] * n
     counter = [draws[s][0] if air[s] else 0 for s in range(n)]
+    free_at = [0.0] * n                 # when each sender's previous frame left the air
     active = [s for s in range(n) if air[s]]
     idle, round_ = 0.0, 0
     while active:
-        wait = min(counter[s] for s in active)
-        t = idle + aifs_s + wait * slot_s
-        winners = [s for s in active if counter[s] == wait]
-        busy = 0.0
+        origin = {s: max(idle, ready[s][next_frame[s]], free_at[s]) + aifs_s for s in active}
+        due = {s: origin[s] + counter[s] * slot_s for s in active}
+        first = min(due.values())
+        winners = [s for s in active if due[s] - first < slot_s * (1 - 1e-9)]
+        busy_until = first
         for s in active:
-            counter[s] -= wait
+            if s in winners:
+                continue
+            counted = math.floor((first - origin[s]) / slot_s + 1e-9)
+            counter[s] -= max(0, min(counted, counter[s]))
         for s in winners:
             i = next_frame[s]
+            t = due[s]
             start[s][i], end[s][i], event[s][i] = t, t + air[s][i], round_
-            busy = max(busy, air[s][i])
+            busy_until = max(busy_until, t + air[s][i])
+            free_at[s] = t + air[s][i]
             next_frame[s] = i + 1
             if i + 1 < len(air[s]):
                 counter[s] = draws[s][i + 1]
-        idle = t + busy
+        idle = busy_until
         round_ += 1
         active = [s for s in active if next_frame[s] < len(air[s])]
     return Schedule(start, end, event)

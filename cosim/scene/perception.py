@@ -34,7 +34,8 @@ from cosim.scene.world import invert_pose, transform_boxes
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = 3  # 2: the queries' box codes; 3: each entry's key and check value
+CACHE_FORMAT = 4  # 2: the queries' box codes; 3: each entry's key and check value;
+#                  4: every vehicle's id and whether it is connected
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,8 @@ class FramePerception:
     gt_only_cav: np.ndarray         # (G,) the ego's LiDAR missed it, a CAV's hit it
     vehicle_boxes: np.ndarray       # (V, 7) world frame
     building_boxes: np.ndarray      # (B, 7) world frame
+    vehicle_ids: tuple[str, ...] = ()                                   # (V,) SUMO ids
+    vehicle_connected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (V,)
     timings_s: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -165,7 +168,8 @@ class Perception:
                     frame=world.frame, time_s=world.time_s, agents=agents,
                     agent_vehicles=np.array(world.agents), gt_boxes=truth.boxes,
                     gt_only_cav=truth.only_cav_sees, vehicle_boxes=world.vehicle_boxes,
-                    building_boxes=world.building_boxes, timings_s=timings)
+                    building_boxes=world.building_boxes, vehicle_ids=tuple(world.vehicle_ids),
+                    vehicle_connected=np.asarray(world.is_cav, bool), timings_s=timings)
                 if self.use_cache:
                     self._store(frame)
                 yield frame
@@ -219,7 +223,9 @@ class Perception:
                   "agent_vehicles": frame.agent_vehicles, "gt_boxes": frame.gt_boxes,
                   "gt_only_cav": frame.gt_only_cav, "vehicle_boxes": frame.vehicle_boxes,
                   "building_boxes": frame.building_boxes,
-                  "agent_ids": np.array([a.vehicle_id for a in frame.agents])}
+                  "agent_ids": np.array([a.vehicle_id for a in frame.agents]),
+                  "vehicle_ids": np.array(frame.vehicle_ids, dtype=str),
+                  "vehicle_connected": frame.vehicle_connected}
         for i, a in enumerate(frame.agents):
             for name in ("pose", "queries", "centres", "scores", "codes", "boxes", "box_scores"):
                 arrays[f"{name}_{i}"] = getattr(a, name)
@@ -282,4 +288,6 @@ def _frame(d: dict[str, np.ndarray]) -> FramePerception:
         frame=int(d["frame"]), time_s=float(d["time_s"]), agents=agents,
         agent_vehicles=d["agent_vehicles"], gt_boxes=d["gt_boxes"],
         gt_only_cav=d["gt_only_cav"], vehicle_boxes=d["vehicle_boxes"],
-        building_boxes=d["building_boxes"])
+        building_boxes=d["building_boxes"],
+        vehicle_ids=tuple(str(v) for v in d["vehicle_ids"]),
+        vehicle_connected=d["vehicle_connected"].astype(bool))

@@ -27,6 +27,8 @@ from typing import Protocol
 
 import numpy as np
 
+from cosim.core.config import BackgroundConfig
+from cosim.link.background import beacons
 from cosim.link.channel import Channel, Offer, Outcome, Scene
 from cosim.link.transport import Bus, Sender
 from cosim.scene.perception import FramePerception
@@ -54,6 +56,8 @@ class Traffic:
     items: dict[int, tuple[int, str]]
     fates: dict[int, Outcome]
     arrived: dict[int, list[bytes]]
+    cbr: float = 0.0                # the frame's channel busy ratio (this method's medium)
+    background_frames: int = 0      # beacons of other stations that shared it
 
 
 class Exchange(Protocol):
@@ -64,8 +68,9 @@ class Exchange(Protocol):
 class InProcess:
     """CAVs simulated in this process, each publishing on its own Zenoh key."""
 
-    def __init__(self, bus: Bus, slots: list[int], channel: Channel):
-        self.bus, self.slots, self.channel = bus, slots, channel
+    def __init__(self, bus: Bus, slots: list[int], channel: Channel,
+                 background: BackgroundConfig = BackgroundConfig()):
+        self.bus, self.slots, self.channel, self.background = bus, slots, channel, background
         self.senders: dict[int, Sender] = {s: bus.publisher(s) for s in slots}
         for sender in self.senders.values():
             sender.wait_for_receiver()
@@ -78,7 +83,8 @@ class InProcess:
                   for slot, agent in enumerate(fp.agents[1:], start=1)}
         offered = {slot: o.fragments for slot, o in offers.items()}
         timings["codec_s"] += time.perf_counter() - t0
-        fates = channel_fates(fp, self.channel, offered, timings)
+        fates, delivery_cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
+                                                           self.background)
         t0 = time.perf_counter()
         for slot in self.slots:   # a slot without a CAV this frame still closes it
             keep = np.flatnonzero(fates[slot].delivered) if slot in offered else []
@@ -86,15 +92,17 @@ class InProcess:
         delivery = self.bus.receiver.collect(transport_frame, self.slots)
         timings["zenoh_s"] += time.perf_counter() - t0
         return Traffic(offered, {slot: (o.items, o.precision) for slot, o in offers.items()},
-                       fates, {slot: list(delivery.fragments.get(slot, ())) for slot in offered})
+                       fates, {slot: list(delivery.fragments.get(slot, ())) for slot in offered},
+                       delivery_cbr, beacon_frames)
 
 
 class AgentProcesses:
     """CAVs in ``cosim agent`` processes (:mod:`cosim.sim.agent`), which publish all they
     offer; they size each message for its budget themselves (the run's ladder)."""
 
-    def __init__(self, bus: Bus, slots: list[int], channel: Channel):
-        self.bus, self.slots, self.channel = bus, slots, channel
+    def __init__(self, bus: Bus, slots: list[int], channel: Channel,
+                 background: BackgroundConfig = BackgroundConfig()):
+        self.bus, self.slots, self.channel, self.background = bus, slots, channel, background
 
     def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
                  transport_frame: int, timings: dict) -> Traffic:
@@ -104,10 +112,11 @@ class AgentProcesses:
         present = [slot for slot in range(1, len(fp.agents)) if slot not in delivery.missing]
         offered = {slot: list(delivery.fragments.get(slot, ())) for slot in present}
         items = {slot: read_note(delivery.notes.get(slot, b"")) for slot in present}
-        fates = channel_fates(fp, self.channel, offered, timings)
+        fates, cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
+                                                  self.background)
         arrived = {slot: [f for f, ok in zip(offered[slot], fates[slot].delivered) if ok]
                    for slot in offered}
-        return Traffic(offered, items, fates, arrived)
+        return Traffic(offered, items, fates, arrived, cbr, beacon_frames)
 
 
 def message_id(transport_frame: int) -> int:
@@ -144,8 +153,10 @@ def read_note(note: bytes) -> tuple[int, str]:
 
 
 def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list[bytes]],
-                  timings: dict) -> dict[int, Outcome]:
-    """The channel's decision on every offered fragment, per CAV slot."""
+                  timings: dict, background: BackgroundConfig = BackgroundConfig()
+                  ) -> tuple[dict[int, Outcome], float, int]:
+    """The channel's decision on every offered fragment, per CAV slot; the frame's CBR;
+    how many background beacons shared the medium."""
     t0 = time.perf_counter()
     ego = fp.agents[0]
     # The channel keys its random streams and shadowing by sender: use the vehicle's
@@ -155,14 +166,36 @@ def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list
                             fragment_bits=np.array([8 * len(f) for f in fragments], float),
                             vehicle=int(fp.agent_vehicles[slot]))
                       for slot, fragments in offered.items()]
-    outcomes = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
+    delivery = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
                                 receiver=vehicle_number(ego.vehicle_id),
                                 receiver_position_m=ego.position_m, offers=channel_offers,
                                 scene=Scene(fp.building_boxes, fp.vehicle_boxes),
-                                receiver_vehicle=int(fp.agent_vehicles[0]))
-    by_link = {o.sender: o for o in outcomes}
+                                receiver_vehicle=int(fp.agent_vehicles[0]),
+                                background=background_offers(fp, background, channel.seed,
+                                                             channel.cbr_window_s))
+    by_link = {o.sender: o for o in delivery.outcomes}
     timings["channel_s"] += time.perf_counter() - t0
-    return {slot: by_link[link_ids[slot]] for slot in offered}
+    return ({slot: by_link[link_ids[slot]] for slot in offered}, delivery.cbr,
+            delivery.background_frames)
+
+
+def background_offers(fp: FramePerception, cfg: BackgroundConfig, seed: int,
+                      frame_s: float) -> list[Offer]:
+    """The beacons of the stations within ``cfg.range`` of the ego in this frame (none
+    when off): connected vehicles, or every vehicle, the ego aside."""
+    if not cfg.enabled or not fp.vehicle_ids:
+        return []
+    ego = int(fp.agent_vehicles[0])
+    antenna = fp.vehicle_boxes[:, :3] + np.c_[np.zeros((len(fp.vehicle_boxes), 2)),
+                                              fp.vehicle_boxes[:, 5] / 2]   # on the roof
+    near = np.linalg.norm(fp.vehicle_boxes[:, :2] - fp.vehicle_boxes[ego, :2], axis=1)
+    chosen = (near <= cfg.range_m) & (np.arange(len(near)) != ego)
+    if cfg.senders == "connected":
+        chosen &= fp.vehicle_connected
+    stations = [(vehicle_number(fp.vehicle_ids[i]), antenna[i], i) for i in np.flatnonzero(chosen)]
+    return beacons(seed=seed, frame=fp.frame, time_s=fp.time_s, frame_s=frame_s,
+                   stations=stations, size_min_bits=cfg.size_min_bits,
+                   size_max_bits=cfg.size_max_bits, rate_hz=cfg.rate_hz)
 
 
 def vehicle_number(vehicle_id: str) -> int:

@@ -140,7 +140,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
                             use_cache=use_cache,
                             stage1_slots=None if agents == "inline" else {0})
-    channel = build_channel(scenario.channel, seed, scenario.channel_environment)
+    channel = build_channel(scenario.channel, seed, scenario.channel_environment, scenario.dt_s)
     thresholds = scenario.evaluation.iou_thresholds
     budgets = scenario.run.ladder_bits(budget)
     variants = [(b, m) for b in budgets for m in methods]     # the agents' order too
@@ -153,9 +153,9 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     with build_bus(scenario.transport) as bus:
         exchange: Exchange
         if agents == "inline":
-            exchange = InProcess(bus, slots, channel)
+            exchange = InProcess(bus, slots, channel, scenario.channel.background)
         else:
-            exchange = AgentProcesses(bus, slots, channel)
+            exchange = AgentProcesses(bus, slots, channel, scenario.channel.background)
             if agents == "spawn":
                 processes = spawn(scenario, slots, bus.spec, seed=seed, frames=count,
                                   budget_bits=budget, model=model)
@@ -188,7 +188,9 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                     ladder[b][method.name].add_match(match)
                     frame_rows.append({"frame": fp.frame, "time_s": fp.time_s, "method": method.name,
                                        "agents": len(fp.agents), "budget_bits": b,
-                                       **_frame_totals(rows), "queries_fused": fused.items_fused,
+                                       **_frame_totals(rows), "cbr": round(traffic.cbr, 9),
+                                       "beacons": traffic.background_frames,
+                                       "queries_fused": fused.items_fused,
                                        "detections": len(fused.scores), "gt": len(fp.gt_boxes),
                                        "gt_only_cav": int(fp.gt_only_cav.sum()),
                                        **{f"tp{int(t * 100)}": int(match.tp[t].sum()) for t in thresholds}})
@@ -320,6 +322,7 @@ def _method_summary(accumulator: APAccumulator, links: pd.DataFrame,
         "collision_share": float(links.collided.sum() / sent) if sent else 0.0,
         "late_share": float(links.late.sum() / sent) if sent else 0.0,
         "queries_fused_per_frame": float(frames.queries_fused.mean()) if len(frames) else 0.0,
+        "cbr": float(frames.cbr.mean()) if len(frames) else 0.0,
     }
 
 

@@ -20,7 +20,8 @@ from cosim.core.errors import ConfigError
 
 ORIGIN = np.array([0.0, 0.0, 1.9])
 NO_DELAY = Latency(0.0, 0.0)
-SCHEDULED = Medium(access="scheduled")      # back to back, no access delay, no collisions
+# back to back, no access delay, no collisions; a 30 B header, for sums by hand
+SCHEDULED = Medium(access="scheduled", header_bits=240.0)
 
 
 def offer(sender: int, bits, x: float = 50.0) -> Offer:
@@ -29,7 +30,7 @@ def offer(sender: int, bits, x: float = 50.0) -> Offer:
 
 def send(chan: Channel, offers, frame: int = 0, scene=None, capture_s: float = 0.0):
     return chan.transmit(frame=frame, capture_s=capture_s, receiver=0,
-                         receiver_position_m=ORIGIN, offers=offers, scene=scene)
+                         receiver_position_m=ORIGIN, offers=offers, scene=scene).outcomes
 
 
 # ---------------------------------------------------------------- medium
@@ -41,15 +42,17 @@ def test_airtime_and_queueing_by_hand():
     500 B is 4,262 bits: 89 symbols."""
     a = 40e-6 + 173 * 8e-6                  # 1.424 ms
     b = 40e-6 + 89 * 8e-6                   # 0.752 ms
-    chan = Channel(seed=1, medium=Medium(6e6, access="scheduled", order="sender_id"),
+    chan = Channel(seed=1, medium=Medium(6e6, header_bits=240.0, access="scheduled",
+                                         order="sender_id"),
                    latency=NO_DELAY, deadline_s=10.0)
     out_a, out_b = send(chan, [offer(1, [8000, 8000]), offer(2, [4000])])
     prop = 50.0 / ch.SPEED_OF_LIGHT_MPS
     np.testing.assert_allclose(out_a.arrival_s, [a + prop, a + b + a + prop], rtol=0, atol=1e-12)
     np.testing.assert_allclose(out_b.arrival_s, [a + b + prop], rtol=0, atol=1e-12)
     # sequential turns: all of A, then B
-    seq = Channel(seed=1, medium=Medium(6e6, access="scheduled", scheduling="sequential",
-                                        order="sender_id"), latency=NO_DELAY, deadline_s=10.0)
+    seq = Channel(seed=1, medium=Medium(6e6, header_bits=240.0, access="scheduled",
+                                        scheduling="sequential", order="sender_id"),
+                  latency=NO_DELAY, deadline_s=10.0)
     out_a, out_b = send(seq, [offer(1, [8000, 8000]), offer(2, [4000])])
     np.testing.assert_allclose(out_b.arrival_s, [2 * a + b + prop], rtol=0, atol=1e-12)
 
@@ -276,7 +279,7 @@ def test_scene_geometry_decides_the_link_condition():
     chan = Channel(seed=0, loss=phy, latency=NO_DELAY, deadline_s=1.0)
     links = {name: chan.transmit(frame=0, capture_s=0.0, receiver=0, receiver_position_m=rx,
                                  offers=[Offer(1, tx, np.array([8000]))],
-                                 scene=Scene(b, v))[0].link
+                                 scene=Scene(b, v)).outcomes[0].link
              for name, b, v in (("los", empty, car), ("truck", empty, truck),
                                 ("building", building, empty))}
     assert [links[n].condition for n in ("los", "truck", "building")] == ["LOS", "NLOSv", "NLOS"]
@@ -315,8 +318,9 @@ def test_intersection_names_the_defaults():
     assert scenario.channel.medium.rate_bps == 6e6 and scenario.channel.deadline_s == 0.1
     assert scenario.channel.codec.mtu_bytes == 1398
     built = ch.build_channel(scenario.channel, scenario.seed, scenario.channel_environment)
-    assert isinstance(built.loss, Physical) and built.medium.mac_header_bits == 240
+    assert isinstance(built.loss, Physical)
     assert built.medium.access == "edca" and built.medium.aifs_s == pytest.approx(110e-6)
+    assert built.medium.header_bits == 169 * 8 == scenario.channel.stack.total_bits
     assert built.loss.environment == built.environment == "urban"
 
 

@@ -75,7 +75,7 @@ def test_a_senders_backoffs_are_its_own_stream():
 
 
 def test_scheduled_access_is_back_to_back_and_collision_free():
-    medium = Medium(access="scheduled", order="sender_id")
+    medium = Medium(access="scheduled", order="sender_id")   # default: ITS-G5's 169 B
     s = medium.schedule([np.array([8000.0, 8000.0]), np.array([4000.0])], [1, 2], seed=0, frame=0)
     a, b = medium.airtime_s(8000.0), medium.airtime_s(4000.0)
     np.testing.assert_allclose(s.end_s[0], [a, a + b + a], atol=1e-15)
@@ -84,8 +84,9 @@ def test_scheduled_access_is_back_to_back_and_collision_free():
 
 
 def saturated(senders: int, frames: int = 300, access="edca") -> tuple[float, float]:
-    """(fragments delivered collision-free per 100 ms, share of sent frames that collided)."""
-    medium = Medium(access=access)
+    """(fragments delivered collision-free per 100 ms, share of sent frames that collided),
+    with a 30 B header as the published capacity figures assume."""
+    medium = Medium(access=access, header_bits=240.0)
     got, collided, sent = 0, 0, 0
     for f in range(frames):
         s = medium.schedule([np.full(60, float(FRAGMENT_BITS))] * senders, list(range(senders)),
@@ -107,3 +108,41 @@ def test_capacity_per_100ms_with_access_and_collisions():
     four, share = saturated(4)
     assert share == pytest.approx(1 - (1 - 2 / 17) ** 3, abs=0.03)
     assert 36 < four < 42 and four < alone
+
+
+def test_a_frame_handed_over_later_waits_for_its_time_then_aifs_and_backoff():
+    aifs = SIFS_S + 6 * SLOT_S
+    s = contend([np.array([1e-3]), np.array([1e-3, 1e-3])],
+                [np.array([2]), np.array([0, 3])], aifs,
+                ready_s=[np.array([5e-3]), np.array([0.0, 0.0])])
+    # B goes first (ready at once, backoff 0), then its second frame (backoff 3 slots);
+    # A, handed over at 5 ms onto an idle medium, starts AIFS + 2 slots after that
+    np.testing.assert_allclose(s.start_s[1], [aifs, aifs + 1e-3 + aifs + 3 * SLOT_S], atol=1e-15)
+    np.testing.assert_allclose(s.start_s[0], [5e-3 + aifs + 2 * SLOT_S], atol=1e-15)
+    assert not np.concatenate(s.collided()).any()
+
+
+def test_counts_ending_within_one_slot_collide_and_one_slot_apart_do_not():
+    aifs = SIFS_S + 6 * SLOT_S
+    air = [np.array([1e-3]), np.array([1e-3])]
+    near = contend(air, [np.array([4]), np.array([3])], aifs,
+                   ready_s=[np.array([0.0]), np.array([0.5 * SLOT_S])])   # 0.5 slot apart
+    assert near.collided()[0].tolist() == near.collided()[1].tolist() == [True]
+    apart = contend(air, [np.array([4]), np.array([3])], aifs,
+                    ready_s=[np.array([0.0]), np.array([2 * SLOT_S])])     # 1 slot apart
+    assert not np.concatenate(apart.collided()).any()
+    # the later one had counted 2 of its 3 slots when the first went on the air; it
+    # counts the last after the medium is idle for AIFS again
+    assert apart.start_s[1][0] == pytest.approx(apart.end_s[0][0] + aifs + 1 * SLOT_S)
+
+
+def test_busy_share_by_hand():
+    """[0, 1] and [0.5, 2] ms overlap (2 ms busy), [3, 4] ms adds 1, [9.5, 12] ms counts
+    up to the 10 ms window: 3.5 ms of 10."""
+    from cosim.link.medium import Schedule
+
+    s = Schedule([np.array([0.0, 3e-3]), np.array([0.5e-3, 9.5e-3])],
+                 [np.array([1e-3, 4e-3]), np.array([2e-3, 12e-3])],
+                 [np.array([0, 2]), np.array([1, 3])])
+    assert s.busy_share(10e-3) == pytest.approx(0.35)
+    assert Schedule([np.zeros(0)], [np.zeros(0)], [np.zeros(0, int)]).busy_share(0.1) == 0.0

@@ -279,3 +279,18 @@ def test_the_ladder_scores_every_budget_as_its_own_run_would(model, cache, tmp_p
     assert late[1] == late[2]                # the same boxes fit both: the same everything
     assert set(ladder.accumulators) == {"no_fusion", "late", "cocmt", "cocmt_whole"}
     assert sorted(ladder.ladder) == budgets
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_background_beacons_share_the_medium_and_show_in_the_cbr(model, cache, tmp_path):
+    """The same frames with the connected vehicles within 300 m beaconing: each frame
+    counts its beacons and the CBR rises (test_background: what they do to arrivals)."""
+    quiet = _run(model, tmp_path / "quiet", overrides={"channel.medium.rate": "6Mbps"})
+    busy = _run(model, tmp_path / "busy", overrides={"channel.medium.rate": "6Mbps",
+                                                     "channel.background.enabled": True})
+    assert (quiet.frames.beacons == 0).all() and (busy.frames.beacons > 0).all()
+    assert (busy.frames.cbr >= quiet.frames.cbr).all()
+    assert busy.summary["methods"]["cocmt"]["cbr"] > quiet.summary["methods"]["cocmt"]["cbr"]
+    assert (quiet.frames[quiet.frames.method == "no_fusion"].cbr == 0).all()
