@@ -55,6 +55,18 @@ channel:
     size_min: 300B
     size_max: 800B
     rate: 10Hz
+  sizing:                     # how each CAV sizes its message (cosim/link/sizing.py)
+    policy: fixed             # the budget | fair_share: its share of the air | dcc
+    utilisation: 0.8          # fair_share: of the air before the deadline
+    dcc:                      # ETSI TS 102 687 v1.2.1 LIMERIC, Table 3
+      alpha: 0.016
+      beta: 0.0012
+      delta_max: 0.03         # ~2.7 ms of air per 100 ms at most
+      delta_min: 0.0006
+      g_plus_max: 0.0005
+      g_minus_max: -0.00025
+      cbr_target: 0.68
+      update_period: 200ms
   loss:
     model: physical           # none | bernoulli | gilbert_elliott | physical
     probability: 0.0          # bernoulli p, or gilbert_elliott mean loss

@@ -228,6 +228,37 @@ class BackgroundConfig:
 
 
 @dataclass(frozen=True)
+class DccConfig:
+    """ETSI TS 102 687 v1.2.1 adaptive DCC (LIMERIC), Table 3's values."""
+
+    alpha: float = bounded(0.016, lo=0.0, hi=1.0)
+    beta: float = bounded(0.0012, lo=0.0, hi=1.0)
+    delta_max: float = bounded(0.03, lo=0.0, hi=1.0, lo_open=True)   # the duty cycle's cap
+    delta_min: float = bounded(0.0006, lo=0.0, hi=1.0)
+    g_plus_max: float = bounded(0.0005, lo=0.0, hi=1.0)
+    g_minus_max: float = bounded(-0.00025, lo=-1.0, hi=0.0)
+    cbr_target: float = bounded(0.68, lo=0.0, hi=1.0)
+    update_period_s: float = quantity("duration", 0.2, lo=0.0, hi=10.0, lo_open=True)
+
+    def problem(self) -> tuple[str, str] | None:
+        if self.delta_min > self.delta_max:
+            return "delta_min", "must not exceed delta_max"
+        return None
+
+
+@dataclass(frozen=True)
+class SizingConfig:
+    """How each CAV sizes its message: the budget (fixed), its share of the air before
+    the deadline (fair_share), or ETSI's DCC duty cycle (dcc); cosim.link.sizing."""
+
+    policy: Literal["fixed", "fair_share", "dcc"] = "fixed"
+    # fair_share: the share of the air before the deadline the senders may fill (the
+    # rest goes to contention, collisions and what the sender cannot foresee)
+    utilisation: float = bounded(0.8, lo=0.05, hi=1.0)
+    dcc: DccConfig = DccConfig()
+
+
+@dataclass(frozen=True)
 class LossConfig:
     """Per-fragment loss: none, Bernoulli, Gilbert-Elliott bursts, or the physical link."""
 
@@ -307,6 +338,7 @@ class ChannelConfig:
     medium: MediumConfig = MediumConfig()
     stack: StackConfig = StackConfig()
     background: BackgroundConfig = BackgroundConfig()
+    sizing: SizingConfig = SizingConfig()
     loss: LossConfig = LossConfig()
     physical: PhysicalConfig = PhysicalConfig()
     latency: LatencyConfig = LatencyConfig()

@@ -61,7 +61,7 @@ class Traffic:
 
 
 class Exchange(Protocol):
-    def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
+    def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
                  transport_frame: int, timings: dict) -> Traffic: ...
 
 
@@ -75,10 +75,11 @@ class InProcess:
         for sender in self.senders.values():
             sender.wait_for_receiver()
 
-    def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
+    def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
                  transport_frame: int, timings: dict) -> Traffic:
+        """``budget_bits``: what each CAV slot may send this frame (its sizing's call)."""
         t0 = time.perf_counter()
-        offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, budget_bits,
+        offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, budget_bits[slot],
                                      message_id=message_id(transport_frame))
                   for slot, agent in enumerate(fp.agents[1:], start=1)}
         offered = {slot: o.fragments for slot, o in offers.items()}
@@ -104,7 +105,7 @@ class AgentProcesses:
                  background: BackgroundConfig = BackgroundConfig()):
         self.bus, self.slots, self.channel, self.background = bus, slots, channel, background
 
-    def __call__(self, fp: FramePerception, method: Method, budget_bits: float,
+    def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
                  transport_frame: int, timings: dict) -> Traffic:
         t0 = time.perf_counter()
         delivery = self.bus.receiver.collect(transport_frame, self.slots, timeout_s=AGENT_WAIT_S)

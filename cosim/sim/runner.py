@@ -32,13 +32,15 @@ from cocmt.model import CoCMT, build_model
 from cocmt.config import ModelConfig
 from cosim import wire
 from cosim.link.channel import Fate, build_channel
+from cosim.link.sizing import build_sizing
 from cosim.core.config import Scenario, to_dict
 from cosim.core.errors import ConfigError, ModelLoadError, PacketError
 from cosim.core.files import writable_directory, write_text
 from cosim.sim.methods import Fused, Method, build_methods, without_own_box
 from cosim.scene.perception import FramePerception, Perception, file_hash
 from cosim.sim.agent import spawn
-from cosim.sim.exchange import NO_OFFER, AgentProcesses, Exchange, InProcess, Traffic
+from cosim.sim.exchange import (NO_OFFER, AgentProcesses, Exchange, InProcess, Traffic,
+                                vehicle_number)
 from cosim.link.transport import build_bus, transport_frame
 
 log = logging.getLogger(__name__)
@@ -126,6 +128,10 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     """
     if agents not in ("inline", "spawn", "external"):
         raise ValueError(f"agents must be inline, spawn or external, got {agents!r}")
+    if agents != "inline" and scenario.channel.sizing.policy != "fixed":
+        raise ConfigError(f"{scenario.channel.sizing.policy} sizing needs --agents inline: the "
+                          "channel that measures what senders react to runs in the ego's process",
+                          source=scenario.source, path="channel.sizing.policy")
     writable_directory(Path(out))
     seed = scenario.seed if seed is None else seed
     budget = scenario.run.budget_bits if budget_bits is None else budget_bits
@@ -145,6 +151,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     budgets = scenario.run.ladder_bits(budget)
     variants = [(b, m) for b in budgets for m in methods]     # the agents' order too
     ladder = {b: {m.name: APAccumulator(thresholds) for m in methods} for b in budgets}
+    sizings = [build_sizing(scenario.channel, channel.medium, scenario.dt_s) for _ in variants]
     frame_rows, link_rows, timing_rows = [], [], []
     bev: dict = {}
     slots = list(range(1, scenario.agents.max_agents))
@@ -168,8 +175,17 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                 timings.update(fp.timings_s)
                 fused_boxes, seen = {}, {}
                 for vi, (b, method) in enumerate(variants):
-                    traffic = exchange(fp, method, b, transport_frame(fp.frame, vi, len(variants)),
-                                       timings)
+                    stations = {slot: vehicle_number(fp.agents[slot].vehicle_id)
+                                for slot in range(1, len(fp.agents))}
+                    sizing = sizings[vi]
+                    allowed = {slot: sizing.budget_bits(station, b, neighbours=len(stations))
+                               for slot, station in stations.items()}
+                    traffic = exchange(fp, method, allowed,
+                                       transport_frame(fp.frame, vi, len(variants)), timings)
+                    sizing.observe(cbr=traffic.cbr, senders={
+                        stations[slot]: float(channel.medium.airtime_s(
+                            8.0 * np.array([len(f) for f in fragments])).sum())
+                        for slot, fragments in traffic.offered.items() if fragments})
                     # A message that fits a lower budget whole is the same at a higher one:
                     # the same offers meet the same channel, so what the ego makes of them
                     # is what it made before (the channel is a pure function of the offers).

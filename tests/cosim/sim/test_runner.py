@@ -16,6 +16,7 @@ from cocmt.checkpoint import save_checkpoint
 from cocmt.config import ModelConfig
 from cocmt.model import build_model
 from cosim.core.config import load_scenario
+from cosim.core.errors import ConfigError
 from cosim.sim.runner import load_model, run
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
@@ -294,3 +295,37 @@ def test_background_beacons_share_the_medium_and_show_in_the_cbr(model, cache, t
     assert (busy.frames.cbr >= quiet.frames.cbr).all()
     assert busy.summary["methods"]["cocmt"]["cbr"] > quiet.summary["methods"]["cocmt"]["cbr"]
     assert (quiet.frames[quiet.frames.method == "no_fusion"].cbr == 0).all()
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_fair_share_sizing_fits_the_air_and_every_new_option_is_deterministic(model, cache,
+                                                                              tmp_path):
+    """3 Mbps and a 40 ms deadline, where the tiny model's messages (4 fragments each)
+    from four CAVs cannot all land: fixed sizing sends all and much of it is late; the
+    fair share sends what the air carries. With background beacons, fair sharing and
+    the ladder on, one seed still gives identical tables."""
+    channel = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms",
+               "channel.loss.model": "physical"}
+    fixed = _run(model, tmp_path / "fixed", overrides=channel, budget_bits=1e6)
+    adaptive = {**channel, "channel.sizing.policy": "fair_share"}
+    fair = _run(model, tmp_path / "fair", overrides=adaptive, budget_bits=1e6)
+    f, a = fixed.summary["methods"]["cocmt"], fair.summary["methods"]["cocmt"]
+    assert f["late_share"] > 0.2 and a["late_share"] < 0.05
+    assert a["mb_sent_per_message"] < f["mb_sent_per_message"]
+    assert (fair.links.bits_sent <= 1e6).all()
+    everything = {**adaptive, "channel.background.enabled": True, "run.ladder": [0.5, 1.0]}
+    one = _run(model, tmp_path / "one", overrides=everything, budget_bits=1e6)
+    two = _run(model, tmp_path / "two", overrides=everything, budget_bits=1e6)
+    for name in ("frames.csv", "links.csv"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    assert (one.frames.beacons > 0).all()
+
+
+def test_adaptive_sizing_refuses_agent_processes(model, tmp_path):
+    scenario = load_scenario(SCENARIO, {**FAST, "channel.sizing.policy": "dcc"})
+    with pytest.raises(ConfigError) as info:
+        run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=1,
+            agents="spawn")
+    assert info.value.path == "channel.sizing.policy"
