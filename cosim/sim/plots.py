@@ -50,6 +50,8 @@ def run_figures(result, scenario) -> dict[str, Figure]:
             points, title=f"{scenario.name}: AP vs bandwidth (budgets up to {top / 1e6:g} Mb)"),
         "ap_vs_delivered.png": ap_vs_delivered_figure(
             points, title=f"{scenario.name}: AP vs bits delivered"),
+        "ap_vs_cbr.png": ap_vs_cbr_figure(
+            points, title=f"{scenario.name}: AP vs channel busy ratio"),
         "bits_per_frame.png": bits_per_frame_figure(
             _at_budget(result.links, top), top)}
     links = _at_budget(result.links, top)
@@ -91,16 +93,27 @@ def ap_vs_delivered_figure(points: pd.DataFrame, *, title: str) -> Figure:
                        "bits delivered per CAV message [Mb] (log; no fusion at 1e-4)", title)
 
 
-def _ap_against(points: pd.DataFrame, x_key: str, x_label: str, title: str) -> Figure:
+def ap_vs_cbr_figure(points: pd.DataFrame, *, title: str) -> Figure:
+    """AP against the mean channel busy ratio each method's messages made, per budget:
+    what each point of the curve costs the air."""
+    return _ap_against(points, "cbr", "channel busy ratio (mean per frame)", title, log=False)
+
+
+def _ap_against(points: pd.DataFrame, x_key: str, x_label: str, title: str, *,
+                log: bool = True) -> Figure:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     scale = 1e6 if x_key == "budget_bits" else 1.0
     for ax, key in zip(axes, ("ap50", "ap70")):
         for method, rows in points.groupby("method", sort=False):
             colour, marker, label = _style(method)
             rows = rows.sort_values([x_key, "budget_bits"])
-            x = np.maximum(rows[x_key].to_numpy() / scale, 1e-4)
+            x = rows[x_key].to_numpy() / scale
+            x = np.maximum(x, 1e-4) if log else x
             ax.plot(x, rows[key], marker=marker, color=colour, label=label, lw=1.5, ms=6)
-        ax.set_xscale("log")
+        if log:
+            ax.set_xscale("log")
+        else:
+            ax.set_xlim(0, 1)
         ax.set_xlabel(x_label)
         ax.set_ylabel(f"AP@{int(key[2:]) / 100:.1f}")
         ax.set_ylim(0, 1)

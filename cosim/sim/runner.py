@@ -280,7 +280,8 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
                      "late": int((fate.fate == Fate.LATE).sum()) if fate else 0,
                      "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
                      "malformed": malformed.get(slot, 0), "items_held": held,
-                     "latency_ms": float(np.mean(latency)), "missing": missing})
+                     "latency_ms": float(np.mean(latency)), "missing": missing,
+                     "cbr": round(traffic.cbr, 9)})   # every station senses the same
     return fused, rows
 
 

@@ -83,7 +83,8 @@ def bev() -> dict:
 def run_result(directory, with_bev: bool = True) -> SimpleNamespace:
     ladder = [{"budget_bits": mb * 1e6,
                "methods": {m: {"mb_sent_per_message": mb if m != "no_fusion" else 0.0,
-                               "mb_delivered_per_message": dlvd, "ap50": a50, "ap70": a70}
+                               "mb_delivered_per_message": dlvd, "ap50": a50, "ap70": a70,
+                               "cbr": 0.0 if m == "no_fusion" else min(1.0, 2 * dlvd)}
                            for m, (dlvd, a50, a70) in methods.items()}}
               for mb, methods in LADDER.items()]
     summary = {"budget_bits": BUDGET_BITS, "methods": ladder[-1]["methods"], "ladder": ladder}
@@ -124,6 +125,18 @@ def test_ap_vs_delivered_draws_each_point_at_the_bits_that_arrived():
         for method in LADDER[0.5]:
             x, y = curves(ax)[LABELS[method]]
             np.testing.assert_allclose(x, [max(LADDER[b][method][0], 1e-4) for b in (0.25, 0.5)])
+            np.testing.assert_array_equal(y, [LADDER[b][method][key] for b in (0.25, 0.5)])
+
+
+def test_ap_vs_cbr_draws_each_point_at_the_busy_ratio_it_made():
+    fig = run_figures(run_result(None), SCENARIO)["ap_vs_cbr.png"]
+    for ax, key in zip(fig.get_axes(), (1, 2)):
+        assert ax.get_xscale() == "linear" and ax.get_xlim() == (0.0, 1.0)
+        for method in LADDER[0.5]:
+            x, y = curves(ax)[LABELS[method]]
+            want = [0.0 if method == "no_fusion" else min(1.0, 2 * LADDER[b][method][0])
+                    for b in (0.25, 0.5)]
+            np.testing.assert_allclose(x, want)
             np.testing.assert_array_equal(y, [LADDER[b][method][key] for b in (0.25, 0.5)])
 
 
@@ -231,12 +244,13 @@ def test_bird_eye_draws_the_method_asked_for():
 
 def test_a_run_without_a_kept_frame_has_no_bird_eye_and_plot_run_writes_what_it_draws(tmp_path):
     assert list(run_figures(run_result(None, with_bev=False), SCENARIO)) == [
-        "ap_vs_bandwidth.png", "ap_vs_delivered.png", "bits_per_frame.png", "pdr_vs_distance.png"]
+        "ap_vs_bandwidth.png", "ap_vs_delivered.png", "ap_vs_cbr.png", "bits_per_frame.png",
+        "pdr_vs_distance.png"]
     plt.close("all")
     plot_run(run_result(tmp_path), SCENARIO)
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "ap_vs_bandwidth.png", "ap_vs_delivered.png", "bev.png", "bits_per_frame.png",
-        "pdr_vs_distance.png"]
+        "ap_vs_bandwidth.png", "ap_vs_cbr.png", "ap_vs_delivered.png", "bev.png",
+        "bits_per_frame.png", "pdr_vs_distance.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in tmp_path.iterdir())
     assert plt.get_fignums() == []           # every figure written is closed
 
