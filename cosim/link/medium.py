@@ -109,6 +109,11 @@ class Medium:
     def cw_min(self) -> int:
         return ACCESS_CATEGORIES[self.access_category][1]
 
+    @property
+    def mean_access_s(self) -> float:
+        """A lone sender's mean wait before each frame: AIFS and half the window."""
+        return self.aifs_s + self.cw_min / 2 * SLOT_S
+
     def airtime_s(self, payload_bits: np.ndarray | float) -> np.ndarray:
         """Air one frame of ``payload_bits`` holds: payload + headers, in whole symbols."""
         mpdu = np.asarray(payload_bits, dtype=np.float64) + self.header_bits

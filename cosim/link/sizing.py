@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from cosim.link import phy
-from cosim.link.medium import SLOT_S, Medium
+from cosim.link.medium import Medium
 
 # 95th percentile of the Gamma(2)-shaped jitter in units of its mean (the Gamma(2, 1)
 # quantile 4.744 over its mean 2)
@@ -83,16 +83,12 @@ class FairShare:
     _heard: int | None = None
     _other_s: float = 0.0
 
-    @property
-    def access_s(self) -> float:
-        return self.medium.aifs_s + self.medium.cw_min / 2 * SLOT_S
-
     def budget_bits(self, station: int, budget_bits: float, *, neighbours: int) -> float:
         senders = max(1, self._heard if self._heard is not None else neighbours)
         other = self._other_s * self.air_s / self.window_s      # spread over the frame
         share = max(0.0, self.air_s * self.utilisation - other) / senders
         return min(budget_bits, bits_for_airtime(share, self.medium, self.mtu_bits,
-                                                 self.access_s))
+                                                 self.medium.mean_access_s))
 
     def observe(self, *, cbr: float, senders: dict[int, float]) -> None:
         self._heard = len(senders)
@@ -120,9 +116,8 @@ class Limeric:
 
     def budget_bits(self, station: int, budget_bits: float, *, neighbours: int) -> float:
         delta = self.delta.setdefault(station, self.delta_max)
-        access = self.medium.aifs_s + self.medium.cw_min / 2 * SLOT_S
         return min(budget_bits, bits_for_airtime(delta * self.window_s, self.medium,
-                                                 self.mtu_bits, access))
+                                                 self.mtu_bits, self.medium.mean_access_s))
 
     def observe(self, *, cbr: float, senders: dict[int, float]) -> None:
         self._measured.append(cbr)

@@ -16,7 +16,7 @@ from cosim.link.sizing import (FairShare, Fixed, Limeric, airtime_of_bits, bits_
 
 MEDIUM = Medium()                      # 6 Mbps, EDCA AC_BE, ITS-G5 headers
 MTU_BITS = 1398 * 8.0
-ACCESS_S = MEDIUM.aifs_s + 7.5 * SLOT_S
+ACCESS_S = MEDIUM.aifs_s + 7.5 * SLOT_S          # AC_BE: AIFS + CWmin 15 / 2 slots
 
 
 @given(allowance_ms=st.floats(0.0, 200.0))
@@ -60,8 +60,8 @@ def test_one_sender_on_an_idle_medium_sends_what_fixed_sizing_sends():
     # and the air caps a budget it cannot carry: 78 ms x 0.8 at 6 Mbps holds 26 whole
     # fragments of 2,331 us (air, AIFS and a mean backoff) and part of a 27th
     capped = fair().budget_bits(1, 10e6, neighbours=1)
-    assert capped == bits_for_airtime(0.078 * 0.8, MEDIUM, MTU_BITS, MEDIUM.aifs_s
-                                      + 7.5 * SLOT_S)
+    assert capped == bits_for_airtime(0.078 * 0.8, MEDIUM, MTU_BITS, ACCESS_S)
+    assert MEDIUM.mean_access_s == pytest.approx(ACCESS_S)
     assert 26 * MTU_BITS < capped < 27 * MTU_BITS
 
 
