@@ -13,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
@@ -112,6 +113,10 @@ def _ap_against(points: pd.DataFrame, x_key: str, x_label: str, title: str, *,
             ax.plot(x, rows[key], marker=marker, color=colour, label=label, lw=1.5, ms=6)
         if log:
             ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())    # the labels would overlap
+            if x_key == "budget_bits":                        # label the rungs themselves
+                rungs = np.unique(points[x_key].to_numpy() / scale)
+                ax.set_xticks(rungs, [f"{r:.3g}" for r in rungs])
         else:
             ax.set_xlim(0, 1)
         ax.set_xlabel(x_label)
