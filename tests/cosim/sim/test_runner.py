@@ -109,17 +109,21 @@ def test_budget_shapes_what_is_sent(model, cache, tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(600)
 def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_path):
-    # 3 Mbps and a 40 ms deadline: some fragments are late, some lost, in both modes
-    tight = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms"}
+    # 3 Mbps and a 40 ms deadline: some fragments are late, some lost, in both modes;
+    # two budgets, which the agents must size and send in the ego's order
+    tight = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms",
+             "run.ladder": [0.5, 1.0]}
     inline = _run(model, tmp_path / "a", use_cache=False, overrides=tight)
     spawned = _run(model, tmp_path / "b", agents="spawn", overrides=tight)
-    columns = ["frame", "method", "slot", "vehicle", "items", "bits_sent", "fragments", "lost",
-               "late", "bits_delivered", "items_held"]
+    columns = ["frame", "method", "budget_bits", "slot", "vehicle", "items", "bits_sent",
+               "fragments", "lost", "late", "bits_delivered", "items_held"]
+    assert sorted(set(spawned.links.budget_bits)) == [0.075e6, 0.15e6]
     pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
     assert spawned.links.bits_delivered.sum() > 0
     assert spawned.links.late.sum() > 0 and spawned.links.lost.sum() > 0
     # what each fusion made of it, frame by frame, and how it scored
-    scored = ["frame", "method", "gt", "queries_fused", "detections", "tp30", "tp50", "tp70"]
+    scored = ["frame", "method", "budget_bits", "gt", "queries_fused", "detections", "tp30",
+              "tp50", "tp70"]
     pd.testing.assert_frame_equal(inline.frames[scored], spawned.frames[scored])
     assert (inline.frames["gt"] > 0).all()
     for name, values in inline.summary["methods"].items():
