@@ -174,18 +174,16 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                 timings = {k: 0.0 for k in STAGES}
                 timings.update(fp.timings_s)
                 fused_boxes, seen = {}, {}
+                stations = {slot: vehicle_number(fp.agents[slot].vehicle_id)
+                            for slot in range(1, len(fp.agents))}
                 for vi, (b, method) in enumerate(variants):
-                    stations = {slot: vehicle_number(fp.agents[slot].vehicle_id)
-                                for slot in range(1, len(fp.agents))}
                     sizing = sizings[vi]
                     allowed = {slot: sizing.budget_bits(station, b, neighbours=len(stations))
                                for slot, station in stations.items()}
                     traffic = exchange(fp, method, allowed,
                                        transport_frame(fp.frame, vi, len(variants)), timings)
-                    sizing.observe(cbr=traffic.cbr, senders={
-                        stations[slot]: float(channel.medium.airtime_s(
-                            8.0 * np.array([len(f) for f in fragments])).sum())
-                        for slot, fragments in traffic.offered.items() if fragments})
+                    sizing.observe(cbr=traffic.cbr,
+                                   senders=_air_held(traffic, stations, channel.medium))
                     # A message that fits a lower budget whole is the same at a higher one:
                     # the same offers meet the same channel, so what the ego makes of them
                     # is what it made before (the channel is a pure function of the offers).
@@ -341,6 +339,13 @@ def _method_summary(accumulator: APAccumulator, links: pd.DataFrame,
         "queries_fused_per_frame": float(frames.queries_fused.mean()) if len(frames) else 0.0,
         "cbr": float(frames.cbr.mean()) if len(frames) else 0.0,
     }
+
+
+def _air_held(traffic: Traffic, stations: dict[int, int], medium) -> dict[int, float]:
+    """Seconds of air each sending CAV's message held, by station: what its neighbours
+    heard of it."""
+    return {stations[slot]: float(medium.airtime_s(8.0 * np.array([len(f) for f in parts])).sum())
+            for slot, parts in traffic.offered.items() if parts}
 
 
 def _signature(traffic: Traffic) -> tuple:
