@@ -132,8 +132,9 @@ class LossModel(Protocol):
     def error_rates(self, link: Link, air: OnAir) -> np.ndarray:
         """(F,) loss probability of each frame on this link."""
 
-    def lost(self, uniforms: np.ndarray, link: Link, air: OnAir) -> np.ndarray:
-        """(F,) True for lost fragments, from one uniform draw per fragment slot."""
+    def lost(self, uniforms: np.ndarray, rates: np.ndarray) -> np.ndarray:
+        """(F,) True for lost fragments, from one uniform draw per fragment slot and the
+        frames' ``error_rates`` (computed once, by the channel)."""
 
 
 @dataclass(frozen=True)
@@ -143,7 +144,7 @@ class NoLoss:
     def error_rates(self, link: Link, air: OnAir) -> np.ndarray:
         return np.zeros(len(air.mpdu_bits))
 
-    def lost(self, uniforms: np.ndarray, link: Link, air: OnAir) -> np.ndarray:
+    def lost(self, uniforms: np.ndarray, rates: np.ndarray) -> np.ndarray:
         return np.zeros(len(uniforms), dtype=bool)
 
 
@@ -155,8 +156,8 @@ class Bernoulli:
     def error_rates(self, link: Link, air: OnAir) -> np.ndarray:
         return np.full(len(air.mpdu_bits), self.probability)
 
-    def lost(self, uniforms: np.ndarray, link: Link, air: OnAir) -> np.ndarray:
-        return uniforms < self.probability
+    def lost(self, uniforms: np.ndarray, rates: np.ndarray) -> np.ndarray:
+        return uniforms < rates
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,7 @@ class GilbertElliott:
     def error_rates(self, link: Link, air: OnAir) -> np.ndarray:
         return np.full(len(air.mpdu_bits), self.mean_loss)
 
-    def lost(self, uniforms: np.ndarray, link: Link, air: OnAir) -> np.ndarray:
+    def lost(self, uniforms: np.ndarray, rates: np.ndarray) -> np.ndarray:
         out = np.zeros(len(uniforms), dtype=bool)
         if not len(uniforms):
             return out
@@ -229,8 +230,8 @@ class Physical:
         return packet_error_rate(self.sinr_db(link, air.interference_mw), air.mpdu_bits,
                                  air.rate_bps)
 
-    def lost(self, uniforms: np.ndarray, link: Link, air: OnAir) -> np.ndarray:
-        return uniforms < self.error_rates(link, air)
+    def lost(self, uniforms: np.ndarray, rates: np.ndarray) -> np.ndarray:
+        return uniforms < rates
 
 
 @dataclass(frozen=True)
@@ -324,8 +325,8 @@ class Channel:
             arrival = (capture_s + delays[s] + link.distance_m / SPEED_OF_LIGHT_MPS
                        + on_air.end_s[s])
             fate = np.where(arrival > capture_s + self.deadline_s, Fate.LATE, Fate.DELIVERED)
-            lost = self.loss.lost(draws[s], link, air)
             rates = self.loss.error_rates(link, air)
+            lost = self.loss.lost(draws[s], rates)
             if not self.loss.captures:
                 lost = lost | collided[s]
                 rates = np.where(collided[s], 1.0, rates)
