@@ -23,7 +23,7 @@ import hashlib
 import json
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import numpy as np
 
@@ -70,7 +70,8 @@ class InProcess:
 
     def __init__(self, bus: Bus, slots: list[int], channel: Channel,
                  background: BackgroundConfig = BackgroundConfig()):
-        self.bus, self.slots, self.channel, self.background = bus, slots, channel, background
+        self.bus, self.slots, self.channel = bus, slots, channel
+        self.background = Beacons(background, channel.seed, channel.cbr_window_s)
         self.senders: dict[int, Sender] = {s: bus.publisher(s) for s in slots}
         for sender in self.senders.values():
             sender.wait_for_receiver()
@@ -85,7 +86,7 @@ class InProcess:
         offered = {slot: o.fragments for slot, o in offers.items()}
         timings["codec_s"] += time.perf_counter() - t0
         fates, delivery_cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
-                                                           self.background)
+                                                           self.background.offers(fp))
         t0 = time.perf_counter()
         for slot in self.slots:   # a slot without a CAV this frame still closes it
             keep = np.flatnonzero(fates[slot].delivered) if slot in offered else []
@@ -103,7 +104,8 @@ class AgentProcesses:
 
     def __init__(self, bus: Bus, slots: list[int], channel: Channel,
                  background: BackgroundConfig = BackgroundConfig()):
-        self.bus, self.slots, self.channel, self.background = bus, slots, channel, background
+        self.bus, self.slots, self.channel = bus, slots, channel
+        self.background = Beacons(background, channel.seed, channel.cbr_window_s)
 
     def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
                  transport_frame: int, timings: dict) -> Traffic:
@@ -114,7 +116,7 @@ class AgentProcesses:
         offered = {slot: list(delivery.fragments.get(slot, ())) for slot in present}
         items = {slot: read_note(delivery.notes.get(slot, b"")) for slot in present}
         fates, cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
-                                                  self.background)
+                                                  self.background.offers(fp))
         arrived = {slot: [f for f, ok in zip(offered[slot], fates[slot].delivered) if ok]
                    for slot in offered}
         return Traffic(offered, items, fates, arrived, cbr, beacon_frames)
@@ -154,7 +156,7 @@ def read_note(note: bytes) -> tuple[int, str]:
 
 
 def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list[bytes]],
-                  timings: dict, background: BackgroundConfig = BackgroundConfig()
+                  timings: dict, background: Sequence[Offer] = ()
                   ) -> tuple[dict[int, Outcome], float, int]:
     """The channel's decision on every offered fragment, per CAV slot; the frame's CBR;
     how many background beacons shared the medium."""
@@ -172,31 +174,44 @@ def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list
                                 receiver_position_m=ego.position_m, offers=channel_offers,
                                 scene=Scene(fp.building_boxes, fp.vehicle_boxes),
                                 receiver_vehicle=int(fp.agent_vehicles[0]),
-                                background=background_offers(fp, background, channel.seed,
-                                                             channel.cbr_window_s))
+                                background=background)
     by_link = {o.sender: o for o in delivery.outcomes}
     timings["channel_s"] += time.perf_counter() - t0
     return ({slot: by_link[link_ids[slot]] for slot in offered}, delivery.cbr,
             delivery.background_frames)
 
 
-def background_offers(fp: FramePerception, cfg: BackgroundConfig, seed: int,
-                      frame_s: float) -> list[Offer]:
-    """The beacons of the stations within ``cfg.range`` of the ego in this frame (none
-    when off): connected vehicles, or every vehicle, the ego aside."""
-    if not cfg.enabled or not fp.vehicle_ids:
-        return []
-    ego = int(fp.agent_vehicles[0])
-    antenna = fp.vehicle_boxes[:, :3] + np.c_[np.zeros((len(fp.vehicle_boxes), 2)),
-                                              fp.vehicle_boxes[:, 5] / 2]   # on the roof
-    near = np.linalg.norm(fp.vehicle_boxes[:, :2] - fp.vehicle_boxes[ego, :2], axis=1)
-    chosen = (near <= cfg.range_m) & (np.arange(len(near)) != ego)
-    if cfg.senders == "connected":
-        chosen &= fp.vehicle_connected
-    stations = [(vehicle_number(fp.vehicle_ids[i]), antenna[i], i) for i in np.flatnonzero(chosen)]
-    return beacons(seed=seed, frame=fp.frame, time_s=fp.time_s, frame_s=frame_s,
-                   stations=stations, size_min_bits=cfg.size_min_bits,
-                   size_max_bits=cfg.size_max_bits, rate_hz=cfg.rate_hz)
+class Beacons:
+    """The beacons of the stations within ``cfg.range`` of the ego (none when off):
+    connected vehicles, or every vehicle, the ego aside. A frame's beacons are the same
+    for every method and budget, so they are made once per frame."""
+
+    def __init__(self, cfg: BackgroundConfig, seed: int, frame_s: float):
+        self.cfg, self.seed, self.frame_s = cfg, seed, frame_s
+        self._frame: int | None = None
+        self._offers: list[Offer] = []
+
+    def offers(self, fp: FramePerception) -> list[Offer]:
+        if not self.cfg.enabled or not fp.vehicle_ids:
+            return []
+        if fp.frame != self._frame:
+            self._frame, self._offers = fp.frame, self._make(fp)
+        return self._offers
+
+    def _make(self, fp: FramePerception) -> list[Offer]:
+        cfg = self.cfg
+        ego = int(fp.agent_vehicles[0])
+        antenna = fp.vehicle_boxes[:, :3] + np.c_[np.zeros((len(fp.vehicle_boxes), 2)),
+                                                  fp.vehicle_boxes[:, 5] / 2]   # on the roof
+        near = np.linalg.norm(fp.vehicle_boxes[:, :2] - fp.vehicle_boxes[ego, :2], axis=1)
+        chosen = (near <= cfg.range_m) & (np.arange(len(near)) != ego)
+        if cfg.senders == "connected":
+            chosen &= fp.vehicle_connected
+        stations = [(vehicle_number(fp.vehicle_ids[i]), antenna[i], i)
+                    for i in np.flatnonzero(chosen)]
+        return beacons(seed=self.seed, frame=fp.frame, time_s=fp.time_s, frame_s=self.frame_s,
+                       stations=stations, size_min_bits=cfg.size_min_bits,
+                       size_max_bits=cfg.size_max_bits, rate_hz=cfg.rate_hz)
 
 
 def vehicle_number(vehicle_id: str) -> int:

@@ -46,6 +46,7 @@ def run_figures(result, scenario) -> dict[str, Figure]:
     delivered, bits per frame, delivery against distance, the BEV frame."""
     points = ladder_points(result.summary)
     top = result.summary["budget_bits"]
+    links = _at_budget(result.links, top)
     figures = {
         "ap_vs_bandwidth.png": ap_vs_bandwidth_figure(
             points, title=f"{scenario.name}: AP vs bandwidth (budgets up to {top / 1e6:g} Mb)"),
@@ -53,9 +54,7 @@ def run_figures(result, scenario) -> dict[str, Figure]:
             points, title=f"{scenario.name}: AP vs bits delivered"),
         "ap_vs_cbr.png": ap_vs_cbr_figure(
             points, title=f"{scenario.name}: AP vs channel busy ratio"),
-        "bits_per_frame.png": bits_per_frame_figure(
-            _at_budget(result.links, top), top)}
-    links = _at_budget(result.links, top)
+        "bits_per_frame.png": bits_per_frame_figure(links, top)}
     if len(links) and (links.fragments > 0).any():
         figures["pdr_vs_distance.png"] = pdr_vs_distance_figure(
             links, title=f"{scenario.name}: fragment delivery vs distance ({top / 1e6:g} Mb)")
