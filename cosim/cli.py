@@ -37,7 +37,9 @@ def _validate(args: argparse.Namespace) -> int:
     print(f"  traffic: {traffic.vehicles_per_hour:g} veh/h per entry, mix {mix}, "
           f"CAV share {traffic.cav_share:g}")
     print(f"  agents: ego {agents.ego}, comm range {agents.comm_range_m:g} m, "
-          f"at most {agents.max_agents} agents")
+          f"at most {agents.max_agents} agents fused, "
+          f"{'every CAV in range' if agents.senders == 'in_range' else 'only those'} on the air "
+          f"(at most {agents.cav_slots})")
     print(f"  lidar: {lidar.beams} beams x {lidar.azimuth_steps} steps = {lidar.rays} rays, "
           f"range {lidar.range_m:g} m")
     print(f"  evaluation: +-{s.evaluation.range_m:g} m, IoU {s.evaluation.iou_thresholds}")
@@ -124,8 +126,8 @@ def _agent(args: argparse.Namespace) -> int:
     problem = scenario.transport.endpoint_problem(args.connect)
     if problem:
         raise ConfigError(f"--connect: {problem}")
-    if not 1 <= args.slot < scenario.agents.max_agents:
-        raise ConfigError(f"--slot {args.slot}: CAV slots are 1..{scenario.agents.max_agents - 1}")
+    if not 1 <= args.slot <= scenario.agents.cav_slots:
+        raise ConfigError(f"--slot {args.slot}: CAV slots are 1..{scenario.agents.cav_slots}")
     model, _ = load_model(scenario)
     t = scenario.transport
     spec = LinkSpec.joining((args.connect,), t.mode, Keys(t.key_prefix, args.run_id),

@@ -22,7 +22,10 @@ traffic:
 agents:
   ego: auto
   comm_range: 70m
-  max_agents: 5
+  max_agents: 5               # the ego fuses at most 4 CAVs
+  senders: in_range           # every CAV within comm_range is on the air
+  max_senders: 15
+  fuse: nearest_received
   area_radius: 60m
 lidar:
   beams: 32

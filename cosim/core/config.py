@@ -104,11 +104,23 @@ class AgentsConfig:
 
     ego: str = "auto"        # a SUMO vehicle id, or "auto": the first CAV to enter
     comm_range_m: float = quantity("distance", 70.0, lo=0.0, hi=1000.0, lo_open=True)
-    max_agents: int = bounded(5, lo=1, hi=16)          # L: ego + at most L-1 CAVs
+    max_agents: int = bounded(5, lo=1, hi=16)          # L: the ego fuses at most L-1 CAVs
+    # Who transmits: every CAV within comm_range (nearest first, at most max_senders),
+    # loading the medium whether or not the ego fuses it, or only the L-1 nearest.
+    senders: Literal["in_range", "fused"] = "in_range"
+    max_senders: int = bounded(15, lo=1, hi=15)
+    # Which L-1 messages the ego fuses: those of the nearest senders whose message (some
+    # of it) arrived, or of the nearest senders whatever arrived of theirs.
+    fuse: Literal["nearest_received", "nearest"] = "nearest_received"
     area_radius_m: float = quantity("distance", 60.0, lo=1.0, hi=2000.0)  # "enters the area"
     # Classes that may carry the V2V unit; the detector is trained on a roof LiDAR at
     # car/van height, so buses and trucks are traffic only by default.
     cav_classes: tuple[str, ...] = ("car", "van")
+
+    @property
+    def cav_slots(self) -> int:
+        """CAVs that may be on the air in one frame: the transport's slots 1..cav_slots."""
+        return self.max_senders if self.senders == "in_range" else self.max_agents - 1
 
     def problem(self) -> tuple[str, str] | None:
         for i, name in enumerate(self.cav_classes):

@@ -50,12 +50,13 @@ def is_cav(vehicle_id: str, vehicle_class: str, seed: int, share: float,
 
 def select_cavs(boxes: np.ndarray, cav_flags: np.ndarray, ego: int,
                 agents: AgentsConfig) -> tuple[int, ...]:
-    """CAVs within communication range of the ego, nearest first, at most L-1."""
+    """CAVs within communication range of the ego, nearest first: every one of them (at
+    most ``max_senders``) when all in range transmit, else the L-1 the ego can fuse."""
     d = np.hypot(boxes[:, 0] - boxes[ego, 0], boxes[:, 1] - boxes[ego, 1])
     candidates = np.flatnonzero(cav_flags & (d <= agents.comm_range_m))
     candidates = candidates[candidates != ego]
     order = candidates[np.lexsort((candidates, d[candidates]))]  # distance, then index
-    return tuple(int(i) for i in order[: agents.max_agents - 1])
+    return tuple(int(i) for i in order[: agents.cav_slots])
 
 
 @dataclass

@@ -25,7 +25,7 @@ class WorldState:
     ``vehicle_boxes`` is (V, 7); ``vehicle_ids``/``vehicle_classes`` are length V and
     ``is_cav``/``speeds_mps`` are (V,). ``building_boxes`` is (B, 7), buildings being
     oriented boxes standing on the ground. ``ego`` indexes the ego vehicle and
-    ``cavs`` the collaborating CAVs (nearest first, at most L-1), both into the
+    ``cavs`` the CAVs on the air (nearest first, :func:`cosim.scene.traffic.select_cavs`), both into the
     vehicle arrays; ``agents`` is ``(ego, *cavs)``.
     """
 

@@ -88,10 +88,10 @@ class InProcess:
         fates, delivery_cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
                                                            self.background.offers(fp))
         t0 = time.perf_counter()
-        for slot in self.slots:   # a slot without a CAV this frame still closes it
-            keep = np.flatnonzero(fates[slot].delivered) if slot in offered else []
+        for slot in offered:      # the ego knows which slots hold a CAV this frame
+            keep = np.flatnonzero(fates[slot].delivered)
             self.senders[slot].send(transport_frame, [offered[slot][i] for i in keep])
-        delivery = self.bus.receiver.collect(transport_frame, self.slots)
+        delivery = self.bus.receiver.collect(transport_frame, list(offered))
         timings["zenoh_s"] += time.perf_counter() - t0
         return Traffic(offered, {slot: (o.items, o.precision) for slot, o in offers.items()},
                        fates, {slot: list(delivery.fragments.get(slot, ())) for slot in offered},

@@ -163,8 +163,9 @@ class CoCMTFusion:
                                          torch.from_numpy(scores), p.pose, agent_id=agent_id,
                                          frame=frame.frame, codes=codes))
             items += len(scores)
-        # No message is dropped here: the run lets at most the model's max_agents - 1
-        # CAVs send (runner.check_fits), and the fusion refuses more.
+        # No message is dropped here: the ego fuses at most the scenario's max_agents - 1
+        # senders (runner.fused_slots), within the model's (runner.check_fits); the
+        # fusion refuses more.
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))
         return Fused(boxes, scores, items)
 

@@ -2,10 +2,12 @@
 
 Per frame, every method is run on the same perception and the same channel
 realisation (the channel's streams are keyed by seed, frame and link only). The
-CAV slots 1..L-1 of the frame (nearest CAV first) are the transport's agents: each
+CAV slots of the frame (nearest CAV first; every CAV within communication range, or
+only the L-1 the ego can fuse: ``agents.senders``) are the transport's agents: each
 publishes its fragments and an end-of-frame marker on its own Zenoh key (in this
-process or in its own, :mod:`cosim.sim.exchange`), and the ego decodes and fuses
-exactly what the channel delivered of what it collected from the session. Results tables hold
+process or in its own, :mod:`cosim.sim.exchange`), and all of them load the medium.
+The ego decodes exactly what the channel delivered of what it collected from the
+session, and fuses the messages of at most L-1 senders (``agents.fuse``). Results tables hold
 only sim-time quantities, so one seed gives identical tables; wall-clock stage
 times go to a table of their own.
 """
@@ -154,7 +156,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     sizings = [build_sizing(scenario.channel, channel.medium, scenario.dt_s) for _ in variants]
     frame_rows, link_rows, timing_rows = [], [], []
     bev: dict = {}
-    slots = list(range(1, scenario.agents.max_agents))
+    slots = list(range(1, scenario.agents.cav_slots + 1))
     bar = _progress(count, progress)
     processes = []
     with build_bus(scenario.transport) as bus:
@@ -192,7 +194,9 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                         _, fused, match, rows = seen[method.name]
                     else:
                         fused, rows = _one_method(fp, method, traffic, timings,
-                                                  mtu_bytes=scenario.channel.codec.mtu_bytes)
+                                                  mtu_bytes=scenario.channel.codec.mtu_bytes,
+                                                  fuse=scenario.agents.fuse,
+                                                  fusable=scenario.agents.max_agents - 1)
                         if scenario.evaluation.drop_self:
                             fused = without_own_box(fused, fp)
                         t0 = time.perf_counter()
@@ -232,10 +236,24 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     return result
 
 
+def fused_slots(received: dict[int, list[wire.Received]], slots: int, fusable: int,
+                policy: str) -> list[int]:
+    """The CAV slots (1..``slots``, nearest first) whose messages the ego fuses, at most
+    ``fusable``: the nearest senders that something decodable arrived from
+    (``nearest_received``), or the nearest senders, whatever arrived (``nearest``)."""
+    if policy == "nearest":
+        return list(range(1, min(slots, fusable) + 1))
+    heard = [s for s in range(1, slots + 1)
+             if any(r.packet is not None for r in received.get(s, ()))]
+    return heard[:fusable]
+
+
 def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: dict, *,
-                mtu_bytes: int = wire.DEFAULT_MTU_BYTES) -> tuple[Fused, list[dict]]:
-    """One method on one frame: decode what arrived (once), fuse it, and the links' rows.
-    A fragment longer than the MTU, or of another frame or time, counts as malformed."""
+                mtu_bytes: int = wire.DEFAULT_MTU_BYTES, fuse: str = "nearest_received",
+                fusable: int = 15) -> tuple[Fused, list[dict]]:
+    """One method on one frame: decode what arrived (once), fuse the messages of the
+    senders :func:`fused_slots` picks, and the links' rows. A fragment longer than the
+    MTU, or of another frame or time, counts as malformed."""
     offered, fates, arrived = traffic.offered, traffic.fates, traffic.arrived
     t0 = time.perf_counter()
     # one reassembler per transport frame: it holds one message per sender, so message
@@ -254,8 +272,9 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
         malformed[r.sender] += r.rejected      # headers passed, values did not
     timings["codec_s"] += time.perf_counter() - t0
 
+    chosen = fused_slots(received, len(fp.agents) - 1, fusable, fuse)
     t0 = time.perf_counter()
-    fused = method.fuse(fp, received)
+    fused = method.fuse(fp, {s: received[s] for s in chosen if s in received})
     timings["fusion_s"] += time.perf_counter() - t0
 
     rows = []
@@ -279,6 +298,7 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
                      "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
                      "malformed": malformed.get(slot, 0), "items_held": held,
                      "latency_ms": float(np.mean(latency)), "missing": missing,
+                     "fused": slot in chosen,
                      "cbr": round(traffic.cbr, 9)})   # every station senses the same
     return fused, rows
 

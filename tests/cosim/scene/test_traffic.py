@@ -53,7 +53,10 @@ def test_select_cavs_nearest_first_within_range_capped():
     flags = np.array([True, True, True, True, True, False])
     cavs = select_cavs(boxes, flags, 0, AgentsConfig(max_agents=5))
     assert cavs == (2, 1, 3)  # 70.1 m out of range, index 5 is no CAV
-    assert select_cavs(boxes, flags, 0, AgentsConfig(max_agents=3)) == (2, 1)
+    # every CAV in range is on the air, however few the ego fuses; max_senders caps them
+    assert select_cavs(boxes, flags, 0, AgentsConfig(max_agents=3)) == (2, 1, 3)
+    assert select_cavs(boxes, flags, 0, AgentsConfig(max_agents=5, max_senders=2)) == (2, 1)
+    assert select_cavs(boxes, flags, 0, AgentsConfig(max_agents=3, senders="fused")) == (2, 1)
 
 
 def _run(name: str, frames: int, seed: int | None = None):
@@ -96,7 +99,7 @@ def test_fifty_frames_move_along_lanes_and_respect_comm_range(name):
     for f in frames:
         ego = f.vehicle_boxes[f.ego]
         assert f.is_cav[f.ego]
-        assert len(f.cavs) <= scenario.agents.max_agents - 1
+        assert len(f.cavs) <= scenario.agents.max_senders
         for c in f.cavs:
             assert f.is_cav[c]
             assert np.hypot(*(f.vehicle_boxes[c, :2] - ego[:2])) <= 70.0

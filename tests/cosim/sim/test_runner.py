@@ -26,7 +26,8 @@ SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yam
 FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range": "12.8m",
         "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
         "channel.loss.probability": 0.2, "channel.deadline": "1s",
-        "run.ladder": [1.0]}     # one budget; the ladder's own tests ask for it
+        "run.ladder": [1.0],     # one budget; the ladder's own tests ask for it
+        "agents.max_senders": 4}  # four agent processes at most; more senders: their own test
 
 
 def _run(model, out, **kw):
@@ -333,3 +334,34 @@ def test_adaptive_sizing_refuses_agent_processes(model, tmp_path):
         run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=1,
             agents="spawn")
     assert info.value.path == "channel.sizing.policy"
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_every_cav_in_range_loads_the_medium_and_the_ego_fuses_at_most_l_minus_1(
+        model, cache, tmp_path):
+    """Every CAV within 70 m sends; the ego fuses at most L-1 = 2 of them: the nearest
+    whose message arrived (``nearest_received``), or the nearest (``nearest``)."""
+    lossy = {"agents.max_agents": 3, "channel.medium.rate": "6Mbps",
+             "channel.loss.probability": 0.5}
+    every = _run(model, tmp_path / "every", overrides={**lossy, "agents.max_senders": 15})
+    fused_only = _run(model, tmp_path / "fused", overrides={**lossy, "agents.senders": "fused"})
+    links = every.links
+    assert links.groupby("frame").slot.max().min() > 2      # more on the air than fused
+    assert fused_only.links.slot.max() == 2
+    for (frame, method), rows in links.groupby(["frame", "method"]):
+        rows = rows.sort_values("slot")
+        heard = rows[rows.items_held > 0].slot.tolist()
+        assert rows[rows.fused].slot.tolist() == heard[:2], (frame, method)
+    fused = links[links.fused]
+    assert (every.frames.set_index(["frame", "method"]).queries_fused
+            == fused.groupby(["frame", "method"]).items_held.sum()
+            .reindex(every.frames.set_index(["frame", "method"]).index, fill_value=0)).all()
+    # the extra senders hold the air: the busy ratio rises on every frame with one
+    mine = every.frames[every.frames.method == "cocmt"].set_index("frame").cbr
+    theirs = fused_only.frames[fused_only.frames.method == "cocmt"].set_index("frame").cbr
+    assert (mine > theirs).all()
+    nearest = _run(model, tmp_path / "nearest", overrides={**lossy, "agents.fuse": "nearest"})
+    assert set(nearest.links[nearest.links.fused].slot) == {1, 2}
+    assert (nearest.links[nearest.links.slot > 2].fused == False).all()  # noqa: E712
