@@ -70,6 +70,9 @@ channel:
       g_minus_max: -0.00025
       cbr_target: 0.68
       update_period: 200ms
+  queue:                      # what was not on the air when the next message came
+    policy: drop_stale        # flushed (or carry: sent ahead of the next message)
+    limit: 256                # carry: fragments queued per sender at most
   loss:
     model: physical           # none | bernoulli | gilbert_elliott | physical
     probability: 0.0          # bernoulli p, or gilbert_elliott mean loss

@@ -271,6 +271,15 @@ class SizingConfig:
 
 
 @dataclass(frozen=True)
+class QueueConfig:
+    """What a sender does with the fragments still queued when its next message comes
+    (cosim.link.backlog): flush them, or carry them ahead of it, at most ``limit``."""
+
+    policy: Literal["drop_stale", "carry"] = "drop_stale"
+    limit: int = bounded(256, lo=1, hi=1_000_000)     # carry: fragments per sender
+
+
+@dataclass(frozen=True)
 class LossConfig:
     """Per-fragment loss: none, Bernoulli, Gilbert-Elliott bursts, or the physical link."""
 
@@ -351,6 +360,7 @@ class ChannelConfig:
     stack: StackConfig = StackConfig()
     background: BackgroundConfig = BackgroundConfig()
     sizing: SizingConfig = SizingConfig()
+    queue: QueueConfig = QueueConfig()
     loss: LossConfig = LossConfig()
     physical: PhysicalConfig = PhysicalConfig()
     latency: LatencyConfig = LatencyConfig()

@@ -28,12 +28,14 @@ probability grows with the fragment's length and with what overlaps it, the othe
 does not. The medium's backoffs are a stream per (run seed, frame, sender).
 Shadowing is a random field over the two antennas' positions, seeded by (run seed,
 link) only, so it is correlated from frame to frame as the vehicles move (10 m / 13 m
-decorrelation, TR 37.885) and is the same for every method. A frame's medium starts
-empty: a sender drops what it could not send before its next message.
+decorrelation, TR 37.885) and is the same for every method. Each call is one frame's
+medium: what a sender still queues from earlier frames (``channel.queue``,
+:mod:`cosim.link.backlog`) comes in as the head of its offer.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 
 from dataclasses import dataclass
@@ -104,10 +106,21 @@ class Outcome:
     link: Link
     error_rate: float                # mean per-fragment loss probability (0 with none sent)
     collided: np.ndarray             # (F,) True where another frame overlapped it on the air
+    start_s: np.ndarray | None = None  # (F,) on the air, seconds after the medium opened
 
     @property
     def delivered(self) -> np.ndarray:
         return self.fate == Fate.DELIVERED
+
+    def after(self, skip: int, dropped: int = 0) -> Outcome:
+        """The fates of fragments ``skip`` onward, and ``dropped`` more that never went on
+        the air (LOST): one message's, when a queue sent others ahead of it and cut its tail."""
+        def cut(a: np.ndarray, fill) -> np.ndarray:
+            return np.concatenate([a[skip:], np.full(dropped, fill, dtype=a.dtype)])
+        start = None if self.start_s is None else cut(self.start_s, np.nan)
+        return dataclasses.replace(self, fate=cut(self.fate, Fate.LOST),
+                                   arrival_s=cut(self.arrival_s, np.nan),
+                                   collided=cut(self.collided, False), start_s=start)
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,7 +345,8 @@ class Channel:
                 rates = np.where(collided[s], 1.0, rates)
             fate = np.where(lost, Fate.LOST, fate).astype(np.int8)
             outcomes.append(Outcome(offer.sender, fate, np.where(lost, np.nan, arrival), link,
-                                    float(rates.mean()) if len(rates) else 0.0, collided[s]))
+                                    float(rates.mean()) if len(rates) else 0.0, collided[s],
+                                    on_air.start_s[s]))
         return Delivery(outcomes, on_air.busy_share(self.cbr_window_s),
                         sum(len(b) for b in bits[len(offers):]))
 

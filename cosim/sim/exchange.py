@@ -22,12 +22,13 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
 import numpy as np
 
 from cosim.core.config import BackgroundConfig
+from cosim.link.backlog import Backlog
 from cosim.link.background import beacons
 from cosim.link.channel import Channel, Offer, Outcome, Scene
 from cosim.link.transport import Bus, Sender
@@ -58,11 +59,14 @@ class Traffic:
     arrived: dict[int, list[bytes]]
     cbr: float = 0.0                # the frame's channel busy ratio (this method's medium)
     background_frames: int = 0      # beacons of other stations that shared it
+    queued: dict[int, tuple[int, int]] = field(default_factory=dict)  # slot -> (fragments of
+    #                                 earlier frames sent ahead, this message's tail dropped)
 
 
 class Exchange(Protocol):
     def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
-                 transport_frame: int, timings: dict) -> Traffic: ...
+                 transport_frame: int, timings: dict,
+                 backlog: Backlog | None = None) -> Traffic: ...
 
 
 class InProcess:
@@ -77,16 +81,18 @@ class InProcess:
             sender.wait_for_receiver()
 
     def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
-                 transport_frame: int, timings: dict) -> Traffic:
-        """``budget_bits``: what each CAV slot may send this frame (its sizing's call)."""
+                 transport_frame: int, timings: dict,
+                 backlog: Backlog | None = None) -> Traffic:
+        """``budget_bits``: what each CAV slot may send this frame (its sizing's call);
+        ``backlog``: the senders' queues on this method's medium."""
         t0 = time.perf_counter()
         offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, budget_bits[slot],
                                      message_id=message_id(transport_frame))
                   for slot, agent in enumerate(fp.agents[1:], start=1)}
         offered = {slot: o.fragments for slot, o in offers.items()}
         timings["codec_s"] += time.perf_counter() - t0
-        fates, delivery_cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
-                                                           self.background.offers(fp))
+        fates, delivery_cbr, beacon_frames, queued = channel_fates(
+            fp, self.channel, offered, timings, self.background.offers(fp), backlog)
         t0 = time.perf_counter()
         for slot in offered:      # the ego knows which slots hold a CAV this frame
             keep = np.flatnonzero(fates[slot].delivered)
@@ -95,7 +101,7 @@ class InProcess:
         timings["zenoh_s"] += time.perf_counter() - t0
         return Traffic(offered, {slot: (o.items, o.precision) for slot, o in offers.items()},
                        fates, {slot: list(delivery.fragments.get(slot, ())) for slot in offered},
-                       delivery_cbr, beacon_frames)
+                       delivery_cbr, beacon_frames, queued)
 
 
 class AgentProcesses:
@@ -108,18 +114,19 @@ class AgentProcesses:
         self.background = Beacons(background, channel.seed, channel.cbr_window_s)
 
     def __call__(self, fp: FramePerception, method: Method, budget_bits: dict[int, float],
-                 transport_frame: int, timings: dict) -> Traffic:
+                 transport_frame: int, timings: dict,
+                 backlog: Backlog | None = None) -> Traffic:
         t0 = time.perf_counter()
         delivery = self.bus.receiver.collect(transport_frame, self.slots, timeout_s=AGENT_WAIT_S)
         timings["zenoh_s"] += time.perf_counter() - t0
         present = [slot for slot in range(1, len(fp.agents)) if slot not in delivery.missing]
         offered = {slot: list(delivery.fragments.get(slot, ())) for slot in present}
         items = {slot: read_note(delivery.notes.get(slot, b"")) for slot in present}
-        fates, cbr, beacon_frames = channel_fates(fp, self.channel, offered, timings,
-                                                  self.background.offers(fp))
+        fates, cbr, beacon_frames, queued = channel_fates(
+            fp, self.channel, offered, timings, self.background.offers(fp), backlog)
         arrived = {slot: [f for f, ok in zip(offered[slot], fates[slot].delivered) if ok]
                    for slot in offered}
-        return Traffic(offered, items, fates, arrived, cbr, beacon_frames)
+        return Traffic(offered, items, fates, arrived, cbr, beacon_frames, queued)
 
 
 def message_id(transport_frame: int) -> int:
@@ -156,19 +163,25 @@ def read_note(note: bytes) -> tuple[int, str]:
 
 
 def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list[bytes]],
-                  timings: dict, background: Sequence[Offer] = ()
-                  ) -> tuple[dict[int, Outcome], float, int]:
+                  timings: dict, background: Sequence[Offer] = (),
+                  backlog: Backlog | None = None
+                  ) -> tuple[dict[int, Outcome], float, int, dict[int, tuple[int, int]]]:
     """The channel's decision on every offered fragment, per CAV slot; the frame's CBR;
-    how many background beacons shared the medium."""
+    how many background beacons shared the medium; per slot, the fragments of earlier
+    frames its queue sent first and those of this message it dropped (``backlog``)."""
     t0 = time.perf_counter()
     ego = fp.agents[0]
+    backlog = backlog or Backlog()
     # The channel keys its random streams and shadowing by sender: use the vehicle's
     # stable number, not the slot, which changes as CAVs come and go.
     link_ids = {slot: vehicle_number(fp.agents[slot].vehicle_id) for slot in offered}
+    message_bits = {slot: np.array([8 * len(f) for f in fragments], float)
+                    for slot, fragments in offered.items()}
+    queues = {slot: backlog.admit(link_ids[slot], bits) for slot, bits in message_bits.items()}
     channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
-                            fragment_bits=np.array([8 * len(f) for f in fragments], float),
+                            fragment_bits=queues[slot].bits(message_bits[slot]),
                             vehicle=int(fp.agent_vehicles[slot]))
-                      for slot, fragments in offered.items()]
+                      for slot in offered]
     delivery = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
                                 receiver=vehicle_number(ego.vehicle_id),
                                 receiver_position_m=ego.position_m, offers=channel_offers,
@@ -176,9 +189,13 @@ def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list
                                 receiver_vehicle=int(fp.agent_vehicles[0]),
                                 background=background)
     by_link = {o.sender: o for o in delivery.outcomes}
+    backlog.keep({o.sender: (np.asarray(offer.fragment_bits), o.start_s)
+                  for o, offer in zip(delivery.outcomes, channel_offers)})
     timings["channel_s"] += time.perf_counter() - t0
-    return ({slot: by_link[link_ids[slot]] for slot in offered}, delivery.cbr,
-            delivery.background_frames)
+    fates = {slot: by_link[link_ids[slot]].after(len(queues[slot].carried_bits),
+                                                 queues[slot].dropped) for slot in offered}
+    return (fates, delivery.cbr, delivery.background_frames,
+            {slot: (len(q.carried_bits), q.dropped) for slot, q in queues.items()})
 
 
 class Beacons:

@@ -33,6 +33,7 @@ from cocmt.evaluate import APAccumulator, match_frame
 from cocmt.model import CoCMT, build_model
 from cocmt.config import ModelConfig
 from cosim import wire
+from cosim.link.backlog import Backlog
 from cosim.link.channel import Fate, build_channel
 from cosim.link.sizing import build_sizing
 from cosim.core.config import Scenario, to_dict
@@ -154,6 +155,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     variants = [(b, m) for b in budgets for m in methods]     # the agents' order too
     ladder = {b: {m.name: APAccumulator(thresholds) for m in methods} for b in budgets}
     sizings = [build_sizing(scenario.channel, channel.medium, scenario.dt_s) for _ in variants]
+    queue = scenario.channel.queue
+    backlogs = [Backlog(queue.policy, queue.limit, scenario.dt_s) for _ in variants]
     frame_rows, link_rows, timing_rows = [], [], []
     bev: dict = {}
     slots = list(range(1, scenario.agents.cav_slots + 1))
@@ -183,7 +186,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                     allowed = {slot: sizing.budget_bits(station, b, neighbours=len(stations))
                                for slot, station in stations.items()}
                     traffic = exchange(fp, method, allowed,
-                                       transport_frame(fp.frame, vi, len(variants)), timings)
+                                       transport_frame(fp.frame, vi, len(variants)), timings,
+                                       backlogs[vi])
                     sizing.observe(cbr=traffic.cbr,
                                    senders=_air_held(traffic, stations, channel.medium))
                     # A message that fits a lower budget whole is the same at a higher one:
@@ -295,6 +299,8 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
                      "lost": int((fate.fate == Fate.LOST).sum()) if fate else 0,
                      "collided": int(fate.collided.sum()) if fate else 0,
                      "late": int((fate.fate == Fate.LATE).sum()) if fate else 0,
+                     "queued": traffic.queued.get(slot, (0, 0))[0],
+                     "queue_dropped": traffic.queued.get(slot, (0, 0))[1],
                      "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
                      "malformed": malformed.get(slot, 0), "items_held": held,
                      "latency_ms": float(np.mean(latency)), "missing": missing,

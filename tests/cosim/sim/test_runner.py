@@ -320,7 +320,8 @@ def test_fair_share_sizing_fits_the_air_and_every_new_option_is_deterministic(mo
     assert f["late_share"] > 0.2 and a["late_share"] < 0.05
     assert a["mb_sent_per_message"] < f["mb_sent_per_message"]
     assert (fair.links.bits_sent <= 1e6).all()
-    everything = {**adaptive, "channel.background.enabled": True, "run.ladder": [0.5, 1.0]}
+    everything = {**adaptive, "channel.background.enabled": True, "run.ladder": [0.5, 1.0],
+                  "channel.queue.policy": "carry", "agents.max_senders": 15}
     one = _run(model, tmp_path / "one", overrides=everything, budget_bits=1e6)
     two = _run(model, tmp_path / "two", overrides=everything, budget_bits=1e6)
     for name in ("frames.csv", "links.csv"):
@@ -365,3 +366,30 @@ def test_every_cav_in_range_loads_the_medium_and_the_ego_fuses_at_most_l_minus_1
     nearest = _run(model, tmp_path / "nearest", overrides={**lossy, "agents.fuse": "nearest"})
     assert set(nearest.links[nearest.links.fused].slot) == {1, 2}
     assert (nearest.links[nearest.links.slot > 2].fused == False).all()  # noqa: E712
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_a_carried_queue_spends_the_next_frames_air_on_stale_fragments(model, cache, tmp_path):
+    """3 Mbps, a 40 ms deadline and messages cut into 400 B fragments (each with 169 B of
+    headers), among the beacons of every vehicle around: most of each message misses the air.
+    Flushed (drop_stale), every frame starts afresh; carried, each frame's message waits
+    behind the last one's leftovers, so less of it arrives, and links.csv says how much
+    was queued ahead and how much of the message the full queue dropped."""
+    channel = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms",
+               "channel.codec.mtu_bytes": 400, "channel.background.enabled": True,
+               "channel.background.senders": "all",
+               "run.methods": ["cocmt"]}
+    flushed = _run(model, tmp_path / "flushed", overrides=channel, budget_bits=1e6)
+    carried = _run(model, tmp_path / "carried", budget_bits=1e6,
+                   overrides={**channel, "channel.queue.policy": "carry",
+                              "channel.queue.limit": 20})
+    f, c = flushed.links, carried.links
+    assert (f.queued == 0).all() and (f.queue_dropped == 0).all()
+    first = ["bits_sent", "fragments", "lost", "late", "bits_delivered"]
+    pd.testing.assert_frame_equal(f[f.frame == 0][first], c[c.frame == 0][first])
+    later = c[c.frame > 0]
+    assert (later.queued > 0).any() and (later.queue_dropped > 0).any()
+    assert (later.queued + later.fragments - later.queue_dropped <= 20).all()   # the bound
+    assert later.bits_delivered.sum() < f[f.frame > 0].bits_delivered.sum()
