@@ -87,6 +87,7 @@ channel:
   latency:
     fixed: 10ms
     jitter_mean: 5ms
+    jitter_side: sender       # spent before the medium (senders hand over apart) or after the air
   codec:
     precisions: [fp32]
     layout: per_fragment      # or whole_message

@@ -322,6 +322,9 @@ class LatencyConfig:
 
     fixed_s: float = quantity("duration", 0.010, lo=0.0, hi=10.0)
     jitter_mean_s: float = quantity("duration", 0.005, lo=0.0, hi=10.0)
+    # where the jitter is spent: in the sender's stack before the medium (messages reach
+    # the MAC at times of their own), or after the air (all at capture)
+    jitter_side: Literal["sender", "receiver"] = "sender"
 
 
 @dataclass(frozen=True)

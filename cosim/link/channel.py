@@ -39,7 +39,7 @@ import dataclasses
 import enum
 
 from dataclasses import dataclass
-from typing import ClassVar, Protocol, Sequence
+from typing import ClassVar, Literal, Protocol, Sequence
 
 import numpy as np
 
@@ -71,6 +71,7 @@ class Offer:
     fragment_bits: np.ndarray       # (F,) payload bits per fragment, in send order
     vehicle: int | None = None
     ready_s: np.ndarray | None = None   # (F,) handed to the MAC, after the medium opens
+    held: int = 0                       # leading fragments queued from earlier frames
 
 
 @dataclass(frozen=True)
@@ -249,14 +250,32 @@ class Physical:
 
 @dataclass(frozen=True)
 class Latency:
-    """Fixed stack delay plus a Gamma(2, mean / 2) jitter, drawn once per link and frame."""
+    """Fixed stack delay plus a Gamma(2, mean / 2) jitter, drawn once per link and frame.
+
+    ``jitter_side``: where the jitter is spent. ``sender`` (default): before the medium,
+    in the sender's stack, so each message is handed to the MAC at a time of its own and
+    senders that captured together do not all contend at the same instant; ``receiver``:
+    after the air, with the fixed delay (every message handed over at capture)."""
 
     fixed_s: float = 0.010
     jitter_mean_s: float = 0.005
+    jitter_side: Literal["sender", "receiver"] = "sender"
+
+    def jitter_s(self, gamma2: float) -> float:
+        """``gamma2`` is a Gamma(shape 2, scale 1) draw (mean 2)."""
+        return self.jitter_mean_s * gamma2 / 2.0
+
+    def handover_s(self, gamma2: float) -> float:
+        """When the message reaches the MAC, after the medium opens."""
+        return self.jitter_s(gamma2) if self.jitter_side == "sender" else 0.0
+
+    def after_air_s(self, gamma2: float) -> float:
+        """Delay between a frame leaving the air and its arrival (propagation aside)."""
+        return self.fixed_s + (self.jitter_s(gamma2) if self.jitter_side == "receiver" else 0.0)
 
     def delay_s(self, gamma2: float) -> float:
-        """``gamma2`` is a Gamma(shape 2, scale 1) draw (mean 2)."""
-        return self.fixed_s + self.jitter_mean_s * gamma2 / 2.0
+        """The stack's whole delay, both sides."""
+        return self.fixed_s + self.jitter_s(gamma2)
 
 
 # ---------------------------------------------------------------- the channel
@@ -297,10 +316,11 @@ class Channel:
         if len(set(senders)) != len(senders):
             raise ValueError("each sender may make one offer per frame")
         bits = [np.asarray(o.fragment_bits, dtype=np.float64) for o in every]
-        ready = None
-        if any(o.ready_s is not None for o in every):
-            ready = [np.zeros(len(b)) if o.ready_s is None else np.asarray(o.ready_s, float)
-                     for o, b in zip(every, bits)]
+        # each link's draws, in a fixed order: blockage, LOS, jitter, one per fragment slot
+        rngs = [link_generator(self.seed, frame, o.sender, receiver) for o in every]
+        link_draws = [(rng.standard_normal(), rng.random(), rng.gamma(2.0)) for rng in rngs]
+        draws = [rng.random(len(b)) for rng, b in zip(rngs, bits)]
+        ready = self._ready(every, bits, [g for _, _, g in link_draws], len(offers))
         on_air = self.medium.schedule(bits, senders, seed=self.seed, frame=frame, ready_s=ready)
         rx = np.asarray(receiver_position_m, dtype=np.float64)
         tx = np.array([np.asarray(o.position_m, dtype=np.float64) for o in every]).reshape(-1, 3)
@@ -308,12 +328,10 @@ class Channel:
         if self.use_geometry and scene is not None and every:
             own = [[i for i in (o.vehicle, receiver_vehicle) if i is not None] for o in every]
             geometry = link_conditions(tx, rx, scene, own)
-        links, delays, draws = [], [], []
+        links, delays = [], []
         for s, offer in enumerate(every):
-            rng = link_generator(self.seed, frame, offer.sender, receiver)
-            blockage_z, los_u = rng.standard_normal(), rng.random()
-            delays.append(self.latency.delay_s(rng.gamma(2.0)))
-            draws.append(rng.random(len(bits[s])))             # one per fragment slot
+            blockage_z, los_u, gamma2 = link_draws[s]
+            delays.append(self.latency.after_air_s(gamma2))
             distance = float(np.linalg.norm(tx[s] - rx))
             if geometry is not None:
                 condition, blocker = geometry[s]
@@ -351,6 +369,22 @@ class Channel:
                         sum(len(b) for b in bits[len(offers):]))
 
 
+    def _ready(self, every: Sequence[Offer], bits: list[np.ndarray], gamma2: list[float],
+               cp_offers: int) -> list[np.ndarray] | None:
+        """When each frame reaches the MAC: a CP message at its sender's hand-over (its
+        ``held`` head, queued from earlier frames, at once), a background frame at its
+        own ``ready_s``; None when everything is there when the medium opens."""
+        ready = []
+        for s, (offer, b) in enumerate(zip(every, bits)):
+            at = np.zeros(len(b)) if offer.ready_s is None else np.asarray(offer.ready_s, float)
+            if s < cp_offers:
+                handover = np.full(len(b), self.latency.handover_s(gamma2[s]))
+                handover[:offer.held] = 0.0
+                at = np.maximum(at, handover)
+            ready.append(at)
+        return ready if any(r.any() for r in ready) else None
+
+
 def build_channel(cfg, seed: int, environment: Environment, frame_s: float = 0.1) -> Channel:
     """A Channel from a ``ChannelConfig`` (the one place that reads it), in the scenario's
     resolved path-loss ``environment``; its CBR is measured over each ``frame_s``."""
@@ -370,6 +404,7 @@ def build_channel(cfg, seed: int, environment: Environment, frame_s: float = 0.1
         loss = Physical(environment, phy.carrier_frequency_hz, phy.tx_power_dbm,
                         phy.noise_floor_dbm, phy.shadowing)
     return Channel(seed=seed, medium=medium, loss=loss,
-                   latency=Latency(cfg.latency.fixed_s, cfg.latency.jitter_mean_s),
+                   latency=Latency(cfg.latency.fixed_s, cfg.latency.jitter_mean_s,
+                                   cfg.latency.jitter_side),
                    deadline_s=cfg.deadline_s, environment=environment,
                    use_geometry=phy.geometry, cbr_window_s=frame_s)

@@ -135,12 +135,14 @@ class Medium:
         medium opens). The scheduled ideal serves every frame from the start."""
         airtimes = [self.airtime_s(np.asarray(b, dtype=np.float64)) for b in fragment_bits]
         if self.access == "scheduled":
-            return self._scheduled(airtimes, self.turn_order(senders, frame))
+            return self._scheduled(airtimes, self.turn_order(senders, frame), ready_s)
         backoffs = [backoff_slots(seed, frame, s, len(b), self.cw_min)
                     for s, b in zip(senders, fragment_bits)]
         return contend(airtimes, backoffs, self.aifs_s, ready_s=ready_s)
 
-    def _scheduled(self, airtimes: list[np.ndarray], turns: Sequence[int]) -> Schedule:
+    def _scheduled(self, airtimes: list[np.ndarray], turns: Sequence[int],
+                   ready_s: Sequence[np.ndarray] | None = None) -> Schedule:
+        """Turns in order, each frame as soon as the one before it ended and it is ready."""
         rank = {s: i for i, s in enumerate(turns)}
         keys = []
         for s, air in enumerate(airtimes):
@@ -152,8 +154,16 @@ class Medium:
             return Schedule([], [], [])
         key = np.concatenate(keys)                       # (T, 2) round/turn keys
         order = np.lexsort((key[:, 1], key[:, 0]))
+        air = np.concatenate(airtimes)
         end = np.empty(len(key))
-        end[order] = np.cumsum(np.concatenate(airtimes)[order])
+        if ready_s is None:
+            end[order] = np.cumsum(air[order])
+        else:
+            ready = np.concatenate([np.asarray(r, dtype=np.float64) for r in ready_s])
+            t = 0.0
+            for i in order.tolist():
+                t = max(t, ready[i]) + air[i]
+                end[i] = t
         event = np.empty(len(key), dtype=np.int64)
         event[order] = np.arange(len(key))
         bounds = np.cumsum([0] + [len(a) for a in airtimes])

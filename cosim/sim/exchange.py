@@ -180,7 +180,8 @@ def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list
     queues = {slot: backlog.admit(link_ids[slot], bits) for slot, bits in message_bits.items()}
     channel_offers = [Offer(sender=link_ids[slot], position_m=fp.agents[slot].position_m,
                             fragment_bits=queues[slot].bits(message_bits[slot]),
-                            vehicle=int(fp.agent_vehicles[slot]))
+                            vehicle=int(fp.agent_vehicles[slot]),
+                            held=len(queues[slot].carried_bits))
                       for slot in offered]
     delivery = channel.transmit(frame=fp.frame, capture_s=fp.time_s,
                                 receiver=vehicle_number(ego.vehicle_id),

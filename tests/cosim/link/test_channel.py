@@ -94,8 +94,11 @@ def test_load_grows_queueing():
                                ("scheduled", "sequential")]),
        frame=st.integers(0, 10))
 def test_delay_never_falls_as_payload_grows(sizes, growth, access, frame):
+    # every message handed over at capture: with the jitter spent before the medium, a
+    # longer frame can hold the air into another sender's hand-over and change who
+    # contends with whom
     chan = Channel(seed=3, medium=Medium(access=access[0], scheduling=access[1]),
-                   latency=Latency(0.01, 0.005), deadline_s=10.0)
+                   latency=Latency(0.01, 0.005, "receiver"), deadline_s=10.0)
     bigger = [[b + growth.draw(st.integers(0, 5000)) for b in bits] for bits in sizes]
     base = send(chan, [offer(i, bits) for i, bits in enumerate(sizes)], frame)
     grown = send(chan, [offer(i, bits) for i, bits in enumerate(bigger)], frame)
@@ -463,3 +466,22 @@ def test_a_fragment_both_lost_and_late_counts_once_as_lost():
     counts = {fate: int((both.fate == fate).sum()) for fate in Fate}
     assert sum(counts.values()) == 60
     assert counts[Fate.LOST] == lost.sum() and counts[Fate.LATE] == (late & ~lost).sum()
+
+
+def test_jitter_spent_before_the_medium_desynchronises_senders_and_keeps_a_lone_delay():
+    """Six senders of one 300 B frame each, captured together: handed over at capture,
+    they all count their backoffs from the same instant and often end in one slot; handed
+    over after their own stack delay, most find the medium idle and go alone. A lone
+    sender's arrival is the same either way: the same delay, spent on the other side."""
+    def channel(side):
+        return Channel(seed=6, medium=Medium(), latency=Latency(0.01, 0.005, side),
+                       deadline_s=1.0)
+    together, apart = channel("receiver"), channel("sender")
+    offers = [offer(i, [2400], x=10.0 + i) for i in range(6)]
+    hits = {name: sum(int(o.collided.sum()) for f in range(300) for o in send(c, offers, f))
+            for name, c in (("together", together), ("apart", apart))}
+    assert hits["apart"] < 0.5 * hits["together"]
+    for f in range(20):
+        (a,) = send(together, [offer(1, [2400, 8000])], f)
+        (b,) = send(apart, [offer(1, [2400, 8000])], f)
+        np.testing.assert_allclose(a.arrival_s, b.arrival_s, rtol=0, atol=1e-12)
