@@ -83,6 +83,18 @@ def test_scheduled_access_is_back_to_back_and_collision_free():
     assert not np.concatenate(s.collided()).any()
 
 
+def test_the_scheduled_ideal_waits_for_each_frames_hand_over():
+    medium = Medium(access="scheduled", order="sender_id")
+    a, b = medium.airtime_s(8000.0), medium.airtime_s(4000.0)
+    ready = [np.array([0.0, 0.0]), np.array([0.05])]          # sender 2's turn comes first
+    s = medium.schedule([np.array([8000.0, 8000.0]), np.array([4000.0])], [1, 2], seed=0,
+                        frame=0, ready_s=ready)
+    # turns: 1's first frame, then 2's (idle until it is handed over), then 1's second
+    np.testing.assert_allclose(s.end_s[0], [a, 0.05 + b + a], atol=1e-15)
+    np.testing.assert_allclose(s.end_s[1], [0.05 + b], atol=1e-15)
+    np.testing.assert_allclose(s.start_s[1], [0.05], atol=1e-15)
+
+
 def saturated(senders: int, frames: int = 300, access="edca") -> tuple[float, float]:
     """(fragments delivered collision-free per 100 ms, share of sent frames that collided),
     with a 30 B header as the published capacity figures assume."""
