@@ -174,9 +174,11 @@ def precision(args, extra: dict) -> None:
                      "run.methods": ["cocmt"], **extra}
         m = pooled(overrides, args.seeds, args.frames, 10e6)[10e6]["cocmt"]
         print(f"{p:<10}{m['ap50']:>7.3f}{m['ap70']:>7.3f}{m['mb_sent']:>12.4f}", flush=True)
-    print("\nprecision chosen per message, default channel, precisions [fp32, fp16, int8]")
+    print("\nprecision chosen per message, default channel, fixed sizing, precisions "
+          "[fp32, fp16, int8]")
     print(f"{'budget':>8}{'items':>7}{'Mb sent':>9}{'AP@.7':>7}  shares")
-    overrides = {"channel.codec.precisions": ALL_PRECISIONS, "run.methods": ["cocmt"], **extra}
+    overrides = {"channel.codec.precisions": ALL_PRECISIONS, "channel.sizing.policy": "fixed",
+                 "run.methods": ["cocmt"], **extra}
     table = pooled(overrides, args.seeds, args.frames, 0.5e6, ladder=(0.2, 0.4, 1.0))
     for b, by_method in sorted(table.items()):
         m = by_method["cocmt"]
@@ -189,7 +191,7 @@ def low(args, extra: dict) -> None:
     variants = {"fp32": ["fp32"], "adaptive precision": ALL_PRECISIONS}
     results = {}
     for name, precisions in variants.items():
-        overrides = {"channel.codec.precisions": precisions,
+        overrides = {"channel.codec.precisions": precisions, "channel.sizing.policy": "fixed",
                      "run.methods": ["no_fusion", "late", "cocmt"], **extra}
         results[name] = pooled(overrides, args.seeds, args.frames, 0.1e6, ladder=ladder)
     budgets = sorted(results["fp32"])

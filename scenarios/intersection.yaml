@@ -59,7 +59,7 @@ channel:
     size_max: 800B
     rate: 10Hz
   sizing:                     # how each CAV sizes its message (cosim/link/sizing.py)
-    policy: fixed             # the budget | fair_share: its share of the air | dcc
+    policy: fair_share        # its share of the air | fixed: the budget | dcc
     utilisation: 0.8          # fair_share: of the air before the deadline
     dcc:                      # ETSI TS 102 687 v1.2.1 LIMERIC, Table 3
       alpha: 0.016
@@ -89,7 +89,7 @@ channel:
     jitter_mean: 5ms
     jitter_side: sender       # spent before the medium (senders hand over apart) or after the air
   codec:
-    precisions: [fp32]
+    precisions: [fp32, fp16, int8]   # per message, the most precise that fits the most queries
     layout: per_fragment      # or whole_message
     mtu_bytes: 1398
     query_boxes: true         # each query with its sender's box; false: centre only (paper)

@@ -263,7 +263,8 @@ class SizingConfig:
     """How each CAV sizes its message: the budget (fixed), its share of the air before
     the deadline (fair_share), or ETSI's DCC duty cycle (dcc); cosim.link.sizing."""
 
-    policy: Literal["fixed", "fair_share", "dcc"] = "fixed"
+    # fair_share by default: chosen on held-out seeds (README, "Sizing")
+    policy: Literal["fixed", "fair_share", "dcc"] = "fair_share"
     # fair_share: the share of the air before the deadline the senders may fill (the
     # rest goes to contention, collisions and what the sender cannot foresee)
     utilisation: float = bounded(0.8, lo=0.05, hi=1.0)
@@ -333,7 +334,7 @@ class CodecConfig:
 
     # Allowed precisions, preferred first: the sender takes the first that carries all
     # its queries within the budget, else the one that carries the most.
-    precisions: tuple[Literal["fp32", "fp16", "int8"], ...] = ("fp32",)
+    precisions: tuple[Literal["fp32", "fp16", "int8"], ...] = ("fp32", "fp16", "int8")
     layout: Literal["per_fragment", "whole_message"] = "per_fragment"
     mtu_bytes: int = bounded(1398, lo=256, hi=65535)   # GeoNetworking payload limit
     # Each CoCMT query travels with the box its sender refined (+16 B); false sends the

@@ -106,7 +106,9 @@ def test_limeric_starts_at_its_cap_and_steps_toward_the_target_every_200_ms():
 
 
 def test_build_sizing_reads_the_config():
-    assert isinstance(build_sizing(ChannelConfig(), MEDIUM, 0.1), Fixed)
+    assert isinstance(build_sizing(ChannelConfig(), MEDIUM, 0.1), FairShare)   # the default
+    assert isinstance(build_sizing(ChannelConfig(sizing=SizingConfig(policy="fixed")),
+                                   MEDIUM, 0.1), Fixed)
     share = build_sizing(ChannelConfig(sizing=SizingConfig(policy="fair_share",
                                                           utilisation=0.7)), MEDIUM, 0.1)
     # 100 ms deadline - 10 ms fixed latency - 2.372 x 5 ms of jitter

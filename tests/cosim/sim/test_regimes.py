@@ -23,7 +23,9 @@ FRAMES = 4
 # model's 12.8 m square in every one of the first four frames.
 SCENE = {"seed": 1, "traffic.warmup": "40s", "lidar.beams": 8, "evaluation.range": "12.8m",
          "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
-         "channel.loss.probability": 0.5, "channel.deadline": "1s", "run.ladder": [1.0]}
+         "channel.loss.probability": 0.5, "channel.deadline": "1s", "run.ladder": [1.0],
+         # messages sized by the budget alone, at fp32: the regimes below count their bits
+         "channel.sizing.policy": "fixed", "channel.codec.precisions": ["fp32"]}
 NOTHING = (np.zeros((0, 7)), np.zeros(0))
 
 

@@ -27,7 +27,10 @@ FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range"
         "channel.medium.rate": "27Mbps", "channel.loss.model": "bernoulli",
         "channel.loss.probability": 0.2, "channel.deadline": "1s",
         "run.ladder": [1.0],     # one budget; the ladder's own tests ask for it
-        "agents.max_senders": 4}  # four agent processes at most; more senders: their own test
+        "agents.max_senders": 4,  # four agent processes at most; more senders: their own test
+        # the budget alone sizes a message, at fp32 (agent processes size only so); the
+        # adaptive defaults have tests of their own
+        "channel.sizing.policy": "fixed", "channel.codec.precisions": ["fp32"]}
 
 
 def _run(model, out, **kw):
