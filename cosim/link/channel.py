@@ -116,6 +116,8 @@ class Outcome:
     def after(self, skip: int, dropped: int = 0) -> Outcome:
         """The fates of fragments ``skip`` onward, and ``dropped`` more that never went on
         the air (LOST): one message's, when a queue sent others ahead of it and cut its tail."""
+        if skip == 0 and dropped == 0:
+            return self
         def cut(a: np.ndarray, fill) -> np.ndarray:
             return np.concatenate([a[skip:], np.full(dropped, fill, dtype=a.dtype)])
         start = None if self.start_s is None else cut(self.start_s, np.nan)
@@ -272,10 +274,6 @@ class Latency:
     def after_air_s(self, gamma2: float) -> float:
         """Delay between a frame leaving the air and its arrival (propagation aside)."""
         return self.fixed_s + (self.jitter_s(gamma2) if self.jitter_side == "receiver" else 0.0)
-
-    def delay_s(self, gamma2: float) -> float:
-        """The stack's whole delay, both sides."""
-        return self.fixed_s + self.jitter_s(gamma2)
 
 
 # ---------------------------------------------------------------- the channel
