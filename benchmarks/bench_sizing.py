@@ -10,7 +10,7 @@ Four tables, each its own sub-command:
   items per message, Mb delivered, AP@0.7 per method.
 * ``precision``: CoCMT at k = 50 with fp32, fp16 and int8 queries on an ideal channel
   (AP@0.5/0.7, Mb per message), then what the adaptive choice of precision picks at
-  0.1 / 0.2 / 0.5 Mb on the default channel.
+  0.1 / 0.2 / 0.5 Mb on the default channel, under fixed and fair-share sizing.
 * ``low``: AP@0.7 at 0.02 / 0.05 / 0.1 Mb: late fusion against CoCMT with fp32 only and
   with the precision chosen per message.
 
@@ -174,16 +174,18 @@ def precision(args, extra: dict) -> None:
                      "run.methods": ["cocmt"], **extra}
         m = pooled(overrides, args.seeds, args.frames, 10e6)[10e6]["cocmt"]
         print(f"{p:<10}{m['ap50']:>7.3f}{m['ap70']:>7.3f}{m['mb_sent']:>12.4f}", flush=True)
-    print("\nprecision chosen per message, default channel, fixed sizing, precisions "
-          "[fp32, fp16, int8]")
-    print(f"{'budget':>8}{'items':>7}{'Mb sent':>9}{'AP@.7':>7}  shares")
-    overrides = {"channel.codec.precisions": ALL_PRECISIONS, "channel.sizing.policy": "fixed",
-                 "run.methods": ["cocmt"], **extra}
-    table = pooled(overrides, args.seeds, args.frames, 0.5e6, ladder=(0.2, 0.4, 1.0))
-    for b, by_method in sorted(table.items()):
-        m = by_method["cocmt"]
-        shares = ", ".join(f"{k} {v:.0%}" for k, v in sorted(m["precision"].items()))
-        print(f"{b / 1e6:>7.2f}M{m['items']:>7.1f}{m['mb_sent']:>9.4f}{m['ap70']:>7.3f}  {shares}")
+    for sizing in ("fixed", "fair_share"):
+        print(f"\nprecision chosen per message, default channel, {sizing} sizing, "
+              "precisions [fp32, fp16, int8]")
+        print(f"{'budget':>8}{'items':>7}{'Mb sent':>9}{'AP@.7':>7}{'late':>7}  shares")
+        overrides = {"channel.codec.precisions": ALL_PRECISIONS,
+                     "channel.sizing.policy": sizing, "run.methods": ["cocmt"], **extra}
+        table = pooled(overrides, args.seeds, args.frames, 0.5e6, ladder=(0.2, 0.4, 1.0))
+        for b, by_method in sorted(table.items()):
+            m = by_method["cocmt"]
+            shares = ", ".join(f"{k} {v:.0%}" for k, v in sorted(m["precision"].items()))
+            print(f"{b / 1e6:>7.2f}M{m['items']:>7.1f}{m['mb_sent']:>9.4f}{m['ap70']:>7.3f}"
+                  f"{m['late_share']:>7.1%}  {shares}", flush=True)
 
 
 def low(args, extra: dict) -> None:
