@@ -11,8 +11,9 @@ Four tables, each its own sub-command:
 * ``precision``: CoCMT at k = 50 with fp32, fp16 and int8 queries on an ideal channel
   (AP@0.5/0.7, Mb per message), then what the adaptive choice of precision picks at
   0.1 / 0.2 / 0.5 Mb on the default channel, under fixed and fair-share sizing.
-* ``low``: AP@0.7 at 0.02 / 0.05 / 0.1 Mb: late fusion against CoCMT with fp32 only and
-  with the precision chosen per message.
+* ``low``: AP@0.7 at 0.02 / 0.05 / 0.1 Mb: late fusion against CoCMT with fp32 only,
+  with the precision chosen per message, and with the mixed message (the precision
+  chosen, and boxes for the detections whose queries do not fit: ``box_tail``).
 
 Every run is the simulator's own (``cosim.sim.runner.run``) on one budget per run
 (no ladder unless the table is over budgets); AP pools every seed's frames.
@@ -190,10 +191,14 @@ def precision(args, extra: dict) -> None:
 
 def low(args, extra: dict) -> None:
     ladder = (0.2, 0.5, 1.0)                            # 0.02, 0.05, 0.1 Mb
-    variants = {"fp32": ["fp32"], "adaptive precision": ALL_PRECISIONS}
+    variants = {"fp32": {"channel.codec.precisions": ["fp32"]},
+                "adaptive precision": {"channel.codec.precisions": ALL_PRECISIONS},
+                "mixed": {"channel.codec.precisions": ALL_PRECISIONS,
+                          "channel.codec.box_tail": True}}
     results = {}
-    for name, precisions in variants.items():
-        overrides = {"channel.codec.precisions": precisions, "channel.sizing.policy": "fixed",
+    for name, sets in variants.items():
+        overrides = {**sets, "channel.codec.box_tail": sets.get("channel.codec.box_tail", False),
+                     "channel.sizing.policy": "fixed",
                      "run.methods": ["no_fusion", "late", "cocmt"], **extra}
         results[name] = pooled(overrides, args.seeds, args.frames, 0.1e6, ladder=ladder)
     budgets = sorted(results["fp32"])
@@ -202,8 +207,9 @@ def low(args, extra: dict) -> None:
     for b in budgets:
         late = results["fp32"][b]["late"]["ap70"]
         print(f"{b / 1e6:>7.2f}M{late:>8.3f}" + "".join(
-            f"{results[n][b]['cocmt']['ap70']:>13.3f} ({results[n][b]['cocmt']['items']:>4.1f} q)"
+            f"{results[n][b]['cocmt']['ap70']:>13.3f} ({results[n][b]['cocmt']['items']:>4.1f} i)"
             .rjust(26) for n in variants) + f"{results['fp32'][b]['no_fusion']['ap70']:>11.3f}")
+    print("(i: items per message: queries, and in the mixed message boxes too)")
 
 
 def main() -> None:

@@ -340,6 +340,10 @@ class CodecConfig:
     # Each CoCMT query travels with the box its sender refined (+16 B); false sends the
     # paper's message, the centre alone, and the ego reads size and yaw from the query.
     query_boxes: bool = True
+    # A CoCMT message also carries, as boxes (32 B each), the sender's detections that
+    # none of its queries covers, so a budget too small for their features still
+    # reports them (the ego fuses them as late fusion fuses boxes).
+    box_tail: bool = False
 
     @property
     def query_kind(self) -> str:

@@ -51,6 +51,9 @@ class Fused:
 
 NOTHING = Offered(fragments=[], bits=0, items=0, precision="fp32")
 DEFAULT_MERGE_IOU = 0.5  # late_merged's IoU when CoCMT's NMS is plain NMS
+# A detection is one query's box after NMS, so its own query's centre lies on it; a
+# query within a metre of it is a duplicate NMS removed (cars are ~1.8 m wide).
+COVER_M = 1.0
 
 
 class Method(Protocol):
@@ -118,28 +121,42 @@ class CoCMTFusion:
     """CoCMT with a given packet layout; the ego fuses every query that arrived."""
 
     def __init__(self, model: CoCMT, codec_cfg: CodecConfig, *, layout: str, k_max: int,
-                 name: str):
+                 name: str, range_m: float):
         self.model, self.codec, self.layout, self.name = model, codec_cfg, layout, name
         self.k_max = min(k_max, model.config.fusion_queries)
+        self.range_m = range_m
 
     def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
               budget_bits: float, message_id: int) -> Offered:
         width = agent.queries.shape[1]
         k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
-        k, precision, bits = wire.fit_k(budget_bits, k_max, precisions=self.codec.precisions,
-                                         kind=self.codec.query_kind, width=width, layout=self.layout,
-                                         mtu_bytes=self.codec.mtu_bytes)
-        if bits == 0 or k == 0:
-            return NOTHING
-        if self.codec.query_boxes:
-            boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
+        fit = dict(precisions=self.codec.precisions, kind=self.codec.query_kind, width=width,
+                   layout=self.layout, mtu_bytes=self.codec.mtu_bytes)
+        if self.codec.box_tail:
+            k, precision, tail, bits = wire.fit_mixed(budget_bits, k_max,
+                                                      cover_rank(agent, k_max), **fit)
         else:
-            boxes = agent.centres[:k]                    # the paper's message
-        packet = wire.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
-                                   boxes, agent.scores[:k], precision)
-        fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
-                                   layout=self.layout, message_id=message_id)
-        return Offered(fragments, 8 * sum(map(len, fragments)), k, precision)
+            (k, precision, bits), tail = wire.fit_k(budget_bits, k_max, **fit), 0
+        if bits == 0 or k + tail == 0:
+            return NOTHING
+        fragments = []
+        if k:
+            if self.codec.query_boxes:
+                boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
+            else:
+                boxes = agent.centres[:k]                # the paper's message
+            packet = wire.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
+                                       boxes, agent.scores[:k], precision)
+            fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
+                                       layout=self.layout, message_id=message_id)
+        if tail:
+            order = uncovered(agent, k)[:tail]
+            packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
+                                     agent.boxes[order].astype(np.float32),
+                                     agent.box_scores[order].astype(np.float32))
+            fragments += wire.fragment(packet, "fp32", mtu_bytes=self.codec.mtu_bytes,
+                                        layout=self.layout, message_id=tail_id(message_id))
+        return Offered(fragments, 8 * sum(map(len, fragments)), k + tail, precision)
 
     @torch.no_grad()
     def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
@@ -167,7 +184,39 @@ class CoCMTFusion:
         # senders (runner.fused_slots), within the model's (runner.check_fits); the
         # fusion refuses more.
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))
+        tails = [r.packet for parts in received.values() for r in parts
+                 if r.packet is not None and isinstance(r.packet, wire.BoxPacket)]
+        if tails:       # a mixed message's box-only items join as late fusion's boxes do
+            boxes, scores = late_fusion(
+                boxes, scores, [AgentDetections(p.boxes.astype(np.float64),
+                                                p.scores.astype(np.float64),
+                                                relative_pose(p.pose, ego.pose)) for p in tails],
+                range_m=self.range_m)
+            items += sum(p.k for p in tails)
         return Fused(boxes, scores, items)
+
+
+def cover_rank(agent: AgentPerception, k_max: int) -> np.ndarray:
+    """(n,) for each of the agent's detections, the rank of the first of its top-``k_max``
+    queries whose box centre lies within ``COVER_M`` of the detection's (k_max where none
+    does): a message of k queries covers the detections ranked below k."""
+    if len(agent.boxes) == 0:
+        return np.zeros(0, np.int64)
+    centres = codes_to_boxes(torch.from_numpy(agent.codes[:k_max])).numpy()[:, :2]
+    gap = np.linalg.norm(agent.boxes[:, None, :2] - centres[None, :, :], axis=2)
+    near = gap < COVER_M
+    return np.where(near.any(axis=1), near.argmax(axis=1), k_max)
+
+
+def uncovered(agent: AgentPerception, k: int) -> np.ndarray:
+    """Indices of the detections none of the top k queries covers, best-scored first."""
+    return np.flatnonzero(cover_rank(agent, len(agent.codes)) >= k)
+
+
+def tail_id(message_id: int) -> int:
+    """The message id of a mixed message's box part: bit 15 flipped, so it differs from
+    its query part's id also modulo 65,536 (what a compact fragment carries)."""
+    return message_id ^ 0x8000
 
 
 def without_own_box(fused: Fused, frame: FramePerception) -> Fused:
@@ -188,8 +237,8 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
         "late_merged": lambda: LateFusion(codec_cfg, range_m, name="late_merged",
                                           merge_iou=model.config.merge_iou or DEFAULT_MERGE_IOU),
         "cocmt": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout, k_max=k_max,
-                                     name="cocmt"),
+                                     name="cocmt", range_m=range_m),
         "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,
-                                           name="cocmt_whole"),
+                                           name="cocmt_whole", range_m=range_m),
     }
     return [makers[n]() for n in names]

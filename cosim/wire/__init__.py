@@ -19,12 +19,12 @@ from cosim.wire.format import (DEFAULT_MTU_BYTES, FRAGMENT_HEADER_BYTES, FRAGMEN
                                MAX_POSITION_M, MAX_TIMESTAMP_S, MAX_YAW_RAD, VERSION, BoxPacket,
                                Expected, Packet, QueryPacket)
 from cosim.wire.reassembly import Reassembler, Received, reassemble
-from cosim.wire.sizes import (check_codec, encoded_bits, fit_k, fragment_count, item_bytes,
-                              items_per_fragment)
+from cosim.wire.sizes import (check_codec, encoded_bits, fit_k, fit_mixed, fragment_count,
+                              item_bytes, items_per_fragment)
 
 __all__ = ["BoxPacket", "DEFAULT_MTU_BYTES", "Expected", "FRAGMENT_HEADER_BYTES",
            "FRAGMENT_TAG", "MAGIC", "MAX_BOX_SIZE_M", "MAX_CENTRE_M", "MAX_FEATURE_ABS",
            "MAX_FRAGMENTED_K", "MAX_POSITION_M", "MAX_TIMESTAMP_S", "MAX_YAW_RAD", "Packet",
            "PacketError", "QueryPacket", "Reassembler", "Received", "VERSION", "check_codec",
-           "decode", "encode", "encoded_bits", "fit_k", "fragment", "fragment_count",
-           "item_bytes", "items_per_fragment", "reassemble", "read_header"]
+           "decode", "encode", "encoded_bits", "fit_k", "fit_mixed", "fragment",
+           "fragment_count", "item_bytes", "items_per_fragment", "reassemble", "read_header"]

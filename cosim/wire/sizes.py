@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from cosim.core.errors import ConfigError
 from cosim.wire.format import (BOX_DIM, CHUNK_HEADER_BYTES, FEATURE_DTYPE,
                                FRAGMENT_OVERHEAD_BYTES, MAX_FRAGMENT_ITEMS, MAX_FRAGMENTED_K,
@@ -109,6 +111,54 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
             best = (lo, precision, bits(lo))
     return best if best is not None else (0, precisions[0], 0)
 
+
+
+def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
+              precisions: tuple[Precision, ...] = ("fp32",), kind: Kind = "query",
+              width: int = 256, layout: Layout = "per_fragment",
+              mtu_bytes: int = DEFAULT_MTU_BYTES) -> tuple[int, Precision, int, int]:
+    """The mixed message within ``budget_bits``: the top k queries and, as a box message
+    beside them, the detections none of those k queries covers.
+
+    ``cover_rank`` (n,) holds, for each of the sender's detections in score order, the
+    rank of the first query that covers it (k_max or more: none does), so a message of
+    k queries leaves the detections with ``cover_rank >= k`` to boxes. Each precision
+    gets the largest k whose queries and uncovered boxes together fit; the precision is
+    chosen as :func:`fit_k` chooses. When no k leaves room for every uncovered box, the
+    message is boxes alone, the best-scored that fit. Returns (k, precision, boxes, bits).
+    """
+    rank = np.sort(np.asarray(cover_rank, dtype=np.int64))
+    if layout == "per_fragment":
+        k_max = min(k_max, MAX_FRAGMENTED_K)
+
+    def box_bits(n: int) -> int:
+        return encoded_bits(n, kind="box", layout=layout, mtu_bytes=mtu_bytes) if n else 0
+
+    best: tuple[int, Precision, int, int] | None = None
+    for precision in precisions:
+        found = None
+        for k in range(k_max, -1, -1):        # the largest k first; <= 64 steps in practice
+            try:
+                bits = encoded_bits(k, kind=kind, precision=precision, width=width,
+                                    layout=layout, mtu_bytes=mtu_bytes) if k else 0
+            except ValueError:                # the MTU cannot carry this precision at all
+                break
+            boxes = int(len(rank) - np.searchsorted(rank, k, side="left"))
+            total = bits + box_bits(boxes)
+            if total <= budget_bits and (k or boxes):
+                found = (k, precision, boxes, total)
+                break
+        if found is None:
+            continue
+        if found[0] == k_max:
+            return found
+        if best is None or found[0] > best[0]:
+            best = found
+    if best is not None:
+        return best
+    # not every detection fits: as many of the best-scored as do, as boxes alone
+    n, _, bits = fit_k(budget_bits, len(rank), kind="box", layout=layout, mtu_bytes=mtu_bytes)
+    return 0, precisions[0], n, bits
 
 def check_codec(codec: CodecConfig, *, width: int = 256, path: str = "channel.codec") -> None:
     """Raise ConfigError (naming ``path``.mtu_bytes) when the per-fragment layout's MTU

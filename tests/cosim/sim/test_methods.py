@@ -33,7 +33,8 @@ def test_a_cav_sends_its_refined_boxes_and_the_ego_fuses_from_them():
     with torch.no_grad():
         for head in model.fusion.eqformer.heads:
             head.zero_residuals()          # the fused boxes are then the senders' own
-    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt",
+                         range_m=51.2)
     ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
     sent = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4],
                      [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5],
@@ -59,9 +60,10 @@ def test_a_cav_sends_its_refined_boxes_and_the_ego_fuses_from_them():
 
 def test_the_papers_message_carries_centres_only():
     model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
-    boxed = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    boxed = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt",
+                         range_m=51.2)
     paper = CoCMTFusion(model, CodecConfig(query_boxes=False), layout="per_fragment", k_max=8,
-                        name="cocmt")
+                        name="cocmt", range_m=51.2)
     sent = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4], [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5]])
     cav = agent(pose_matrix(4.0, -3.0, 1.9, 1.6), sent, model.config.width, 1)
     a, b = boxed.offer(cav, 1, 0, 0.0, 1e6, 0), paper.offer(cav, 1, 0, 0.0, 1e6, 0)
@@ -125,7 +127,8 @@ def test_the_ego_refuses_more_cavs_than_its_model_fuses_instead_of_dropping_them
     # (and so stop counting) some of them.
     model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
     assert model.config.max_agents == 3
-    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt")
+    method = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt",
+                         range_m=51.2)
     box = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4]])
     agents = [agent(pose_matrix(3.0 * i, 0.0, 1.9, 0.0), box, model.config.width, i) for i in range(4)]
     received = {slot: wire.reassemble(method.offer(agents[slot], slot, 0, 0.0, 1e6, 0).fragments,
