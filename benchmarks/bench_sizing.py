@@ -12,8 +12,8 @@ Four tables, each its own sub-command:
   (AP@0.5/0.7, Mb per message), then what the adaptive choice of precision picks at
   0.1 / 0.2 / 0.5 Mb on the default channel, under fixed and fair-share sizing.
 * ``low``: AP@0.7 at 0.02 / 0.05 / 0.1 Mb: late fusion against CoCMT with fp32 only,
-  with the precision chosen per message, and with the mixed message (the precision
-  chosen, and boxes for the detections whose queries do not fit: ``box_tail``).
+  with the precision chosen per message, and with the mixed messages (the precision
+  chosen, and boxes beside the queries: ``box_tail`` uncovered or all).
 
 Every run is the simulator's own (``cosim.sim.runner.run``) on one budget per run
 (no ladder unless the table is over budgets); AP pools every seed's frames.
@@ -193,12 +193,13 @@ def low(args, extra: dict) -> None:
     ladder = (0.2, 0.5, 1.0)                            # 0.02, 0.05, 0.1 Mb
     variants = {"fp32": {"channel.codec.precisions": ["fp32"]},
                 "adaptive precision": {"channel.codec.precisions": ALL_PRECISIONS},
-                "mixed": {"channel.codec.precisions": ALL_PRECISIONS,
-                          "channel.codec.box_tail": True}}
+                "mixed uncovered": {"channel.codec.precisions": ALL_PRECISIONS,
+                                    "channel.codec.box_tail": "uncovered"},
+                "mixed all": {"channel.codec.precisions": ALL_PRECISIONS,
+                              "channel.codec.box_tail": "all"}}
     results = {}
     for name, sets in variants.items():
-        overrides = {**sets, "channel.codec.box_tail": sets.get("channel.codec.box_tail", False),
-                     "channel.sizing.policy": "fixed",
+        overrides = {"channel.codec.box_tail": "none", **sets, "channel.sizing.policy": "fixed",
                      "run.methods": ["no_fusion", "late", "cocmt"], **extra}
         results[name] = pooled(overrides, args.seeds, args.frames, 0.1e6, ladder=ladder)
     budgets = sorted(results["fp32"])

@@ -340,10 +340,12 @@ class CodecConfig:
     # Each CoCMT query travels with the box its sender refined (+16 B); false sends the
     # paper's message, the centre alone, and the ego reads size and yaw from the query.
     query_boxes: bool = True
-    # A CoCMT message also carries, as boxes (32 B each), the sender's detections that
-    # none of its queries covers, so a budget too small for their features still
-    # reports them (the ego fuses them as late fusion fuses boxes).
-    box_tail: bool = False
+    # What a CoCMT message carries beside its queries, as boxes (32 B each) the ego fuses
+    # as late fusion fuses boxes: nothing; the sender's detections that none of its
+    # queries covers (a budget too small for their features still reports them); or
+    # every detection, so a query part lost on the air leaves its boxes (the ego keeps
+    # a box only where none of that sender's arrived queries covers it).
+    box_tail: Literal["none", "uncovered", "all"] = "none"
 
     @property
     def query_kind(self) -> str:

@@ -10,7 +10,9 @@ Every method sees the same frames and the same channel realisation.
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
   budget allows), per-fragment layout, so every arrived fragment is fused;
   ``cocmt_whole``: the same queries in the whole-message layout, where one lost
-  fragment loses the message.
+  fragment loses the message. With ``channel.codec.box_tail`` a CoCMT message also
+  carries boxes (a box message of its own beside the queries): for the detections
+  its queries leave out, or for all of them.
 """
 
 from __future__ import annotations
@@ -132,9 +134,10 @@ class CoCMTFusion:
         k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
         fit = dict(precisions=self.codec.precisions, kind=self.codec.query_kind, width=width,
                    layout=self.layout, mtu_bytes=self.codec.mtu_bytes)
-        if self.codec.box_tail:
-            k, precision, tail, bits = wire.fit_mixed(budget_bits, k_max,
-                                                      cover_rank(agent, k_max), **fit)
+        if self.codec.box_tail != "none":
+            ranks = (cover_rank(agent, k_max) if self.codec.box_tail == "uncovered"
+                     else np.full(len(agent.boxes), k_max))
+            k, precision, tail, bits = wire.fit_mixed(budget_bits, k_max, ranks, **fit)
         else:
             (k, precision, bits), tail = wire.fit_k(budget_bits, k_max, **fit), 0
         if bits == 0 or k + tail == 0:
@@ -150,7 +153,8 @@ class CoCMTFusion:
             fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
                                        layout=self.layout, message_id=message_id)
         if tail:
-            order = uncovered(agent, k)[:tail]
+            order = (uncovered(agent, k) if self.codec.box_tail == "uncovered"
+                     else np.arange(len(agent.boxes)))[:tail]
             packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
                                      agent.boxes[order].astype(np.float32),
                                      agent.box_scores[order].astype(np.float32))
@@ -165,10 +169,12 @@ class CoCMTFusion:
         own = QueryMessage(torch.from_numpy(ego.queries[:n]), torch.from_numpy(ego.centres[:n]),
                            torch.from_numpy(ego.scores[:n]), ego.pose, agent_id=0, frame=frame.frame,
                            codes=torch.from_numpy(ego.codes[:n]))
-        messages, items = [], 0
+        messages, tails, items = [], [], 0
         for agent_id in sorted(received):
             packets = [r.packet for r in received[agent_id]
                        if r.packet is not None and isinstance(r.packet, wire.QueryPacket)]
+            tails += [boxes_left(r.packet, packets, ego.pose) for r in received[agent_id]
+                      if r.packet is not None and isinstance(r.packet, wire.BoxPacket)]
             if not packets:
                 continue
             p = packets[0]
@@ -184,15 +190,9 @@ class CoCMTFusion:
         # senders (runner.fused_slots), within the model's (runner.check_fits); the
         # fusion refuses more.
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))
-        tails = [r.packet for parts in received.values() for r in parts
-                 if r.packet is not None and isinstance(r.packet, wire.BoxPacket)]
-        if tails:       # a mixed message's box-only items join as late fusion's boxes do
-            boxes, scores = late_fusion(
-                boxes, scores, [AgentDetections(p.boxes.astype(np.float64),
-                                                p.scores.astype(np.float64),
-                                                relative_pose(p.pose, ego.pose)) for p in tails],
-                range_m=self.range_m)
-            items += sum(p.k for p in tails)
+        if tails:       # a mixed message's boxes join as late fusion's boxes do
+            boxes, scores = late_fusion(boxes, scores, tails, range_m=self.range_m)
+            items += sum(len(t.scores) for t in tails)
         return Fused(boxes, scores, items)
 
 
@@ -211,6 +211,19 @@ def cover_rank(agent: AgentPerception, k_max: int) -> np.ndarray:
 def uncovered(agent: AgentPerception, k: int) -> np.ndarray:
     """Indices of the detections none of the top k queries covers, best-scored first."""
     return np.flatnonzero(cover_rank(agent, len(agent.codes)) >= k)
+
+
+def boxes_left(tail: wire.BoxPacket, queries: list[wire.QueryPacket],
+               ego_pose: np.ndarray) -> AgentDetections:
+    """A sender's boxes less those one of its arrived queries covers (within COVER_M,
+    both in the sender's frame), for the ego to fuse as late fusion does."""
+    boxes, scores = tail.boxes.astype(np.float64), tail.scores.astype(np.float64)
+    if queries and len(boxes):
+        centres = np.concatenate([q.boxes[:, :2] for q in queries]).astype(np.float64)
+        gap = np.linalg.norm(boxes[:, None, :2] - centres[None], axis=2)
+        keep = (gap >= COVER_M).all(axis=1)
+        boxes, scores = boxes[keep], scores[keep]
+    return AgentDetections(boxes, scores, relative_pose(tail.pose, ego_pose))
 
 
 def tail_id(message_id: int) -> int:

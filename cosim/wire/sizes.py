@@ -118,14 +118,15 @@ def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
               width: int = 256, layout: Layout = "per_fragment",
               mtu_bytes: int = DEFAULT_MTU_BYTES) -> tuple[int, Precision, int, int]:
     """The mixed message within ``budget_bits``: the top k queries and, as a box message
-    beside them, the detections none of those k queries covers.
+    beside them, the detections those k queries leave to boxes.
 
-    ``cover_rank`` (n,) holds, for each of the sender's detections in score order, the
-    rank of the first query that covers it (k_max or more: none does), so a message of
-    k queries leaves the detections with ``cover_rank >= k`` to boxes. Each precision
-    gets the largest k whose queries and uncovered boxes together fit; the precision is
-    chosen as :func:`fit_k` chooses. When no k leaves room for every uncovered box, the
-    message is boxes alone, the best-scored that fit. Returns (k, precision, boxes, bits).
+    ``cover_rank`` (n,) holds, for each of the sender's detections, the rank of the
+    first query that covers it (k_max or more where none does, or where every
+    detection travels as a box): a message of k queries sends as boxes the detections
+    with ``cover_rank >= k``. Each precision gets the largest
+    k whose queries and boxes together fit; the precision is chosen as :func:`fit_k`
+    chooses. When no k leaves room for every box, the message is boxes alone, the
+    best-scored that fit. Returns (k, precision, boxes, bits).
     """
     rank = np.sort(np.asarray(cover_rank, dtype=np.int64))
     if layout == "per_fragment":
@@ -156,7 +157,7 @@ def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
             best = found
     if best is not None:
         return best
-    # not every detection fits: as many of the best-scored as do, as boxes alone
+    # not every box fits: as many of the best-scored detections as do, boxes alone
     n, _, bits = fit_k(budget_bits, len(rank), kind="box", layout=layout, mtu_bytes=mtu_bytes)
     return 0, precisions[0], n, bits
 

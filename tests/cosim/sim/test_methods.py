@@ -139,3 +139,60 @@ def test_the_ego_refuses_more_cavs_than_its_model_fuses_instead_of_dropping_them
     assert method.fuse(frame, {1: received[1], 2: received[2]}).items_fused == 2
     with pytest.raises(ValueError, match="1..3 messages"):
         method.fuse(frame, received)
+
+
+def mixed_case(box_tail: str):
+    """A CAV whose three top queries are three cars and whose detector also reported a
+    fourth car no query covers; the budget carries one fp32 query beside four boxes."""
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    with torch.no_grad():
+        for head in model.fusion.eqformer.heads:
+            head.zero_residuals()
+    cars = np.array([[2.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4], [-3.0, 4.0, -1.0, 6.0, 2.4, 2.9, -2.5],
+                     [5.0, -6.0, -1.0, 3.9, 1.7, 1.5, 3.0], [12.0, 9.0, -1.0, 4.5, 1.8, 1.5, 1.0]])
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
+    cav = replace(agent(cav_pose, cars[:3], model.config.width, 1),
+                  boxes=cars + 0.05, box_scores=np.array([0.9, 0.8, 0.7, 0.6]))
+    ego = agent(ego_pose, np.zeros((0, 7)), model.config.width, 0)
+    codec = CodecConfig(precisions=("fp32",), box_tail=box_tail)
+    method = CoCMTFusion(model, codec, layout="per_fragment", k_max=8, name="cocmt", range_m=51.2)
+    one_query = wire.encoded_bits(1, width=model.config.width)
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.zeros(2, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    return method, cav, frame, cars, cav_pose, ego_pose, one_query
+
+
+@pytest.mark.parametrize("box_tail, boxes", [("uncovered", 3), ("all", 4)])
+def test_a_mixed_message_sends_boxes_for_what_its_queries_leave_out(box_tail, boxes):
+    method, cav, frame, cars, cav_pose, ego_pose, one_query = mixed_case(box_tail)
+    budget = one_query + wire.encoded_bits(4, kind="box")      # not two queries and 3 boxes
+    offered = method.offer(cav, 1, 0, 0.0, budget, 7)
+    assert offered.bits <= budget and offered.items == 1 + boxes
+    received, rejected = wire.reassemble(offered.fragments, sender=1)
+    assert rejected == 0 and len(received) == 2                 # a query part, a box part
+    query = next(r.packet for r in received if isinstance(r.packet, wire.QueryPacket))
+    tail = next(r.packet for r in received if isinstance(r.packet, wire.BoxPacket))
+    assert query.k == 1 and tail.k == boxes
+    np.testing.assert_allclose(tail.boxes, (cars + 0.05)[4 - boxes:], atol=1e-5)
+    fused = method.fuse(frame, {1: received})
+    # the query's car once (the box beside it, within a metre, is dropped), the rest as boxes
+    want = transform_boxes(cars, relative_pose(cav_pose, ego_pose))
+    assert len(fused.boxes) == 4
+    gap = np.linalg.norm(fused.boxes[:, None, :2] - want[None, :, :2], axis=2)
+    assert (gap.min(axis=0) < 0.2).all()
+
+
+def test_with_every_box_a_lost_query_part_still_reports_its_cars():
+    method, cav, frame, cars, cav_pose, ego_pose, one_query = mixed_case("all")
+    offered = method.offer(cav, 1, 0, 0.0, one_query + wire.encoded_bits(4, kind="box"), 7)
+    boxes_only = [f for f in offered.fragments
+                  if isinstance(wire.reassemble([f], sender=1)[0][0].packet, wire.BoxPacket)]
+    received, _ = wire.reassemble(boxes_only, sender=1)
+    fused = method.fuse(frame, {1: received})
+    assert len(fused.boxes) == 4 and fused.items_fused == 4
+    # and a budget below one box and the query sends the best-scored boxes alone
+    small = method.offer(cav, 1, 0, 0.0, wire.encoded_bits(2, kind="box"), 7)
+    (got,), _ = wire.reassemble(small.fragments, sender=1)
+    assert isinstance(got.packet, wire.BoxPacket) and got.packet.scores.tolist() == \
+        pytest.approx([0.9, 0.8])

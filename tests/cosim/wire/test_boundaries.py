@@ -179,3 +179,26 @@ def test_the_reassembler_takes_a_packet_of_exactly_its_mtu_and_refuses_one_byte_
         if len(packet) == mtu:
             with pytest.raises(PacketError, match="MTU"):
                 Reassembler(mtu_bytes=mtu - 1).add(packet)
+
+
+@pytest.mark.parametrize("layout", ["per_fragment", "whole_message"])
+def test_fit_mixed_fills_the_budget_with_the_most_queries_beside_their_boxes(layout):
+    rng = np.random.default_rng(3)
+    fit = dict(width=WIDTH, layout=layout)
+    for _ in range(200):
+        ranks = rng.integers(0, 30, size=rng.integers(0, 25))
+        budget = float(rng.integers(0, 80_000))
+        k, precision, boxes, bits = wire.fit_mixed(budget, 20, ranks, precisions=("fp16",),
+                                                   **fit)
+
+        def cost(q: int) -> int:
+            n = int((ranks >= q).sum())
+            return ((wire.encoded_bits(q, precision="fp16", **fit) if q else 0)
+                    + (wire.encoded_bits(n, kind="box", layout=layout) if n else 0))
+        assert bits <= budget
+        if k > 0 or boxes == len(ranks):           # every box it owes travels
+            assert boxes == int((ranks >= k).sum()) and bits == cost(k)
+            assert all(cost(q) > budget for q in range(k + 1, 21))   # no larger k fits
+        else:                                       # not even the boxes alone fit
+            assert cost(0) > budget and boxes < len(ranks)
+            assert boxes == 0 or wire.encoded_bits(boxes, kind="box", layout=layout) == bits
