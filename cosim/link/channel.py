@@ -383,12 +383,17 @@ class Channel:
         return ready if any(r.any() for r in ready) else None
 
 
+def build_medium(cfg) -> Medium:
+    """The shared medium of a ``ChannelConfig`` (its rate, access and header stack)."""
+    m = cfg.medium
+    return Medium(m.rate_bps, m.frame_overhead_s, cfg.stack.total_bits, m.access,
+                  m.access_category, m.scheduling, m.order)
+
+
 def build_channel(cfg, seed: int, environment: Environment, frame_s: float = 0.1) -> Channel:
     """A Channel from a ``ChannelConfig`` (the one place that reads it), in the scenario's
     resolved path-loss ``environment``; its CBR is measured over each ``frame_s``."""
-    m = cfg.medium
-    medium = Medium(m.rate_bps, m.frame_overhead_s, cfg.stack.total_bits, m.access,
-                    m.access_category, m.scheduling, m.order)
+    medium = build_medium(cfg)
     loss_cfg, phy = cfg.loss, cfg.physical
     if loss_cfg.model == "none":
         loss: LossModel = NoLoss()

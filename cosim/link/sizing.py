@@ -4,7 +4,7 @@ carry as far as the sender can know it (``channel.sizing``).
 * ``fixed``: the budget; the largest message that fits it.
 * ``fair_share``: the sender's share of the air before the deadline. It counts the
   cooperative-perception senders it heard in the previous frame (itself included; in
-  the first frame, the neighbours its beacons announced), takes the previous frame's
+  the first frame or after a silent one, the neighbours its beacons announced), takes the previous frame's
   busy ratio less the messages it heard as the other traffic, and splits what is left
   of the air between the senders, with ``utilisation`` for what contention costs.
   Never above the budget.
@@ -84,7 +84,10 @@ class FairShare:
     _other_s: float = 0.0
 
     def budget_bits(self, station: int, budget_bits: float, *, neighbours: int) -> float:
-        senders = max(1, self._heard if self._heard is not None else neighbours)
+        # the senders heard last frame; where none sent (the first frame, or every share
+        # too small for a fragment), the neighbours the beacons announce, so a silent
+        # frame does not make every station think itself alone
+        senders = max(1, self._heard or neighbours)
         other = self._other_s * self.air_s / self.window_s      # spread over the frame
         share = max(0.0, self.air_s * self.utilisation - other) / senders
         return min(budget_bits, bits_for_airtime(share, self.medium, self.mtu_bits,

@@ -11,6 +11,10 @@ model's decision (:mod:`cosim.link.channel`), made where the channel runs, and n
 travels with the bytes. The end-of-frame marker may carry a short note from the sender
 (its payload), handed to the ego unchanged.
 
+Under adaptive sizing the ego also publishes, after each transport frame, a report of
+the medium on ``<prefix>/<run>/medium`` (:class:`MediumFeed`), which agent processes
+read (:class:`MediumListener`) before sizing their next message.
+
 The ego closes frame ``f`` when, for every expected sender, the marker for ``f`` and
 every fragment it counts have arrived, or the sender is gone: it said goodbye
 (:meth:`Sender.close`), its liveliness token ``<prefix>/<run>/alive/<agent>`` was
@@ -62,6 +66,7 @@ Mode = Literal["client", "peer"]
 _META = struct.Struct("<BBQI")
 _VERSION = 2
 _FRAGMENT, _END, _BYE = 0, 1, 2
+_MEDIUM = struct.Struct("<Q")   # attachment of a medium report: its transport frame
 _SOCKET_PREFIX = "unixsock-stream/"
 
 
@@ -202,6 +207,9 @@ class Keys:
     def alive(self, agent_id: int | str) -> str:
         return f"{self.prefix}/{self.run_id}/alive/{agent_id}"
 
+    def medium(self) -> str:
+        return f"{self.prefix}/{self.run_id}/medium"
+
 
 @dataclass(frozen=True)
 class LinkSpec:
@@ -318,6 +326,59 @@ class Sender:
         self.close()
 
 
+class MediumFeed:
+    """The ego's side of what the medium tells its stations: after each transport frame,
+    a short report (the busy ratio they sensed, the air each sender held) that agent
+    processes read before sizing their next message (``channel.sizing``)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self._publisher = session.declare_publisher(
+            keys.medium(), reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def put(self, frame: int, report: bytes) -> None:
+        self._publisher.put(report, attachment=_MEDIUM.pack(frame))
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+class MediumListener:
+    """An agent's side of :class:`MediumFeed`: the reports in frame order."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self.key = keys.medium()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        put = self._queue.put
+        self._held: dict[int, bytes] = {}
+        self._subscriber = session.declare_subscriber(
+            self.key, lambda s: put((None if s.attachment is None else s.attachment.to_bytes(),
+                                     s.payload.to_bytes())))
+
+    def wait(self, frame: int, timeout_s: float) -> bytes:
+        """The report of transport frame ``frame``; those of earlier frames are dropped.
+        TransportError when none came within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while frame not in self._held:
+            left = deadline - time.monotonic()
+            try:
+                attachment, report = self._queue.get(timeout=max(left, 0.0)) if left > 0 \
+                    else self._queue.get_nowait()
+            except queue.Empty:
+                raise TransportError(f"no medium report for frame {frame} on {self.key} "
+                                     f"within {timeout_s:g} s") from None
+            if attachment is None or len(attachment) != _MEDIUM.size:
+                log.warning("medium report on %s without a valid attachment", self.key)
+                continue
+            self._held[_MEDIUM.unpack(attachment)[0]] = report
+        report = self._held.pop(frame)
+        self._held = {f: r for f, r in self._held.items() if f > frame}
+        return report
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
 class AgentLink:
     """An agent-side session joining a run (client of its router, or peer of its hub).
 
@@ -330,6 +391,14 @@ class AgentLink:
         self._session = _open(spec.mode, connect=spec.endpoints,
                               connect_timeout_s=spec.connect_timeout_s)
         self._senders: list[Sender] = []
+        self._listener: MediumListener | None = None
+
+    def medium(self) -> MediumListener:
+        """The run's medium reports (subscribed on the first call: call it before the
+        first send, so the report of the frame sent is not missed)."""
+        if self._listener is None:
+            self._listener = MediumListener(self._session, self.spec.keys)
+        return self._listener
 
     def publisher(self, agent_id: int) -> Sender:
         """A sender for ``agent_id``; one open sender per agent, or the ego sees doubles."""
@@ -345,8 +414,11 @@ class AgentLink:
         try:
             for sender in self._senders:
                 sender.close()
+            if self._listener is not None:
+                self._listener.close()
         finally:
             self._senders.clear()
+            self._listener = None
             _close(self._session)
 
     def __enter__(self) -> AgentLink:
@@ -620,6 +692,7 @@ class Bus:
                                      sender_timeout_s=sender_timeout_s,
                                      connect_timeout_s=connect_timeout_s)
         self._link: AgentLink | None = None
+        self._feed: MediumFeed | None = None
         try:
             self.receiver = Receiver(self._hub, self.keys, sender_timeout_s=sender_timeout_s,
                                      gone_grace_s=gone_grace_s)
@@ -633,8 +706,16 @@ class Bus:
             self._link = AgentLink(self.spec)
         return self._link.publisher(agent_id)
 
+    def medium(self) -> MediumFeed:
+        """The ego's publisher of medium reports to agent processes."""
+        if self._feed is None:
+            self._feed = MediumFeed(self._hub, self.keys)
+        return self._feed
+
     def close(self) -> None:
         try:
+            if self._feed is not None:
+                self._feed.close()
             if self._link is not None:
                 self._link.close()
         finally:

@@ -17,9 +17,12 @@ import os
 
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario
+from cosim.link.channel import build_medium
+from cosim.link.sizing import build_sizing
 from cosim.link.transport import AgentLink, LinkSpec, transport_frame
 from cosim.scene.perception import Perception
-from cosim.sim.exchange import message_id, offer_note
+from cosim.sim.exchange import (AGENT_WAIT_S, message_id, offer_note, read_medium_report,
+                                vehicle_number)
 from cosim.sim.methods import build_methods
 
 log = logging.getLogger(__name__)
@@ -28,25 +31,46 @@ log = logging.getLogger(__name__)
 def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: int,
           budget_bits: float, model: CoCMT) -> int:
     """Publish slot ``slot``'s messages for every frame, method and budget of the run's
-    ladder (``budget_bits`` its top); returns the frames sent."""
+    ladder (``budget_bits`` its top); returns the frames sent.
+
+    Under adaptive sizing the slot sizes each message as the ego's process would: its
+    policy reads the ego's report of the previous frame's medium first (what the
+    station sensed), also in frames where no CAV holds the slot, so its state follows
+    the ego's frame by frame.
+    """
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
                             k_max=scenario.model.k_max, range_m=scenario.evaluation.range_m)
     perception = Perception(scenario, model, seed=seed, checkpoint_hash="-", use_cache=False,
                             stage1_slots={slot})
     variants = [(b, m) for b in scenario.run.ladder_bits(budget_bits) for m in methods]
-    sent = 0
-    with AgentLink(spec) as link, link.publisher(slot) as sender:
-        sender.wait_for_receiver()
-        for fp in perception.frames(frames):
-            for vi, (budget, method) in enumerate(variants):   # the ego's order
-                frame = transport_frame(fp.frame, vi, len(variants))
-                if slot < len(fp.agents):   # else no CAV holds this slot now: close the frame
-                    offer = method.offer(fp.agents[slot], slot, fp.frame, fp.time_s,
-                                         budget, message_id=message_id(frame))
-                    sender.send(frame, offer.fragments, note=offer_note(offer))
-                else:
-                    sender.send(frame, [])
-            sent += 1
+    medium = build_medium(scenario.channel)
+    sizings = [build_sizing(scenario.channel, medium, scenario.dt_s) for _ in variants]
+    adaptive = scenario.channel.sizing.policy != "fixed"
+    wait_s = max(spec.receiver_timeout_s, AGENT_WAIT_S)
+    sent, previous = 0, None
+    with AgentLink(spec) as link:
+        reports = link.medium() if adaptive else None       # subscribed before any send
+        with link.publisher(slot) as sender:
+            sender.wait_for_receiver()
+            for fp in perception.frames(frames):
+                stations = {s: vehicle_number(fp.agents[s].vehicle_id)
+                            for s in range(1, len(fp.agents))}
+                for vi, (budget, method) in enumerate(variants):   # the ego's order
+                    frame = transport_frame(fp.frame, vi, len(variants))
+                    if reports is not None and previous is not None:
+                        cbr, held = read_medium_report(reports.wait(
+                            transport_frame(previous, vi, len(variants)), wait_s))
+                        sizings[vi].observe(cbr=cbr, senders=held)
+                    if slot < len(fp.agents):   # else no CAV holds this slot now: close the frame
+                        allowed = sizings[vi].budget_bits(stations[slot], budget,
+                                                          neighbours=len(stations))
+                        offer = method.offer(fp.agents[slot], slot, fp.frame, fp.time_s,
+                                             allowed, message_id=message_id(frame))
+                        sender.send(frame, offer.fragments, note=offer_note(offer))
+                    else:
+                        sender.send(frame, [])
+                previous = fp.frame
+                sent += 1
     log.info("slot %d sent %d frames", slot, sent)
     return sent
 

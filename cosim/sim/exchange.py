@@ -28,6 +28,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from cosim.core.config import BackgroundConfig
+from cosim.core.errors import TransportError
 from cosim.link.backlog import Backlog
 from cosim.link.background import beacons
 from cosim.link.channel import Channel, Offer, Outcome, Scene
@@ -160,6 +161,24 @@ def read_note(note: bytes) -> tuple[int, str]:
     if isinstance(items, bool) or not isinstance(items, int) or not isinstance(precision, str):
         return NO_OFFER
     return items, precision
+
+
+def medium_report(cbr: float, senders: dict[int, float]) -> bytes:
+    """What the ego tells agent processes of a frame's medium, for their sizing: the busy
+    ratio every station sensed and the air each CP sender's message held (by station).
+    JSON floats are exact, so an agent's sizing decides as the ego's would."""
+    return json.dumps({"cbr": cbr, "senders": {str(k): v for k, v in senders.items()}}).encode()
+
+
+def read_medium_report(report: bytes) -> tuple[float, dict[int, float]]:
+    """(cbr, senders) from :func:`medium_report`; TransportError when it is not one."""
+    try:
+        content = json.loads(report)
+        cbr = float(content["cbr"])
+        senders = {int(k): float(v) for k, v in content["senders"].items()}
+    except (ValueError, TypeError, KeyError, AttributeError):
+        raise TransportError("malformed medium report") from None
+    return cbr, senders
 
 
 def channel_fates(fp: FramePerception, channel: Channel, offered: dict[int, list[bytes]],

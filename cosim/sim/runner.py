@@ -43,7 +43,7 @@ from cosim.sim.methods import Fused, Method, build_methods, without_own_box
 from cosim.scene.perception import FramePerception, Perception, file_hash
 from cosim.sim.agent import spawn
 from cosim.sim.exchange import (NO_OFFER, AgentProcesses, Exchange, InProcess, Traffic,
-                                vehicle_number)
+                                medium_report, vehicle_number)
 from cosim.link.transport import build_bus, transport_frame
 
 log = logging.getLogger(__name__)
@@ -131,10 +131,6 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     """
     if agents not in ("inline", "spawn", "external"):
         raise ValueError(f"agents must be inline, spawn or external, got {agents!r}")
-    if agents != "inline" and scenario.channel.sizing.policy != "fixed":
-        raise ConfigError(f"{scenario.channel.sizing.policy} sizing needs --agents inline: the "
-                          "channel that measures what senders react to runs in the ego's process",
-                          source=scenario.source, path="channel.sizing.policy")
     writable_directory(Path(out))
     seed = scenario.seed if seed is None else seed
     budget = scenario.run.budget_bits if budget_bits is None else budget_bits
@@ -157,6 +153,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     sizings = [build_sizing(scenario.channel, channel.medium, scenario.dt_s) for _ in variants]
     queue = scenario.channel.queue
     backlogs = [Backlog(queue.policy, queue.limit, scenario.dt_s) for _ in variants]
+    reports = agents != "inline" and scenario.channel.sizing.policy != "fixed"
     frame_rows, link_rows, timing_rows = [], [], []
     bev: dict = {}
     slots = list(range(1, scenario.agents.cav_slots + 1))
@@ -188,8 +185,11 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                     traffic = exchange(fp, method, allowed,
                                        transport_frame(fp.frame, vi, len(variants)), timings,
                                        backlogs[vi])
-                    sizing.observe(cbr=traffic.cbr,
-                                   senders=_air_held(traffic, stations, channel.medium))
+                    held = _air_held(traffic, stations, channel.medium)
+                    sizing.observe(cbr=traffic.cbr, senders=held)
+                    if reports:     # agent processes size their next message from it
+                        bus.medium().put(transport_frame(fp.frame, vi, len(variants)),
+                                         medium_report(traffic.cbr, held))
                     # A message that fits a lower budget whole is the same at a higher one:
                     # the same offers meet the same channel, so what the ego makes of them
                     # is what it made before (the channel is a pure function of the offers).

@@ -143,6 +143,24 @@ def test_bytes_cross_intact_and_in_order_for_several_senders():
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(60)
+def test_an_agent_reads_the_medium_reports_of_the_frames_it_asks_for():
+    with Bus(sender_timeout_s=LONG_S) as bus, AgentLink(bus.spec) as link:
+        reports = link.medium()                      # subscribed before the first send
+        with link.publisher(1) as sender:
+            sender.send(0, [b"x"])
+            assert bus.receiver.collect(0, {1}).fragments == {1: (b"x",)}
+            for frame in range(3):                   # the ego reports each frame it handled
+                bus.medium().put(frame, f"report {frame}".encode())
+            assert reports.wait(1, LONG_S) == b"report 1"     # report 0 is dropped unread
+            assert reports.wait(2, LONG_S) == b"report 2"
+            start = time.monotonic()
+            with pytest.raises(TransportError, match="no medium report for frame 0"):
+                reports.wait(0, 0.2)                 # dropped: it never comes again
+            assert time.monotonic() - start >= 0.2
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
 def test_end_of_frame_closes_at_once_even_with_zero_fragments():
     with Bus(sender_timeout_s=LONG_S) as bus:
         quiet, busy = bus.publisher(1), bus.publisher(2)

@@ -16,7 +16,6 @@ from cocmt.checkpoint import save_checkpoint
 from cocmt.config import ModelConfig
 from cocmt.model import build_model
 from cosim.core.config import load_scenario
-from cosim.core.errors import ConfigError
 from cosim.sim.runner import load_model, run
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
@@ -28,8 +27,8 @@ FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range"
         "channel.loss.probability": 0.2, "channel.deadline": "1s",
         "run.ladder": [1.0],     # one budget; the ladder's own tests ask for it
         "agents.max_senders": 4,  # four agent processes at most; more senders: their own test
-        # the budget alone sizes a message, at fp32 (agent processes size only so); the
-        # adaptive defaults have tests of their own
+        # the budget alone sizes a message, at fp32; the adaptive defaults have tests of
+        # their own
         "channel.sizing.policy": "fixed", "channel.codec.precisions": ["fp32"]}
 
 
@@ -113,18 +112,25 @@ def test_budget_shapes_what_is_sent(model, cache, tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(600)
 def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_path):
-    # 3 Mbps and a 40 ms deadline: some fragments are late, some lost, in both modes;
-    # two budgets, which the agents must size and send in the ego's order
-    tight = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms",
-             "run.ladder": [0.5, 1.0]}
+    # 3 Mbps, a 35 ms deadline and background beacons: some fragments are lost in both
+    # modes; two budgets, which the agents must size and send in the ego's order, under
+    # fair sharing with the precision chosen per message (the agents read each frame's
+    # medium from the ego to size the next)
+    tight = {"channel.medium.rate": "3Mbps", "channel.deadline": "35ms",
+             "channel.background.enabled": True, "run.ladder": [0.5, 1.0],
+             "channel.sizing.policy": "fair_share",
+             "channel.codec.precisions": ["fp32", "fp16", "int8"]}
     inline = _run(model, tmp_path / "a", use_cache=False, overrides=tight)
     spawned = _run(model, tmp_path / "b", agents="spawn", overrides=tight)
-    columns = ["frame", "method", "budget_bits", "slot", "vehicle", "items", "bits_sent",
-               "fragments", "lost", "late", "bits_delivered", "items_held"]
+    columns = ["frame", "method", "budget_bits", "slot", "vehicle", "items", "precision",
+               "bits_sent", "fragments", "lost", "late", "bits_delivered", "items_held"]
     assert sorted(set(spawned.links.budget_bits)) == [0.075e6, 0.15e6]
     pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
-    assert spawned.links.bits_delivered.sum() > 0
-    assert spawned.links.late.sum() > 0 and spawned.links.lost.sum() > 0
+    assert spawned.links.bits_delivered.sum() > 0 and spawned.links.lost.sum() > 0
+    # the air, not the budget, sized CoCMT's messages, and what each report told the
+    # senders changed their size after the first frame (sized from beacons alone)
+    top = spawned.links[(spawned.links.method == "cocmt") & (spawned.links.budget_bits == 0.15e6)]
+    assert (top.bits_sent < 0.15e6).all() and top.groupby("frame").bits_sent.max().nunique() > 1
     # what each fusion made of it, frame by frame, and how it scored
     scored = ["frame", "method", "budget_bits", "gt", "queries_fused", "detections", "tp30",
               "tp50", "tp70"]
@@ -330,14 +336,6 @@ def test_fair_share_sizing_fits_the_air_and_every_new_option_is_deterministic(mo
     for name in ("frames.csv", "links.csv"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
     assert (one.frames.beacons > 0).all()
-
-
-def test_adaptive_sizing_refuses_agent_processes(model, tmp_path):
-    scenario = load_scenario(SCENARIO, {**FAST, "channel.sizing.policy": "dcc"})
-    with pytest.raises(ConfigError) as info:
-        run(scenario, out=tmp_path / "x", model=model, checkpoint_hash="tiny", frames=1,
-            agents="spawn")
-    assert info.value.path == "channel.sizing.policy"
 
 
 @pytest.mark.sumo
