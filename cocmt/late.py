@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cocmt.boxes import BOX_DIM, merge_bev, transform_boxes
+from cocmt.boxes import BOX_DIM, bev_iou, merge_bev, transform_boxes
 
 BOX_NUMBERS = BOX_DIM + 1  # 7 box numbers and the score
 BITS_PER_NUMBER = 32  # float32
@@ -73,3 +73,25 @@ def late_fusion(
     boxes, scores = merge_bev(boxes, scores, nms_iou, merge_iou)
     inside = (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
     return boxes[inside], scores[inside]
+
+
+def fill_gaps(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    messages: Sequence[AgentDetections],
+    *,
+    nms_iou: float = 0.15,
+    range_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A fused output ``boxes``/``scores`` (ego frame) with the collaborators' boxes it
+    lacks: their boxes, merged among themselves as ``late_fusion`` merges them, join
+    only where they overlap no box of the output (BEV IoU above ``nms_iou``), so the
+    output's own boxes and scores are kept whatever a box beside them scores."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, BOX_DIM)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    extra_b, extra_s = late_fusion(np.zeros((0, BOX_DIM)), np.zeros(0), messages,
+                                   nms_iou=nms_iou, range_m=range_m)
+    if len(extra_b) and len(boxes):
+        extra = (bev_iou(extra_b, boxes) <= nms_iou).all(axis=1)
+        extra_b, extra_s = extra_b[extra], extra_s[extra]
+    return np.concatenate([boxes, extra_b]), np.concatenate([scores, extra_s])

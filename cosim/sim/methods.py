@@ -12,7 +12,7 @@ Every method sees the same frames and the same channel realisation.
   ``cocmt_whole``: the same queries in the whole-message layout, where one lost
   fragment loses the message. With ``channel.codec.box_tail`` a CoCMT message also
   carries boxes (a box message of its own beside the queries): for the detections
-  its queries leave out, or for all of them.
+  its queries leave out, or for all of them; they fill what the fusion lacks.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import torch
 
 from cocmt.boxes import relative_pose
 from cocmt.heads import boxes_to_codes, codes_to_boxes
-from cocmt.late import AgentDetections, late_fusion
+from cocmt.late import AgentDetections, fill_gaps, late_fusion
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT
 from cocmt.postprocess import drop_own_box
@@ -190,8 +190,8 @@ class CoCMTFusion:
         # senders (runner.fused_slots), within the model's (runner.check_fits); the
         # fusion refuses more.
         boxes, scores = self.model.boxes(self.model.fuse(own, messages))
-        if tails:       # a mixed message's boxes join as late fusion's boxes do
-            boxes, scores = late_fusion(boxes, scores, tails, range_m=self.range_m)
+        if tails:       # a mixed message's boxes fill what the fusion lacks
+            boxes, scores = fill_gaps(boxes, scores, tails, range_m=self.range_m)
             items += sum(len(t.scores) for t in tails)
         return Fused(boxes, scores, items)
 

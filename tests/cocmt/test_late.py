@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from cocmt.late import AgentDetections, late_fusion, late_message_bits
+from cocmt.late import AgentDetections, fill_gaps, late_fusion, late_message_bits
 
 
 def pose(x: float, y: float, yaw: float) -> np.ndarray:
@@ -85,3 +85,24 @@ def test_message_size():
     assert late_message_bits(10, bits_per_box=128) == 1280
     with pytest.raises(ValueError):
         late_message_bits(-1)
+
+
+def test_fill_gaps_keeps_the_fused_boxes_and_adds_only_what_they_lack():
+    fused = np.array([[10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    shift = np.eye(4)
+    shift[0, 3] = 5.0                                    # the collaborator sits 5 m ahead
+    theirs = np.array([[5.3, 0.1, 0.0, 4.0, 2.0, 1.5, 0.0],     # the fused car, better scored
+                       [20.0, 8.0, 0.0, 4.0, 2.0, 1.5, 0.0],    # a car the fusion missed
+                       [20.2, 8.0, 0.0, 4.0, 2.0, 1.5, 0.0],    # its duplicate
+                       [90.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])   # out of range
+    boxes, scores = fill_gaps(fused, np.array([0.4]),
+                              [AgentDetections(theirs, np.array([0.9, 0.7, 0.6, 0.8]), shift)],
+                              range_m=51.2)
+    assert scores.tolist() == [0.4, 0.7]                 # the fused box stays, as it was
+    np.testing.assert_allclose(boxes[0], fused[0])
+    np.testing.assert_allclose(boxes[1, :2], [25.0, 8.0])
+    # with nothing fused, it is late fusion of the collaborators' boxes alone
+    alone = fill_gaps(np.zeros((0, 7)), np.zeros(0),
+                      [AgentDetections(theirs, np.array([0.9, 0.7, 0.6, 0.8]), shift)],
+                      range_m=51.2)
+    assert sorted(alone[1].tolist()) == [0.7, 0.9]
