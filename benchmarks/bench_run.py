@@ -1,5 +1,5 @@
-"""Wall time per frame by stage for the intersection (ego + 4 CAVs), the real-time
-factor, the speed-up of a re-run from the perception cache, and what the budget
+"""Wall time per frame by stage for the intersection (the ego and every CAV in range),
+the real-time factor, the speed-up of a re-run from the perception cache, and what the budget
 ladder (AP against bandwidth from one run) costs against a single budget.
 
     .venv/bin/python benchmarks/bench_run.py [--frames 50]
@@ -48,10 +48,11 @@ def main() -> None:
                              frames=args.frames)
                 walls[name] = time.perf_counter() - t0
                 tables[name] = result.timings
+                senders = float(result.frames.agents.mean()) - 1
         frames = len(tables["cold single"])
     budgets = len(scenario.run.ladder)
-    print(f"intersection, {frames} frames, ego + up to 4 CAVs, {args.threads} torch threads; "
-          f"ladder of {budgets} budgets")
+    print(f"intersection, {frames} frames, the ego and {senders:.1f} CAVs in range a frame, "
+          f"{args.threads} torch threads; ladder of {budgets} budgets")
     print(f"{'stage':<10}" + "".join(f"{n + ' ms/frame':>23}" for n in walls))
     for stage in STAGES:
         print(f"{stage[:-2]:<10}" + "".join(f"{t[stage].mean() * 1e3:>23.1f}"

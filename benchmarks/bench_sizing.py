@@ -11,6 +11,8 @@ Four tables, each its own sub-command:
 * ``precision``: CoCMT at k = 50 with fp32, fp16 and int8 queries on an ideal channel
   (AP@0.5/0.7, Mb per message), then what the adaptive choice of precision picks at
   0.1 / 0.2 / 0.5 Mb on the default channel, under fixed and fair-share sizing.
+* ``boxes``: the main job (the scenario's defaults) with ``channel.codec.box_tail``
+  none, uncovered and all: CoCMT per-fragment and whole-message.
 * ``low``: AP@0.7 at 0.02 / 0.05 / 0.1 Mb: late fusion against CoCMT with fp32 only,
   with the precision chosen per message, and with the mixed messages (the precision
   chosen, and boxes beside the queries: ``box_tail`` uncovered or all).
@@ -22,6 +24,7 @@ Every run is the simulator's own (``cosim.sim.runner.run``) on one budget per ru
     .venv/bin/python benchmarks/bench_sizing.py dcc [--seeds 0] [--frames 100]
     .venv/bin/python benchmarks/bench_sizing.py precision [--seeds 200-204] [--frames 100]
     .venv/bin/python benchmarks/bench_sizing.py low [--seeds 100,101] [--frames 40]
+    .venv/bin/python benchmarks/bench_sizing.py boxes [--seeds 0] [--frames 100] [--bw 0.5Mb]
         [--out DIR] [--set KEY.PATH=VALUE ...]   # any scenario setting, on every run
 """
 
@@ -213,24 +216,41 @@ def low(args, extra: dict) -> None:
     print("(i: items per message: queries, and in the mixed message boxes too)")
 
 
+def boxes(args, extra: dict) -> None:
+    budget = size_bits(args.bw) if args.bw else 0.5e6
+    print(f"{'box_tail':<10}{'method':>13}{'items':>7}{'Mb dlv':>8}{'AP@.7':>7}{'lost':>7}"
+          f"{'late':>7}{'CBR':>6}")
+    for tail in ("none", "uncovered", "all"):
+        overrides = {"channel.codec.box_tail": tail, "run.methods": ["cocmt", "cocmt_whole"],
+                     **extra}
+        table = pooled(overrides, args.seeds, args.frames, budget)[budget]
+        for method, m in table.items():
+            print(f"{tail:<10}{method:>13}{m['items']:>7.1f}{m['mb_delivered']:>8.4f}"
+                  f"{m['ap70']:>7.3f}{m['lost_share']:>7.1%}{m['late_share']:>7.1%}"
+                  f"{m['cbr']:>6.2f}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("table", choices=["sweep", "dcc", "precision", "low"])
+    parser.add_argument("table", choices=["sweep", "dcc", "precision", "low", "boxes"])
     parser.add_argument("--seeds", type=parse_seeds, default=None)
     parser.add_argument("--frames", type=int, default=None, help="frames per seed")
-    parser.add_argument("--bw", default=None, help="budget per message (sweep, dcc): 0.5Mb")
+    parser.add_argument("--bw", default=None,
+                        help="budget per message (sweep, dcc, boxes): 0.5Mb")
     parser.add_argument("--delta-max", type=float, nargs="+", default=[0.03, 0.1, 0.25],
                         help="dcc: the duty cycles to compare")
     parser.add_argument("--out", default="runs/bench-sizing")
     parser.add_argument("--set", action="append", default=[], type=parse_override,
                         metavar="KEY.PATH=VALUE", help="a scenario setting (repeatable)")
     args = parser.parse_args()
-    defaults = {"sweep": ((100, 101), 60), "dcc": ((0,), 100), "precision": ((200, 201, 202, 203, 204), 100),
-                "low": ((100, 101), 40)}[args.table]
+    defaults = {"sweep": ((100, 101), 60), "dcc": ((0,), 100),
+                "precision": ((200, 201, 202, 203, 204), 100), "low": ((100, 101), 40),
+                "boxes": ((0,), 100)}[args.table]
     args.seeds = args.seeds or defaults[0]
     args.frames = args.frames or defaults[1]
     print(f"{args.table}: seeds {','.join(map(str, args.seeds))}, {args.frames} frames each")
-    {"sweep": sweep, "dcc": dcc, "precision": precision, "low": low}[args.table](args, dict(args.set))
+    tables = {"sweep": sweep, "dcc": dcc, "precision": precision, "low": low, "boxes": boxes}
+    tables[args.table](args, dict(args.set))
 
 
 if __name__ == "__main__":
