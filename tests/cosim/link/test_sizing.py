@@ -83,6 +83,15 @@ def test_the_share_shrinks_with_senders_heard_and_with_other_traffic():
     assert saturated.budget_bits(1, 10e6, neighbours=1) == 0
 
 
+def test_a_silent_frame_leaves_the_share_to_the_beaconed_neighbours():
+    four = fair().budget_bits(1, 10e6, neighbours=4)
+    silent = fair()
+    silent.observe(cbr=0.0, senders={})        # nobody sent: not a sign of being alone
+    assert silent.budget_bits(1, 10e6, neighbours=4) == four
+    assert silent.budget_bits(1, 10e6, neighbours=1) == fair().budget_bits(1, 10e6,
+                                                                           neighbours=1)
+
+
 def test_limeric_starts_at_its_cap_and_steps_toward_the_target_every_200_ms():
     dcc = Limeric(MEDIUM, MTU_BITS, 0.1)
     cap = dcc.budget_bits(3, 10e6, neighbours=4)
