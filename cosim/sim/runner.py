@@ -375,10 +375,15 @@ def _air_held(traffic: Traffic, stations: dict[int, int], medium) -> dict[int, f
 
 
 def _signature(traffic: Traffic) -> tuple:
-    """What decides the ego's result for one method: what was offered and what arrived."""
-    return (tuple(sorted((s, tuple(f)) for s, f in traffic.offered.items())),
-            tuple(sorted((s, tuple(f)) for s, f in traffic.arrived.items())),
-            tuple(sorted(traffic.items.items())))
+    """What decides the ego's result and the links' rows for one method: per sender, the
+    message (items, precision, fragment sizes) and every fragment's fate; the frame's
+    CBR and queues. Two variants' bytes of one message differ only in the message id,
+    which no fusion reads, so equal signatures give equal results."""
+    return (tuple(sorted((s, traffic.items.get(s), tuple(map(len, f)))
+                         for s, f in traffic.offered.items())),
+            tuple(sorted((s, o.fate.tobytes(), o.arrival_s.tobytes(), o.collided.tobytes())
+                         for s, o in traffic.fates.items())),
+            tuple(sorted(traffic.queued.items())), traffic.cbr)
 
 
 def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = None) -> None:
