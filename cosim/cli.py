@@ -165,8 +165,10 @@ def _sweep(args: argparse.Namespace) -> int:
     if args.seed is not None:
         extra += ["--seed", str(args.seed)]
     out = writable_directory(Path(args.out) if args.out else Path("runs") / f"{scenario.name}-sweep")
+    if args.scheduler and args.executor != "dask":
+        raise ConfigError("--scheduler names a Dask scheduler: give --executor dask with it")
     results = sweep(str(args.scenario), budgets, losses, out, workers=args.workers,
-                    executor=args.executor, extra=extra,
+                    executor=args.executor, scheduler=args.scheduler, extra=extra,
                     on_point=lambda p: print(f"done {p.name}", flush=True))
     table = results.pivot_table(index=["budget_bits", "loss"], columns="method", values="ap50")
     print("AP@0.5 by budget (bits) and loss:")
@@ -263,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", default="0", help="comma-separated Bernoulli loss rates")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--executor", choices=("local", "dask"), default="local")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler (tcp://host:8786) for --executor dask; "
+                   "default $DASK_SCHEDULER_ADDRESS, else a local cluster of --workers")
     p.add_argument("--frames", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--out")

@@ -69,7 +69,8 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str]) -> di
 
 
 def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: Path, *,
-          workers: int = 1, executor: str = "local", extra: Sequence[str] = (),
+          workers: int = 1, executor: str = "local", scheduler: str | None = None,
+          extra: Sequence[str] = (),
           on_point: Callable[[Point], None] | None = None) -> pd.DataFrame:
     """Run every point not yet in ``out/results.csv``; returns all rows."""
     out = writable_directory(Path(out))
@@ -83,7 +84,7 @@ def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: P
         _record(out, first, run_point(scenario, first, str(out), extra))
         if on_point:
             on_point(first)
-        with _executor(executor, workers) as pool:
+        with _executor(executor, workers, scheduler) as pool:
             futures = {pool.submit(run_point, scenario, p, str(out), list(extra)): p for p in rest}
             for future in as_completed(futures):
                 point = futures[future]
@@ -130,7 +131,12 @@ def _lock(path: Path):
 
 
 @contextmanager
-def _executor(kind: str, workers: int):
+def _executor(kind: str, workers: int, scheduler: str | None = None):
+    """A pool of ``workers`` processes; with ``dask``, a Dask cluster's executor: the one
+    at ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``), else a LocalCluster of ``workers``
+    single-threaded worker processes on 127.0.0.1. Dask logs at cosim's own level
+    (warnings, or with ``-v`` everything), so a sweep prints as much on Dask as on the
+    local pool."""
     if kind == "local":
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                                  initializer=end_with_parent, initargs=(os.getpid(),)) as pool:
@@ -140,12 +146,16 @@ def _executor(kind: str, workers: int):
         from dask.distributed import Client, LocalCluster
     except ImportError:
         raise CosimError("--executor dask needs the dask extra: pip install 'cosim[dask]'") from None
-    address = os.environ.get("DASK_SCHEDULER_ADDRESS")
+    level = max(logging.getLogger().getEffectiveLevel(), logging.INFO)
+    logging.getLogger("distributed").setLevel(level)   # the scheduler's, here, propagate
+    address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
     if address:
         with Client(address) as client:
             yield client.get_executor()
         return
+    # every server on loopback, the scheduler's HTTP routes on a free port (not 8787)
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, host="127.0.0.1") as cluster, Client(cluster) as client:
+                      host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                      silence_logs=level) as cluster, Client(cluster) as client:
         executor: Executor = client.get_executor()
         yield executor

@@ -103,3 +103,37 @@ def test_a_killed_sweep_takes_its_workers_runs_and_sockets_with_it(setup, proces
             os.kill(pid, signal.SIGKILL)
         sweep_process.kill()
         sweep_process.wait()
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_a_dask_sweep_on_two_local_workers_gives_the_local_sweeps_results(setup):
+    """The same points through a two-worker LocalCluster (127.0.0.1, in a subprocess as a
+    user runs it) and through the local pool: the same results table, and the Dask run
+    prints no more than the local one does."""
+    pytest.importorskip("dask.distributed")
+    tmp_path, extra = setup
+    outputs = {}
+    for executor in ("local", "dask"):
+        out = tmp_path / executor
+        argv = [sys.executable, "-m", "cosim.cli", "sweep", str(SCENARIO), "--bw",
+                "0.02Mb,0.1Mb", "--loss", "0,0.5", "--workers", "2", "--executor", executor,
+                "--out", str(out), *extra]
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=500,
+                              env={**os.environ, "COSIM_CACHE": str(tmp_path / "cache")})
+        assert done.returncode == 0, done.stderr
+        outputs[executor] = (done.stdout, done.stderr)
+        results = pd.read_csv(out / "results.csv")
+        assert sorted(results.point.unique()) == sorted(done_points(out)) and len(results) == 16
+    local = pd.read_csv(tmp_path / "local" / "results.csv")
+    dask = pd.read_csv(tmp_path / "dask" / "results.csv")
+    key = ["point", "method"]
+    figures = ["ap30", "ap50", "ap70", "mb_sent_per_message", "loss_share"]
+    pd.testing.assert_frame_equal(local.sort_values(key)[key + figures].reset_index(drop=True),
+                                  dask.sort_values(key)[key + figures].reset_index(drop=True))
+    assert outputs["dask"][1].strip() == outputs["local"][1].strip() == ""   # no log lines
+    lines = lambda text: sorted(line for line in text.splitlines()  # noqa: E731
+                                if line.startswith("done "))
+    assert lines(outputs["dask"][0]) == lines(outputs["local"][0])
