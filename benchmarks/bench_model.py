@@ -2,8 +2,11 @@
 
 Prints a table of ms per frame (median of the repeats) beside parameter counts and
 FLOPs counted by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions,
-attention; element-wise work is not counted). The clouds are LiDAR-like: most points
-on the ground, denser near the sensor, the rest on car-sized boxes.
+attention; element-wise work is not counted), and the GFLOP/s each reaches against
+the machine's own peak, measured first: a 2048^3 matmul and a 3x3 64->64 convolution
+over 5 x 128 x 128, in fp32 and bf16, with the instruction set oneDNN dispatches to.
+The clouds are LiDAR-like: most points on the ground, denser near the sensor, the rest
+on car-sized boxes.
 
     .venv/bin/python benchmarks/bench_model.py [--presets cpu paper] [--threads 2]
 """
@@ -56,6 +59,24 @@ def gflops(fn: Callable[[], object]) -> float:
     with torch.enable_grad(), counter:
         fn()
     return counter.get_total_flops() / 1e9
+
+
+def peaks(repeats: int = 5) -> dict[str, float]:
+    """GFLOP/s of a 2048^3 matmul and a 3x3 conv (64 -> 64 channels, 5 x 128 x 128) in
+    fp32 and bf16 on this machine, with the current torch threads."""
+    n = 2048
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    x, w = torch.randn(5, 64, 128, 128), torch.randn(64, 64, 3, 3)
+    conv_flop = 2 * 5 * 64 * 64 * 9 * 128 * 128
+    out = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        name = "fp32" if dtype == torch.float32 else "bf16"
+        ad, bd, xd, wd = a.to(dtype), b.to(dtype), x.to(dtype), w.to(dtype)
+        ms, _ = timed_ms(lambda: ad @ bd, repeats)
+        out[f"matmul {name}"] = 2 * n ** 3 / ms / 1e6
+        ms, _ = timed_ms(lambda: torch.nn.functional.conv2d(xd, wd, padding=1), repeats)
+        out[f"conv3x3 {name}"] = conv_flop / ms / 1e6
+    return out
 
 
 def params_m(module: torch.nn.Module) -> float:
@@ -121,10 +142,22 @@ def main(argv: list[str] | None = None) -> int:
             repeats = args.repeats if name != "paper" else max(2, args.repeats // 2)
             rows += [(threads, *r) for r in
                      bench(name, args.agents, args.points, args.k, repeats, args.train and name != "paper")]
-    print(f"torch {torch.__version__}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print(f"{'thr':>3} {'preset':<7} {'what':<44} {'params M':>9} {'GFLOP':>8} {'min ms':>9} {'median':>9}")
+    print(f"torch {torch.__version__}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
+          f"oneDNN dispatches to {torch.backends.cpu.get_cpu_capability()}")
+    peak = {}
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        peak[threads] = peaks()
+        print(f"peak with {threads} threads, GFLOP/s: " + ", ".join(
+            f"{k} {v:.0f}" for k, v in peak[threads].items()))
+    print(f"{'thr':>3} {'preset':<7} {'what':<44} {'params M':>9} {'GFLOP':>8} {'min ms':>9} {'median':>9}"
+          f" {'GFLOP/s':>8} {'of fp32 / bf16 matmul':>22}")
     for threads, name, what, p, f, lo, med in rows:
-        print(f"{threads:>3} {name:<7} {what:<44} {p:>9.2f} {f:>8.2f} {lo:>9.1f} {med:>9.1f}")
+        rate = f / lo * 1e3
+        share = (f"{rate / peak[threads]['matmul fp32']:.0%} / "
+                 f"{rate / peak[threads]['matmul bf16']:.0%}")
+        print(f"{threads:>3} {name:<7} {what:<44} {p:>9.2f} {f:>8.2f} {lo:>9.1f} {med:>9.1f}"
+              f" {rate:>8.1f} {share:>22}")
     for name in args.presets:
         c = PRESETS[name]()
         print(f"{name}: grid {c.grid_size}x{c.grid_size} ({c.pillar_m} m), tokens {c.token_grid_size}^2, "

@@ -5,7 +5,9 @@ Zenoh does not survive fork), on a local process pool or a Dask cluster. A point
 summary rows are appended to ``results.csv`` atomically (rewrite + rename under a
 lock) as soon as it finishes, so a killed sweep loses no finished point and a rerun
 skips them. Points after the first reuse the perception cache: only codec, channel,
-transport and fusion run again.
+transport and fusion run again. Points that run at once on this machine split its
+cores between them (``OMP_NUM_THREADS``: the cores over ``--workers``), so they do not
+oversubscribe it; a remote cluster's workers keep their machines' own setting.
 
 A sweep's processes end with it, however it ends: each pool worker and each point's
 ``cosim run`` asks Linux for a signal when its parent dies (``PR_SET_PDEATHSIG``), the
@@ -52,8 +54,11 @@ def grid(budgets: Sequence[str], losses: Sequence[float]) -> list[Point]:
     return [Point(b, l) for b, l in itertools.product(budgets, losses)]
 
 
-def run_point(scenario: str, point: Point, out: str, extra: Sequence[str]) -> dict:
-    """One sweep point in a fresh interpreter; returns its summary (raises on failure)."""
+def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
+              threads: int | None = None) -> dict:
+    """One sweep point in a fresh interpreter; returns its summary (raises on failure).
+    ``threads``: the point's torch threads (``OMP_NUM_THREADS``); None leaves the
+    machine's setting."""
     directory = Path(out) / "points" / point.name
     argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
             "--loss", str(point.loss), "--out", str(directory), "--quiet", "--no-ladder",
@@ -61,6 +66,8 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str]) -> di
     # The child arms its own parent-death signal (``cosim`` reads the variable at start):
     # after exec, not in a preexec_fn, which is unsafe in a process with threads.
     env = {**os.environ, END_WITH_PARENT_ENV: str(os.getpid())}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     done = subprocess.run(argv, capture_output=True, text=True, env=env)
     if done.returncode != 0:
         lines = (done.stderr or done.stdout).strip().splitlines()
@@ -84,8 +91,12 @@ def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: P
         _record(out, first, run_point(scenario, first, str(out), extra))
         if on_point:
             on_point(first)
+        # Points on this machine share its cores; a cluster's workers keep their own setting.
+        remote = executor == "dask" and bool(scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS"))
+        threads = None if remote else max(1, (os.cpu_count() or 1) // workers)
         with _executor(executor, workers, scheduler) as pool:
-            futures = {pool.submit(run_point, scenario, p, str(out), list(extra)): p for p in rest}
+            futures = {pool.submit(run_point, scenario, p, str(out), list(extra), threads): p
+                       for p in rest}
             for future in as_completed(futures):
                 point = futures[future]
                 _record(out, point, future.result())
