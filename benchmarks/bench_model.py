@@ -61,6 +61,19 @@ def gflops(fn: Callable[[], object]) -> float:
     return counter.get_total_flops() / 1e9
 
 
+def matrix_flags() -> str:
+    """The CPU's matrix and low-precision extensions as Linux lists them (AMX tiles,
+    AVX-512 BF16 and VNNI): what bf16 can be fast on."""
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return "unknown (no /proc/cpuinfo)"
+    flags = sorted({f for line in text.splitlines() if line.startswith("flags")
+                    for f in line.split(":", 1)[1].split()
+                    if f.startswith(("amx", "avx512_bf16", "avx512_vnni", "avx_vnni"))})
+    return ", ".join(flags) or "none (no AMX, no AVX-512 BF16 or VNNI)"
+
+
 def peaks(repeats: int = 5) -> dict[str, float]:
     """GFLOP/s of a 2048^3 matmul and a 3x3 conv (64 -> 64 channels, 5 x 128 x 128) in
     fp32 and bf16 on this machine, with the current torch threads."""
@@ -143,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
             rows += [(threads, *r) for r in
                      bench(name, args.agents, args.points, args.k, repeats, args.train and name != "paper")]
     print(f"torch {torch.__version__}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
-          f"oneDNN dispatches to {torch.backends.cpu.get_cpu_capability()}")
+          f"oneDNN dispatches to {torch.backends.cpu.get_cpu_capability()}; "
+          f"matrix extensions: {matrix_flags()}")
     peak = {}
     for threads in args.threads:
         torch.set_num_threads(threads)

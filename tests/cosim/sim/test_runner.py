@@ -318,8 +318,9 @@ def test_fair_share_sizing_fits_the_air_and_every_new_option_is_deterministic(mo
                                                                               tmp_path):
     """3 Mbps and a 40 ms deadline, where the tiny model's messages (4 fragments each)
     from four CAVs cannot all land: fixed sizing sends all and much of it is late; the
-    fair share sends what the air carries. With background beacons, fair sharing and
-    the ladder on, one seed still gives identical tables."""
+    fair share sends what the air carries. With background beacons, fair sharing, the
+    ladder, the carried queue, every CAV on the air and the mixed message on, one seed
+    still gives identical tables."""
     channel = {"channel.medium.rate": "3Mbps", "channel.deadline": "40ms",
                "channel.loss.model": "physical"}
     fixed = _run(model, tmp_path / "fixed", overrides=channel, budget_bits=1e6)
@@ -330,7 +331,8 @@ def test_fair_share_sizing_fits_the_air_and_every_new_option_is_deterministic(mo
     assert a["mb_sent_per_message"] < f["mb_sent_per_message"]
     assert (fair.links.bits_sent <= 1e6).all()
     everything = {**adaptive, "channel.background.enabled": True, "run.ladder": [0.5, 1.0],
-                  "channel.queue.policy": "carry", "agents.max_senders": 15}
+                  "channel.queue.policy": "carry", "agents.max_senders": 15,
+                  "channel.codec.box_tail": "all"}
     one = _run(model, tmp_path / "one", overrides=everything, budget_bits=1e6)
     two = _run(model, tmp_path / "two", overrides=everything, budget_bits=1e6)
     for name in ("frames.csv", "links.csv"):
