@@ -4,10 +4,10 @@ carry as far as the sender can know it (``channel.sizing``).
 * ``fixed``: the budget; the largest message that fits it.
 * ``fair_share``: the sender's share of the air before the deadline. It counts the
   cooperative-perception senders it heard in the previous frame (itself included; in
-  the first frame or after a silent one, the neighbours its beacons announced), takes the previous frame's
-  busy ratio less the messages it heard as the other traffic, and splits what is left
-  of the air between the senders, with ``utilisation`` for what contention costs.
-  Never above the budget.
+  the first frame or after a silent one, the neighbours its beacons announced), takes
+  the previous frame's busy ratio less the messages it heard as the other traffic, and
+  splits what is left of the air between the senders, with ``utilisation`` for what
+  contention costs. Never above the budget.
 * ``dcc``: ETSI TS 102 687 v1.2.1 adaptive decentralised congestion control (LIMERIC):
   each station's duty cycle ``delta`` moves toward a target CBR every
   ``update_period``; a message holds the air at most ``delta`` of each frame. The

@@ -134,7 +134,9 @@ class CoCMTFusion:
         k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
         fit = dict(precisions=self.codec.precisions, kind=self.codec.query_kind, width=width,
                    layout=self.layout, mtu_bytes=self.codec.mtu_bytes)
+        ranks = None
         if self.codec.box_tail != "none":
+            # the rank of the query that covers each detection; "all": none does
             ranks = (cover_rank(agent, k_max) if self.codec.box_tail == "uncovered"
                      else np.full(len(agent.boxes), k_max))
             k, precision, tail, bits = wire.fit_mixed(budget_bits, k_max, ranks, **fit)
@@ -152,9 +154,8 @@ class CoCMTFusion:
                                        boxes, agent.scores[:k], precision)
             fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
                                        layout=self.layout, message_id=message_id)
-        if tail:
-            order = (uncovered(agent, k) if self.codec.box_tail == "uncovered"
-                     else np.arange(len(agent.boxes)))[:tail]
+        if tail:        # the detections the k queries leave out, best-scored first
+            order = np.flatnonzero(ranks >= k)[:tail]
             packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
                                      agent.boxes[order].astype(np.float32),
                                      agent.box_scores[order].astype(np.float32))
@@ -206,11 +207,6 @@ def cover_rank(agent: AgentPerception, k_max: int) -> np.ndarray:
     gap = np.linalg.norm(agent.boxes[:, None, :2] - centres[None, :, :], axis=2)
     near = gap < COVER_M
     return np.where(near.any(axis=1), near.argmax(axis=1), k_max)
-
-
-def uncovered(agent: AgentPerception, k: int) -> np.ndarray:
-    """Indices of the detections none of the top k queries covers, best-scored first."""
-    return np.flatnonzero(cover_rank(agent, len(agent.codes)) >= k)
 
 
 def boxes_left(tail: wire.BoxPacket, queries: list[wire.QueryPacket],
