@@ -203,10 +203,15 @@ def cover_rank(agent: AgentPerception, k_max: int) -> np.ndarray:
     does): a message of k queries covers the detections ranked below k."""
     if len(agent.boxes) == 0:
         return np.zeros(0, np.int64)
-    centres = codes_to_boxes(torch.from_numpy(agent.codes[:k_max])).numpy()[:, :2]
-    gap = np.linalg.norm(agent.boxes[:, None, :2] - centres[None, :, :], axis=2)
-    near = gap < COVER_M
+    centres = codes_to_boxes(torch.from_numpy(agent.codes[:k_max])).numpy()
+    near = covers(agent.boxes, centres)
     return np.where(near.any(axis=1), near.argmax(axis=1), k_max)
+
+
+def covers(boxes: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(n, m) True where query box or centre j (``queries`` (m, >= 2)) lies within
+    ``COVER_M`` of detection i (``boxes`` (n, >= 2)), in the BEV of one frame."""
+    return np.linalg.norm(boxes[:, None, :2] - queries[None, :, :2], axis=2) < COVER_M
 
 
 def boxes_left(tail: wire.BoxPacket, queries: list[wire.QueryPacket],
@@ -215,9 +220,8 @@ def boxes_left(tail: wire.BoxPacket, queries: list[wire.QueryPacket],
     both in the sender's frame), for the ego to fuse as late fusion does."""
     boxes, scores = tail.boxes.astype(np.float64), tail.scores.astype(np.float64)
     if queries and len(boxes):
-        centres = np.concatenate([q.boxes[:, :2] for q in queries]).astype(np.float64)
-        gap = np.linalg.norm(boxes[:, None, :2] - centres[None], axis=2)
-        keep = (gap >= COVER_M).all(axis=1)
+        keep = ~covers(boxes, np.concatenate([q.boxes for q in queries]).astype(np.float64)
+                       ).any(axis=1)
         boxes, scores = boxes[keep], scores[keep]
     return AgentDetections(boxes, scores, relative_pose(tail.pose, ego_pose))
 

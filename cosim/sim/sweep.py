@@ -91,8 +91,10 @@ def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: P
         _record(out, first, run_point(scenario, first, str(out), extra))
         if on_point:
             on_point(first)
+        if executor == "dask":
+            scheduler = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
         # Points on this machine share its cores; a cluster's workers keep their own setting.
-        remote = executor == "dask" and bool(scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS"))
+        remote = executor == "dask" and bool(scheduler)
         threads = None if remote else max(1, (os.cpu_count() or 1) // workers)
         with _executor(executor, workers, scheduler) as pool:
             futures = {pool.submit(run_point, scenario, p, str(out), list(extra), threads): p
@@ -144,7 +146,7 @@ def _lock(path: Path):
 @contextmanager
 def _executor(kind: str, workers: int, scheduler: str | None = None):
     """A pool of ``workers`` processes; with ``dask``, a Dask cluster's executor: the one
-    at ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``), else a LocalCluster of ``workers``
+    at ``scheduler``, else a LocalCluster of ``workers``
     single-threaded worker processes on 127.0.0.1. Dask logs at cosim's own level
     (warnings, or with ``-v`` everything), so a sweep prints as much on Dask as on the
     local pool."""
@@ -159,9 +161,8 @@ def _executor(kind: str, workers: int, scheduler: str | None = None):
         raise CosimError("--executor dask needs the dask extra: pip install 'cosim[dask]'") from None
     level = max(logging.getLogger().getEffectiveLevel(), logging.INFO)
     logging.getLogger("distributed").setLevel(level)   # the scheduler's, here, propagate
-    address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
-    if address:
-        with Client(address) as client:
+    if scheduler:
+        with Client(scheduler) as client:
             yield client.get_executor()
         return
     # every server on loopback, the scheduler's HTTP routes on a free port (not 8787)

@@ -112,7 +112,6 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
     return best if best is not None else (0, precisions[0], 0)
 
 
-
 def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
               precisions: tuple[Precision, ...] = ("fp32",), kind: Kind = "query",
               width: int = 256, layout: Layout = "per_fragment",
@@ -123,9 +122,8 @@ def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
     ``cover_rank`` (n,) holds, for each of the sender's detections, the rank of the
     first query that covers it (k_max or more where none does, or where every
     detection travels as a box): a message of k queries sends as boxes the detections
-    with ``cover_rank >= k``. Each precision gets the largest
-    k whose queries and boxes together fit; the precision is chosen as :func:`fit_k`
-    chooses. When no k leaves room for every box, the message is boxes alone, the
+    with ``cover_rank >= k``. Each precision gets the largest k whose queries and boxes
+    together fit; the precision is chosen as :func:`fit_k` chooses. When no k leaves room for every box, the message is boxes alone, the
     best-scored that fit. Returns (k, precision, boxes, bits).
     """
     rank = np.sort(np.asarray(cover_rank, dtype=np.int64))
@@ -160,6 +158,7 @@ def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
     # not every box fits: as many of the best-scored detections as do, boxes alone
     n, _, bits = fit_k(budget_bits, len(rank), kind="box", layout=layout, mtu_bytes=mtu_bytes)
     return 0, precisions[0], n, bits
+
 
 def check_codec(codec: CodecConfig, *, width: int = 256, path: str = "channel.codec") -> None:
     """Raise ConfigError (naming ``path``.mtu_bytes) when the per-fragment layout's MTU
