@@ -3,14 +3,15 @@
 For every frame: T(agent -> ego) from the poses, centres moved into the ego frame
 (the ego's own stay as predicted), CAV queries aligned by MLN (ego untouched), each
 agent's queries zero-padded to N slots with a validity flag and the agents padded to L,
-then the EQFormer and its co-heads over the L * N sequence. Messages may hold any number
-of queries from 0 to N; padding is ordinary data, so no case is special.
+then the EQFormer and its co-heads over the sequence of every agent's slots.
+Messages may hold any number of queries from 0 to N; padding is ordinary data, so no
+case is special.
 
-While the validity mask is on, padded slots can neither see nor be seen, so the padding
-is trimmed to what the batch needs (the most agents and the largest message in it): the
-real slots' outputs are the same, and a frame with two CAVs at k = 10 costs a fraction
-of the full 5 x 64. With the validity mask off (the paper's no-mask ablation) padding
-takes part in attention, so the sequence is always padded to the full L x N.
+While the validity mask is on, padded slots can neither see nor be seen, so a frame's
+sequence is its messages end to end, as long as they are (frames of a batch padded to
+the longest): a frame with the ego's 120 queries and four CAVs at k = 16 is 184 slots,
+not 5 x 120. With the validity mask off (the paper's no-mask ablation) padding takes
+part in attention, so every agent's block is padded to N and the frame to L agents.
 
 With ``cohead_residual`` the co-heads refine each query's own box and score instead of
 predicting them afresh. The prior of a slot is what its sender reported: the box and
@@ -42,15 +43,17 @@ from cocmt.mln import MotionLayerNorm
 
 @dataclass(frozen=True)
 class FusedBatch:
-    """B frames packed (L agents, N slots each): ``queries`` (B, L, N, D) as received, ``centres`` (B, L, N, 3, ego frame),
-    ``scores`` (B, L, N), ``valid`` (B, L, N), ``transforms`` (B, L, 4, 4) agent -> ego; with
-    residual co-heads the priors ``prior_codes`` (B, L, N, 8, ego frame) and ``prior_logits``
-    (B, L, N, C), detached."""
+    """B frames packed as S slots each: ``queries`` (B, S, D) as received, ``centres``
+    (B, S, 3, ego frame), ``scores`` (B, S), ``valid`` (B, S), ``agent`` (B, S) the message
+    each slot came from (0 = the ego; padding's is arbitrary), ``transforms`` (B, L, 4, 4)
+    agent -> ego; with residual co-heads the priors ``prior_codes`` (B, S, 8, ego frame)
+    and ``prior_logits`` (B, S, C), detached."""
 
     queries: Tensor
     centres: Tensor
     scores: Tensor
     valid: Tensor
+    agent: Tensor
     transforms: Tensor
     prior_codes: Tensor | None = None
     prior_logits: Tensor | None = None
@@ -58,7 +61,7 @@ class FusedBatch:
 
 @dataclass(frozen=True)
 class FusionOutput:
-    """EQFormer predictions over S = L * N slots per frame (L, N trimmed to the batch's need).
+    """EQFormer predictions over the S slots of each frame (see :class:`FusedBatch`).
 
     ``layer_codes`` (layers, B, S, 8) and ``layer_logits`` (layers, B, S, C) feed the
     losses; ``valid`` (B, S) marks real slots; ``scores`` (B, S) are the last layer's
@@ -87,16 +90,16 @@ class CooperativeFusion(nn.Module):
         self.prior = prior  # registered last: a model without one draws the same weights
 
     @torch.no_grad()
-    def _prior(self, m: QueryMessage, transform: Tensor, centres: Tensor) -> tuple[Tensor, Tensor]:
+    def _prior(self, m: QueryMessage, transform: Tensor, centres: Tensor, codes: Tensor,
+               logits: Tensor) -> tuple[Tensor, Tensor]:
         """Message ``m``'s boxes and logits as its sender reported them -> (k, 8) codes in the
         ego frame (``centres`` already moved there) and (k, C) logits whose best class is
-        the sent score."""
-        codes, logits = self.prior(m.queries[None], torch.full_like(centres, 0.5)[None])
-        codes = codes[0] if m.codes is None else m.codes.detach()
+        the sent score. ``codes`` and ``logits`` are the prior head's on ``m.queries``."""
+        codes = codes if m.codes is None else m.codes.detach()
         sin, cos = codes[:, 6], codes[:, 7]
         h_sin, h_cos = transform[1, 0], transform[0, 0]  # the heading T adds (rotation about z)
         rotated = torch.stack([sin * h_cos + cos * h_sin, cos * h_cos - sin * h_sin], dim=-1)
-        logits = logits[0] + (inverse_sigmoid(m.scores.detach()) - logits[0].amax(-1))[:, None]
+        logits = logits + (inverse_sigmoid(m.scores.detach()) - logits.amax(-1))[:, None]
         return torch.cat([centres, codes[:, 3:6], rotated], dim=-1), logits
 
     def pack(self, frames: Sequence[Sequence[QueryMessage]]) -> FusedBatch:
@@ -109,79 +112,75 @@ class CooperativeFusion(nn.Module):
             for m in frame:
                 if m.k > self.slots:
                     raise ValueError(f"message of agent {m.agent_id!r} holds {m.k} queries > {self.slots} slots")
-        l, n = self.max_agents, self.slots
-        if self.trim_padding:
-            l = max(len(frame) for frame in frames)
-            n = max(1, max(m.k for frame in frames for m in frame))
-        queries, centres, scores, valid, transforms = [], [], [], [], []
-        priors, prior_logits = [], []  # with residual co-heads
+        full = not self.trim_padding
+        l = self.max_agents if full else max(len(frame) for frame in frames)
         residual, num_logits = self.prior is not None, self.eqformer.heads[0].cls[-1].out_features
+        packed, transforms = [], []
         for frame in frames:
+            device = frame[0].queries.device
             ego_pose = frame[0].pose_matrix()
+            if residual:  # the prior head once over the frame's queries
+                codes, logits = self.prior(*(torch.cat(t)[None] for t in zip(
+                    *((m.queries, torch.full_like(m.centres, 0.5)) for m in frame))))
+                codes, logits = codes[0].split([m.k for m in frame]), logits[0].split([m.k for m in frame])
+            columns: list[list[Tensor]] = [[] for _ in range(7 if residual else 5)]
             for slot in range(l):
+                width = self.slots if full else 0
                 if slot < len(frame):
                     m = frame[slot]
                     t = torch.as_tensor(np.eye(4) if slot == 0 else relative_pose(m.pose_matrix(), ego_pose),
-                                        dtype=torch.float32, device=m.queries.device)
+                                        dtype=torch.float32, device=device)
                     c = m.centres @ t[:3, :3].T + t[:3, 3]  # (k, 3) ego frame; the ego's own unchanged
-                    pad = n - m.k
-                    queries.append(F.pad(m.queries, (0, 0, 0, pad)))
-                    centres.append(F.pad(c, (0, 0, 0, pad)))
-                    scores.append(F.pad(m.scores, (0, pad)))
-                    valid.append(torch.arange(n, device=m.queries.device) < m.k)
+                    width = max(width, m.k)
+                    blocks = [m.queries, c, m.scores, torch.ones(m.k, dtype=torch.bool, device=device)]
                     if residual:
-                        codes, prior = self._prior(m, t, c.detach())
-                        priors.append(F.pad(codes, (0, 0, 0, pad)))
-                        prior_logits.append(F.pad(prior, (0, 0, 0, pad)))
+                        blocks += self._prior(m, t, c.detach(), codes[slot], logits[slot])
                 else:
-                    device = frame[0].queries.device
                     t = torch.eye(4, device=device)
-                    queries.append(torch.zeros(n, self.width, device=device))
-                    centres.append(torch.zeros(n, 3, device=device))
-                    scores.append(torch.zeros(n, device=device))
-                    valid.append(torch.zeros(n, dtype=torch.bool, device=device))
+                    blocks = [frame[0].queries[:0], frame[0].centres[:0], frame[0].scores[:0],
+                              torch.zeros(0, dtype=torch.bool, device=device)]
                     if residual:
-                        priors.append(torch.zeros(n, 8, device=device))
-                        prior_logits.append(torch.zeros(n, num_logits, device=device))
+                        blocks += [torch.zeros(0, 8, device=device), torch.zeros(0, num_logits, device=device)]
+                blocks.insert(4, torch.full((len(blocks[0]),), slot, dtype=torch.long, device=device))
+                for column, block in zip(columns, blocks):
+                    column.append(_padded(block, width))
                 transforms.append(t)
-        b = len(frames)
-        return FusedBatch(queries=torch.stack(queries).view(b, l, n, self.width),  # (B, L, N, D)
-                          centres=torch.stack(centres).view(b, l, n, 3),
-                          scores=torch.stack(scores).view(b, l, n),
-                          valid=torch.stack(valid).view(b, l, n),
-                          transforms=torch.stack(transforms).view(b, l, 4, 4),
-                          prior_codes=torch.stack(priors).view(b, l, n, 8) if residual else None,
-                          prior_logits=(torch.stack(prior_logits).view(b, l, n, num_logits)
-                                        if residual else None))
+            packed.append([torch.cat(column) for column in columns])
+        s = max(1, max(len(columns[0]) for columns in packed))  # frames padded to the longest
+        stacked = [torch.stack([_padded(columns[i], s) for columns in packed]) for i in range(len(packed[0]))]
+        return FusedBatch(*stacked[:5], transforms=torch.stack(transforms).view(len(frames), l, 4, 4),
+                          prior_codes=stacked[5] if residual else None,
+                          prior_logits=stacked[6] if residual else None)
 
     def forward(self, frames: Sequence[Sequence[QueryMessage]]) -> FusionOutput:
         """B frames, each a list of 1..L messages with the ego's own first."""
         return self.forward_packed(self.pack(frames))
 
     def forward_packed(self, batch: FusedBatch) -> FusionOutput:
-        b, l, n, d = batch.queries.shape
-        aligned = self.mln(batch.queries[:, 1:], batch.transforms[:, 1:])  # (B, L-1, N, D)
-        x = torch.cat([batch.queries[:, :1], aligned], dim=1)  # (B, L, N, D), ego untouched
+        aligned = self.mln(batch.queries, batch.transforms, batch.agent)  # (B, S, D)
+        x = torch.where((batch.agent == 0)[..., None], batch.queries, aligned)  # the ego untouched
         valid, centres, scores, prior_codes, prior_logits = _finite_slots(batch, x)
         x = torch.where(valid[..., None], x, 0.0)  # padding stays zero after MLN's shift
-        reference = normalise_centres(centres, **self.range_kwargs)  # (B, L, N, 3) in [0, 1]
+        reference = normalise_centres(centres, **self.range_kwargs)  # (B, S, 3) in [0, 1]
         prior = {}
         if prior_codes is not None:
-            prior = dict(prior_codes=prior_codes.reshape(b, l * n, -1),
-                         prior_logits=prior_logits.reshape(b, l * n, -1))
-        out: EQFormerOutput = self.eqformer(
-            x.reshape(b, l * n, d), reference.reshape(b, l * n, 3), valid.reshape(b, l * n),
-            centres.reshape(b, l * n, 3), scores.reshape(b, l * n), **prior)  # S = L * N
+            prior = dict(prior_codes=prior_codes, prior_logits=prior_logits)
+        out: EQFormerOutput = self.eqformer(x, reference, valid, centres, scores, **prior)
         # A slot whose sent centre lies outside the ego's range has its reference clamped
         # to the range's edge, where its box would land: it takes part in attention but
         # scores 0. Measured on validation (100 frames, k = 50, the weights before residual
         # co-heads), keeping those edge boxes held CoCMT AP@0.3 at 0.897 against 0.923.
         inside = (centres[..., :2].abs() <= self.range_kwargs["range_xy_m"]).all(-1)
-        valid = valid.reshape(b, l * n)
-        scores = foreground_scores(out.layer_logits[-1], self.classification) * valid
-        scores = scores * inside.reshape(b, l * n)
+        scores = foreground_scores(out.layer_logits[-1], self.classification) * valid * inside
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
                             scores=scores, blocked=out.blocked)
+
+
+def _padded(t: Tensor, length: int) -> Tensor:
+    """``t`` (n, ...) with zero (False) rows appended up to ``length``."""
+    if len(t) >= length:
+        return t
+    return torch.cat([t, t.new_zeros((length - len(t),) + t.shape[1:])])
 
 
 def _finite_slots(batch: FusedBatch, x: Tensor
@@ -193,7 +192,7 @@ def _finite_slots(batch: FusedBatch, x: Tensor
     ego frame; one NaN slot would then turn every slot NaN through attention, where a
     blocked key still multiplies its value by a zero weight. Such a slot is dropped
     here, before attention, so only that sender's own slots are lost. ``x`` is the
-    (B, L, N, D) aligned queries; returns valid (B, L, N), centres, scores and the priors
+    (B, S, D) aligned queries; returns valid (B, S), centres, scores and the priors
     with the dropped slots zeroed.
     """
     finite = (torch.isfinite(x).all(-1) & torch.isfinite(batch.centres).all(-1)

@@ -41,9 +41,19 @@ class MotionLayerNorm(nn.Module):
             self.beta.weight.zero_()
             self.beta.bias.zero_()
 
-    def forward(self, queries: Tensor, transform: Tensor) -> Tensor:
-        assert queries.shape[-1] == self.width and queries.shape[:-2] == transform.shape[:-2], \
-            (queries.shape, transform.shape)
+    def forward(self, queries: Tensor, transform: Tensor, agent: Tensor | None = None) -> Tensor:
+        """Without ``agent``: queries (..., Q, D) of the agents with transforms (..., 4, 4).
+        With it: queries (B, S, D) from the agents ``agent`` (B, S) of transforms (B, L, 4, 4)."""
         h = self.encode(pose_encoding(transform, self.frequencies))  # (..., D)
+        gamma, beta = self.gamma(h), self.beta(h)
+        if agent is None:
+            assert queries.shape[-1] == self.width and queries.shape[:-2] == transform.shape[:-2], \
+                (queries.shape, transform.shape)
+            gamma, beta = gamma[..., None, :], beta[..., None, :]
+        else:
+            assert queries.shape[:2] == agent.shape and transform.shape[0] == queries.shape[0], \
+                (queries.shape, agent.shape, transform.shape)
+            index = agent[..., None].expand(-1, -1, self.width)  # (B, S, D)
+            gamma, beta = torch.gather(gamma, 1, index), torch.gather(beta, 1, index)
         normed = F.layer_norm(queries, (self.width,))  # no affine: gamma/beta come from the pose
-        return self.gamma(h)[..., None, :] * normed + self.beta(h)[..., None, :]
+        return gamma * normed + beta

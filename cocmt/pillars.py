@@ -107,8 +107,8 @@ class PillarEncoder(nn.Module):
         With BN folded into the linear layer, W f = W_p xyz + w_i i - W_m mean - W_c centre,
         and the last two terms are constant within a pillar. Since ReLU and adding a
         per-pillar constant are monotonic, max_i relu(a_i + c) = relu(max_i a_i + c): only a
-        4 -> C product is computed per point, and the pillar terms once per cell. An empty
-        cell's max is -inf, so its ReLU is 0 as in the textbook path.
+        4 -> C product is computed per point, and the pillar terms once per occupied cell. An empty
+        cell holds no point: it is 0, as in the textbook path.
         """
         n = self.norm
         scale = n.weight / torch.sqrt(n.running_var + n.eps)  # (C,)
@@ -116,9 +116,16 @@ class PillarEncoder(nn.Module):
         bias = n.bias - n.running_mean * scale
         w_point = torch.cat([w[:, 0:3] + w[:, 4:7] + w[:, 7:10], w[:, 3:4]], dim=1)  # (C, 4)
         point_term = points @ w_point.T  # (M, C)
-        index = cell[:, None].expand(-1, self.channels)  # (M, C) view, no copy
-        best = point_term.new_full((len(mean), self.channels), float("-inf"))
-        best = best.scatter_reduce_(0, index, point_term, "amax")  # (B*H*W, C)
-        centres = self._cell_centres(points.dtype).repeat(batch_size, 1)  # (B*H*W, 3)
-        cell_term = bias - mean @ w[:, 4:7].T - centres @ w[:, 7:10].T  # (B*H*W, C)
-        return self._to_grid(torch.relu_(best.add_(cell_term)), batch_size)
+        # Only the pillars that hold points are computed; the rest of the grid stays 0.
+        occupied = torch.zeros(len(mean), dtype=torch.bool).index_fill_(0, cell, True)
+        pillars = occupied.nonzero()[:, 0]  # (N,) grid cells with points
+        compact = torch.zeros(len(mean), dtype=torch.long)
+        compact[pillars] = torch.arange(len(pillars))
+        index = compact[cell][:, None].expand(-1, self.channels)  # (M, C) view, no copy
+        best = point_term.new_full((len(pillars), self.channels), float("-inf"))
+        best = best.scatter_reduce_(0, index, point_term, "amax")  # (N, C)
+        centres = self._cell_centres(points.dtype).repeat(batch_size, 1)[pillars]  # (N, 3)
+        cell_term = bias - mean[pillars] @ w[:, 4:7].T - centres @ w[:, 7:10].T  # (N, C)
+        bev = point_term.new_zeros(len(mean), self.channels)
+        bev[pillars] = torch.relu_(best.add_(cell_term))
+        return self._to_grid(bev, batch_size)

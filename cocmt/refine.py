@@ -106,87 +106,121 @@ class PointRefiner(nn.Module):
 
     @torch.no_grad()
     def gather(self, codes: Tensor, points: Tensor, batch_index: Tensor) -> tuple[Tensor, Tensor]:
-        """Up to M points per box: features (B, Q, M, 6) and (B, Q, M) True where a point was found."""
+        """Up to M points per box: features (B, Q, M, 6) and (B, Q, M) True where a point was found.
+
+        Every box of every cloud at once, on a flat list of (box, point) candidates
+        (:func:`_candidates`); a box's slots hold its picks in ascending hash order.
+        """
         b, q, _ = codes.shape
         m = self.points
-        boxes = codes_to_boxes(codes)  # (B, Q, 7)
-        feats = codes.new_zeros(b, q, m, POINT_FEATURES)
-        found = torch.zeros(b, q, m, dtype=torch.bool, device=codes.device)
-        for i in range(b):
-            cloud_index = (batch_index == i).nonzero()[:, 0]  # (P,) rows of this cloud in ``points``
-            if len(cloud_index) == 0:
-                continue
-            box = boxes[i]  # (Q, 7)
-            cloud = points[cloud_index]  # (P, 4)
-            candidate, in_window = _candidates(cloud[:, :2], box, self.margin_m)  # (Q, L)
-            if candidate.shape[1] == 0:
-                continue
-            near = cloud[candidate]  # (Q, L, 4)
-            offset = near[..., :3] - box[:, None, :3]  # (Q, L, 3) sensor axes
-            cos, sin = box[:, 6:7].cos(), box[:, 6:7].sin()  # (Q, 1)
-            along = offset[..., 0] * cos + offset[..., 1] * sin  # (Q, L) box frame
-            across = -offset[..., 0] * sin + offset[..., 1] * cos
-            half = box[:, None, 3:6] / 2  # (Q, 1, 3)
-            # The box grown by the margin in length, width and upwards; downwards it stops
-            # above the ground its wheels stand on, whose points say nothing of its size.
-            inside = (in_window & (along.abs() <= half[..., 0] + self.margin_m)
-                      & (across.abs() <= half[..., 1] + self.margin_m)
-                      & (offset[..., 2] >= self.ground_clearance_m - half[..., 2])
-                      & (offset[..., 2] <= half[..., 2] + self.margin_m))  # (Q, L)
-            key = torch.where(inside, (candidate * _HASH) % (2 ** 32), 2 ** 32)  # (Q, L), outside last
-            k = min(m, candidate.shape[1])
-            picked = key.topk(k, dim=1, largest=False).indices  # (Q, k) columns of L
-            take = lambda t: torch.gather(t, 1, picked)  # noqa: E731 - (Q, L) -> (Q, k)
-            feats[i, :, :k] = torch.stack([take(offset[..., 0]), take(offset[..., 1]), take(offset[..., 2]),
-                                           take(along), take(across), take(near[..., 3])], dim=-1)
-            found[i, :, :k] = take(inside)
-        return feats * found[..., None], found
+        boxes = codes_to_boxes(codes).reshape(b * q, 7)  # box n is cloud n // Q
+        feats = codes.new_zeros(b * q, m, POINT_FEATURES)
+        found = torch.zeros(b * q, m, dtype=torch.bool, device=codes.device)
+        if len(batch_index) > 1 and bool((batch_index[1:] < batch_index[:-1]).any()):
+            # Clouds as contiguous blocks of rows in their given order (a stable sort).
+            by_cloud = torch.sort(batch_index, stable=True).indices
+            points, batch_index = points[by_cloud], batch_index[by_cloud]
+        sizes = torch.bincount(batch_index, minlength=b)
+        box_of, row = _candidates(points[:, :2], sizes.tolist(), boxes.view(b, q, 7), self.margin_m)
+        if len(row) == 0:
+            return feats.view(b, q, m, POINT_FEATURES), found.view(b, q, m)
+        # Per box: centre, half sizes, cos and sin of its yaw; then one row per candidate.
+        box = torch.cat([boxes[:, :3], boxes[:, 3:6] / 2, boxes[:, 6:7].cos(), boxes[:, 6:7].sin()], 1)
+        box = box.index_select(0, box_of)  # (S, 8)
+        near = points.index_select(0, row)  # (S, 4)
+        offset = near[:, :3] - box[:, :3]  # (S, 3) sensor axes
+        cos, sin = box[:, 6], box[:, 7]
+        along = offset[:, 0] * cos + offset[:, 1] * sin  # (S,) box frame
+        across = -offset[:, 0] * sin + offset[:, 1] * cos
+        # The box grown by the margin in length, width and upwards; downwards it stops
+        # above the ground its wheels stand on, whose points say nothing of its size.
+        inside = ((along.abs() <= box[:, 3] + self.margin_m)
+                  & (across.abs() <= box[:, 4] + self.margin_m)
+                  & (offset[:, 2] >= self.ground_clearance_m - box[:, 5])
+                  & (offset[:, 2] <= box[:, 5] + self.margin_m)).nonzero()[:, 0]  # (I,)
+        box_of, row = box_of[inside], row[inside]
+        first_row = sizes.cumsum(0) - sizes  # (B,) a point's number in its cloud: row - first
+        key = ((row - first_row[box_of // q]) * _HASH) % (2 ** 32)  # distinct within a cloud
+        order = torch.sort(box_of * 2 ** 32 + key).indices  # by box, then by hash
+        box_of, inside = box_of[order], inside[order]
+        per_box = torch.bincount(box_of, minlength=b * q)
+        rank = torch.arange(len(box_of), device=codes.device) - (per_box.cumsum(0) - per_box)[box_of]
+        keep = (rank < m).nonzero()[:, 0]
+        box_of, rank, pick = box_of[keep], rank[keep], inside[keep]
+        feats[box_of, rank] = torch.stack([offset[pick, 0], offset[pick, 1], offset[pick, 2],
+                                           along[pick], across[pick], near[pick, 3]], dim=-1)
+        found[box_of, rank] = True
+        return feats.view(b, q, m, POINT_FEATURES), found.view(b, q, m)
 
 
-# Candidate search: points binned in 0.8 m cells; each box looks only at the cells of
-# its bounding square, whose reach is capped (a bus is 12 m: 6.5 m with the margin).
-# A square holding more than _MAX_CANDIDATES points (dense ground near the sensor) is
-# read at evenly spaced slots of its cell-sorted points.
+# Candidate search: each cloud's points binned in 0.8 m cells from its own lowest x and
+# y; each box looks only at the cells of its bounding square, whose reach is capped (a
+# bus is 12 m: 6.5 m with the margin). A square holding more than _MAX_CANDIDATES
+# points (dense ground near the sensor) is read at evenly spaced slots of its
+# cell-sorted points (cells row-major, a cell's points in cloud order).
 _CELL_M = 0.8
 _MAX_REACH_M = 8.0
 _MAX_CANDIDATES = 1024
 
 
-def _candidates(xy: Tensor, boxes: Tensor, margin_m: float) -> tuple[Tensor, Tensor]:
-    """Indices (Q, L) of the points of ``xy`` (P, 2) in each box's bounding square, padded;
-    and (Q, L) True where a slot holds one (False: padding, pointing at point 0)."""
-    q = len(boxes)
-    low = xy.min(0).values  # (2,)
-    cells = ((xy - low) / _CELL_M).long()  # (P, 2) column (x), row (y)
-    nx, ny = int(cells[:, 0].max()) + 1, int(cells[:, 1].max()) + 1
-    cell_id = cells[:, 1] * nx + cells[:, 0]  # (P,)
-    sorted_id, order = cell_id.sort()
-    count = torch.bincount(sorted_id, minlength=nx * ny)  # (cells,)
+def _candidates(xy: Tensor, sizes: list[int], boxes: Tensor, margin_m: float) -> tuple[Tensor, Tensor]:
+    """Flat candidates (S,) x 2: the box (row of ``boxes.view(-1, 7)``) and the point (row
+    of ``xy``) of each, for every cloud's boxes ``boxes`` (B, Q, 7) over the points ``xy``
+    (P, 2) of B clouds in consecutive blocks of ``sizes`` rows. Each box's candidates are
+    its bounding square's points, or ``_MAX_CANDIDATES`` evenly spaced of them."""
+    b, q, _ = boxes.shape
+    device = xy.device
+    low = xy.new_zeros(b, 2)
+    cells = torch.empty(len(xy), 2, dtype=torch.long, device=device)  # column (x), row (y)
+    row0 = 0
+    for i, size in enumerate(sizes):
+        if size:
+            part = xy[row0:row0 + size]
+            low[i] = part.min(0).values
+            cells[row0:row0 + size] = ((part - low[i]) / _CELL_M).long()
+        row0 += size
+    extent = torch.stack([c.max(0).values + 1 if len(c) else torch.ones(2, dtype=torch.long, device=device)
+                          for c in cells.split(sizes)])  # (B, 2) each cloud's nx, ny
+    nx, ny = int(extent[:, 0].max()), int(extent[:, 1].max())
+    cloud = torch.arange(b, device=device).repeat_interleave(torch.tensor(sizes, device=device))
+    cell_id = ((cloud * ny + cells[:, 1]) * nx + cells[:, 0]).int()  # (P,)
+    order = torch.sort(cell_id, stable=True).indices  # a cell's points in cloud order
+    count = torch.bincount(cell_id, minlength=b * ny * nx)  # (cells,)
     start = count.cumsum(0) - count  # first sorted slot of each cell
-    reach = (boxes[:, 3:5].norm(dim=1) / 2 + margin_m).clamp_max(_MAX_REACH_M)  # (Q,)
-    first = ((boxes[:, :2] - reach[:, None] - low) / _CELL_M).floor().long()  # (Q, 2)
+    boxes = boxes.reshape(b * q, 7)
+    low, extent = low.repeat_interleave(q, 0), extent.repeat_interleave(q, 0)  # (N, 2) per box
+    reach = (boxes[:, 3:5].norm(dim=1) / 2 + margin_m).clamp_max(_MAX_REACH_M)  # (N,)
+    first = ((boxes[:, :2] - reach[:, None] - low) / _CELL_M).floor().long()  # (N, 2)
     last = ((boxes[:, :2] + reach[:, None] - low) / _CELL_M).floor().long()
     w = int((last - first).max()) + 1
-    steps = torch.arange(w, device=xy.device)
-    cx = first[:, 0:1] + steps  # (Q, W)
+    steps = torch.arange(w, device=device)
+    cx = first[:, 0:1] + steps  # (N, W)
     cy = first[:, 1:2] + steps
-    ok_x = (cx >= 0) & (cx < nx) & (cx <= last[:, 0:1])
-    ok_y = (cy >= 0) & (cy < ny) & (cy <= last[:, 1:2])
-    ids = (cy.clamp(0, ny - 1)[:, :, None] * nx + cx.clamp(0, nx - 1)[:, None, :]).flatten(1)  # (Q, W*W)
+    ok_x = (cx >= 0) & (cx < extent[:, 0:1]) & (cx <= last[:, 0:1])
+    ok_y = (cy >= 0) & (cy < extent[:, 1:2]) & (cy <= last[:, 1:2])
+    box_cloud = torch.arange(b, device=device).repeat_interleave(q)[:, None]  # (N, 1)
+    ids = (((box_cloud * ny + cy.clamp(0, ny - 1)) * nx)[:, :, None]
+           + cx.clamp(0, nx - 1)[:, None, :]).flatten(1)  # (N, W*W) window cells
     ok = (ok_y[:, :, None] & ok_x[:, None, :]).flatten(1)
-    n = torch.where(ok, count[ids], 0)  # (Q, W*W) points per window cell
-    end = n.cumsum(1)  # (Q, W*W)
-    total = end[:, -1]  # (Q,)
-    length = min(int(total.max()), _MAX_CANDIDATES)
-    slot = torch.arange(length, device=xy.device).expand(q, -1)  # (Q, L)
-    crowded = total[:, None] > length
-    slot = torch.where(crowded, slot * total[:, None] // max(length, 1), slot).contiguous()
-    cell = torch.searchsorted(end, slot, right=True).clamp_max(end.shape[1] - 1)  # (Q, L) window cell
-    within = slot - (torch.gather(end, 1, cell) - torch.gather(n, 1, cell))
-    sorted_slot = torch.gather(start[ids], 1, cell) + within
-    filled = slot < total[:, None]
-    index = order[torch.where(filled, sorted_slot, 0).clamp_max(len(order) - 1)]
-    return torch.where(filled, index, 0), filled
+    n = torch.where(ok, count[ids], 0)  # (N, W*W) points per window cell
+    total = n.sum(1)  # (N,)
+    crowded = total > _MAX_CANDIDATES
+    # A box that is not crowded takes every point of its window's cells, in window order.
+    n_all = torch.where(crowded[:, None], 0, n).flatten()
+    cell = torch.repeat_interleave(torch.arange(len(n_all), device=device), n_all)  # (S1,) window cell
+    within = torch.arange(len(cell), device=device) - (n_all.cumsum(0) - n_all)[cell]
+    box_of = cell // ids.shape[1]
+    sorted_slot = start[ids.flatten()[cell]] + within
+    if bool(crowded.any()):
+        # A crowded one reads slot s * total // _MAX_CANDIDATES of its window's points.
+        heavy = crowded.nonzero()[:, 0]
+        end = n[heavy].cumsum(1)  # (H, W*W)
+        slot = torch.arange(_MAX_CANDIDATES, device=device) * total[heavy, None] // _MAX_CANDIDATES
+        at = torch.searchsorted(end, slot, right=True)  # (H, L) window cell of each slot
+        within = slot - (torch.gather(end, 1, at) - torch.gather(n[heavy], 1, at))
+        box_of = torch.cat([box_of, heavy.repeat_interleave(_MAX_CANDIDATES)])
+        sorted_slot = torch.cat([sorted_slot, (torch.gather(start[ids[heavy]], 1, at) + within).flatten()])
+    return box_of, order[sorted_slot]
 
 
 def build_refiner(*, width: int, points: int, hidden: int, num_logits: int, range_xy_m: float,

@@ -83,6 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, overrides)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     result = run(scenario, out=out, seed=args.seed, progress=not args.quiet, agents=args.agents,
+                 figures=not args.no_figures,
                  invocation={"scenario": str(args.scenario), "overrides": overrides})
     print(format_summary(result.summary))
     print(f"results in {result.directory}")
@@ -169,6 +170,7 @@ def _sweep(args: argparse.Namespace) -> int:
         raise ConfigError("--scheduler names a Dask scheduler: give --executor dask with it")
     results = sweep(str(args.scenario), budgets, losses, out, workers=args.workers,
                     executor=args.executor, scheduler=args.scheduler, extra=extra,
+                    point_figures=args.point_figures,
                     on_point=lambda p: print(f"done {p.name}", flush=True))
     table = results.pivot_table(index=["budget_bits", "loss"], columns="method", values="ap50")
     print("AP@0.5 by budget (bits) and loss:")
@@ -246,6 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CAVs in this process, one process each, or `cosim agent` elsewhere")
     p.add_argument("--no-ladder", action="store_true",
                    help="the budget alone, not the ladder of fractions of it (run.ladder)")
+    p.add_argument("--no-figures", action="store_true",
+                   help="write the tables only, not the run's PNG figures (~5 s a run)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run)
 
@@ -271,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--out")
+    p.add_argument("--point-figures", action="store_true",
+                   help="every point's run figures too (default: the sweep's curves only)")
     p.set_defaults(func=_sweep)
 
     p = sub.add_parser("train", help="train CoCMT on datasets written by `cosim dataset`")

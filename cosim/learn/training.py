@@ -110,9 +110,16 @@ class TrainConfig:
     val_every: int = bounded(250, lo=0, hi=10**8)  # steps; 0 disables
     val_frames: int = bounded(40, lo=1, hi=10**6)
     threads: int = bounded(0, lo=0, hi=1024)  # torch intra-op threads; 0 keeps torch's default
+    # The forward passes' matrix products and convolutions: "bf16" runs them under CPU
+    # autocast (bfloat16, fp32 accumulation; weights, gradients, optimiser and losses stay
+    # fp32). Faster only where the CPU has bf16 matrix units (AMX, AVX-512 BF16):
+    # ``benchmarks/bench_train.py`` measures samples/s of both on the machine at hand.
+    precision: Literal["fp32", "bf16"] = "fp32"
     model: dict = field(default_factory=dict)  # ModelConfig overrides (on --init: additions)
 
     def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16"):
+            raise ConfigError(f"--option precision={self.precision!r}: accepted fp32, bf16")
         if self.cohead_init not in ("random", "detector"):
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
         for name in ("quality_assign", "bag_assign", "own_box_target"):
@@ -260,7 +267,8 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
             points, boxes = stage1_sample(frame, agent, range_m, rng if cfg.augment else None)
             clouds.append(torch.from_numpy(points))
             targets.append(torch.from_numpy(boxes).float())
-        out = model.detect(clouds)
+        with _autocast(cfg):
+            out = _as_fp32(model.detect(clouds))
         terms = loss_fn(out.layer_codes, out.layer_logits, targets)
         total, parts = terms.total, {"cls": terms.cls[-1], "reg": terms.reg[-1]}
         if out.heatmap is not None:
@@ -283,7 +291,8 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     targets = [s.targets for s in samples]
     fused_targets = ([torch.cat([s.targets, s.own_box[None]]) for s in samples]
                      if cfg.own_box_target else targets)
-    fused = model.fuse_batch([s.messages for s in samples])
+    with _autocast(cfg):
+        fused = _as_fp32(model.fuse_batch([s.messages for s in samples]))
     ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
     ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
     terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused.layer_codes,
@@ -292,6 +301,17 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
     return terms.total, parts, len(samples)
+
+
+def _autocast(cfg: TrainConfig):
+    """The forward passes' precision (``TrainConfig.precision``)."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+
+
+def _as_fp32(output):
+    """A model output (a frozen dataclass of tensors) with every floating tensor in fp32."""
+    return replace(output, **{name: value.float() for name, value in vars(output).items()
+                              if isinstance(value, torch.Tensor) and value.is_floating_point()})
 
 
 @dataclass(frozen=True)
@@ -313,8 +333,8 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     if key[1]:
         frame = flip_frame(frame)
     sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
-    with torch.set_grad_enabled(not cfg.freeze_detector):
-        det = model.detect([torch.from_numpy(p) for p in sample.clouds])
+    with torch.set_grad_enabled(not cfg.freeze_detector), _autocast(cfg):
+        det = _as_fp32(model.detect([torch.from_numpy(p) for p in sample.clouds]))
     messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes)
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float(),

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import xxhash
 
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario, to_dict
-from cosim.core.files import replacing
+from cosim.core.arrayfile import read_arrays, write_arrays
 from cosim.scene.network import cache_root
 from cosim.scene.sensing import sense
 from cosim.scene.traffic import Traffic
@@ -34,8 +35,9 @@ from cosim.scene.world import invert_pose, transform_boxes
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = 4  # 2: the queries' box codes; 3: each entry's key and check value;
-#                  4: every vehicle's id and whether it is connected
+CACHE_FORMAT = 5  # 2: the queries' box codes; 3: each entry's key and check value;
+#                  4: every vehicle's id and whether it is connected; 5: one memory-mapped
+#                  array file per frame (cosim.core.arrayfile), an XXH3-128 check value
 
 
 @dataclass(frozen=True)
@@ -201,7 +203,7 @@ class Perception:
     # ------------------------------------------------------------ cache files
 
     def _path(self, i: int) -> Path:
-        return self.directory / f"{i:06d}.npz"
+        return self.directory / f"{i:06d}.arrays"
 
     def _entry_key(self, i: int) -> str:
         return f"{self.key}/{i:06d}"
@@ -232,18 +234,14 @@ class Perception:
             arrays[f"points_{i}"] = np.array(a.points)
         arrays["entry_key"] = np.array(self._entry_key(frame.frame))
         arrays["check"] = np.array(check_value(arrays))
-        path = self._path(frame.frame)
-        with replacing(path) as tmp:
-            np.savez(tmp, **arrays)
+        write_arrays(self._path(frame.frame), arrays)
 
     def _load(self, i: int) -> FramePerception | None:
         """Entry ``i``, or None (after one warning) when it is not what ``_store`` wrote
         for this key and frame."""
         path = self._path(i)
         try:
-            # Opened here, not by np.load, which leaves its handle open on a bad zip.
-            with open(path, "rb") as f, np.load(f, allow_pickle=False) as d:
-                arrays = {name: d[name] for name in d.files}
+            arrays = read_arrays(path)
             problem = _entry_problem(arrays, self._entry_key(i))
             frame = None if problem else _frame(arrays)
         except Exception as exc:  # noqa: BLE001 - whatever a damaged file raises, it is a miss
@@ -256,7 +254,7 @@ class Perception:
 
 def check_value(arrays: dict[str, np.ndarray]) -> str:
     """A hash of every array but the check itself: names, dtypes, shapes and bytes."""
-    digest = hashlib.blake2b(digest_size=16)
+    digest = xxhash.xxh3_128()
     for name in sorted(arrays):
         if name == "check":
             continue

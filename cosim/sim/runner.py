@@ -119,7 +119,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
         frames: int | None = None, seed: int | None = None, model: CoCMT | None = None,
         checkpoint_hash: str | None = None, progress: bool = False,
         use_cache: bool = True, agents: str = "inline",
-        invocation: dict | None = None) -> RunResult:
+        invocation: dict | None = None, figures: bool = True) -> RunResult:
     """Simulate, communicate, fuse and score; writes the run directory ``out``.
 
     ``agents``: ``"inline"`` simulates the CAVs in this process; ``"spawn"`` starts one
@@ -127,7 +127,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     elsewhere (``cosim agent``) on the scenario's transport endpoints. ``invocation``
     (e.g. the command's ``--set`` overrides) is recorded in ``config.yaml`` beside the
     seed, budget, frames and agents mode that ran. ``out`` is checked (created and
-    written to) before any frame is computed.
+    written to) before any frame is computed. ``figures``: the run's PNG figures too.
     """
     if agents not in ("inline", "spawn", "external"):
         raise ValueError(f"agents must be inline, spawn or external, got {agents!r}")
@@ -236,7 +236,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     ran = dataclasses.replace(scenario, seed=seed,
                               run=dataclasses.replace(scenario.run, budget_bits=budget, frames=count))
     write_run(result, ran, {"seed": seed, "budget_bits": budget, "frames": count,
-                            "agents": agents, **(invocation or {})})
+                            "agents": agents, **(invocation or {})}, figures=figures)
     return result
 
 
@@ -386,7 +386,8 @@ def _signature(traffic: Traffic) -> tuple:
             tuple(sorted(traffic.queued.items())), traffic.cbr)
 
 
-def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = None) -> None:
+def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = None,
+              figures: bool = True) -> None:
     """The run directory, every file written atomically.
 
     ``config.yaml`` holds ``scenario`` as it ran (seed, budget and frames included, SI
@@ -402,7 +403,8 @@ def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = N
     write_text(out / "links.csv", result.links.to_csv(index=False))
     write_text(out / "timings.csv", result.timings.to_csv(index=False))
     write_text(out / "summary.json", json.dumps(result.summary, indent=2, allow_nan=True))
-    plot_run(result, scenario)
+    if figures:
+        plot_run(result, scenario)
 
 
 def _progress(total: int, enabled: bool):

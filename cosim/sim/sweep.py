@@ -55,14 +55,15 @@ def grid(budgets: Sequence[str], losses: Sequence[float]) -> list[Point]:
 
 
 def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
-              threads: int | None = None) -> dict:
+              threads: int | None = None, figures: bool = False) -> dict:
     """One sweep point in a fresh interpreter; returns its summary (raises on failure).
     ``threads``: the point's torch threads (``OMP_NUM_THREADS``); None leaves the
-    machine's setting."""
+    machine's setting. ``figures``: the point's run figures too (drawing them costs
+    about as much as 15 cached frames)."""
     directory = Path(out) / "points" / point.name
     argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
             "--loss", str(point.loss), "--out", str(directory), "--quiet", "--no-ladder",
-            *extra]
+            *([] if figures else ["--no-figures"]), *extra]
     # The child arms its own parent-death signal (``cosim`` reads the variable at start):
     # after exec, not in a preexec_fn, which is unsafe in a process with threads.
     env = {**os.environ, END_WITH_PARENT_ENV: str(os.getpid())}
@@ -77,9 +78,10 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
 
 def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: Path, *,
           workers: int = 1, executor: str = "local", scheduler: str | None = None,
-          extra: Sequence[str] = (),
+          extra: Sequence[str] = (), point_figures: bool = False,
           on_point: Callable[[Point], None] | None = None) -> pd.DataFrame:
-    """Run every point not yet in ``out/results.csv``; returns all rows."""
+    """Run every point not yet in ``out/results.csv``; returns all rows. Each point
+    writes its tables; its figures only with ``point_figures`` (the sweep draws its own)."""
     out = writable_directory(Path(out))
     points = grid(budgets, losses)
     todo = [p for p in points if p.name not in done_points(out)]
@@ -88,7 +90,7 @@ def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: P
         # The first point fills the perception cache; the others then only re-run the
         # bandwidth-dependent part.
         first, rest = todo[0], todo[1:]
-        _record(out, first, run_point(scenario, first, str(out), extra))
+        _record(out, first, run_point(scenario, first, str(out), extra, figures=point_figures))
         if on_point:
             on_point(first)
         if executor == "dask":
@@ -97,8 +99,8 @@ def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: P
         remote = executor == "dask" and bool(scheduler)
         threads = None if remote else max(1, (os.cpu_count() or 1) // workers)
         with _executor(executor, workers, scheduler) as pool:
-            futures = {pool.submit(run_point, scenario, p, str(out), list(extra), threads): p
-                       for p in rest}
+            futures = {pool.submit(run_point, scenario, p, str(out), list(extra), threads,
+                                   point_figures): p for p in rest}
             for future in as_completed(futures):
                 point = futures[future]
                 _record(out, point, future.result())

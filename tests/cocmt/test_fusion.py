@@ -34,12 +34,9 @@ def test_any_agent_count_and_partial_messages(ks):
     frame = [message(k, pose(5.0 * i, -3.0 * i, 0.4 * i), seed=i, agent=i) for i, k in enumerate(ks)]
     with torch.no_grad():
         out = fusion([frame])
-    l, n = len(ks), max(1, max(ks))  # padding trimmed to what the frame needs
-    assert out.layer_codes.shape == (CFG.eqformer_layers, 1, l * n, 8) and out.valid.shape == (1, l * n)
-    expected = torch.zeros(l, n, dtype=torch.bool)
-    for i, k in enumerate(ks):
-        expected[i, :k] = True
-    assert torch.equal(out.valid[0], expected.flatten())
+    s = max(1, sum(ks))  # the messages end to end: no padding within a frame
+    assert out.layer_codes.shape == (CFG.eqformer_layers, 1, s, 8) and out.valid.shape == (1, s)
+    assert int(out.valid.sum()) == sum(ks)
     assert torch.isfinite(out.layer_codes).all()
     assert (out.scores[0][~out.valid[0]] == 0).all()
 
@@ -60,7 +57,7 @@ def test_trimmed_padding_gives_the_same_real_outputs_as_full_padding():
     frame = [message(3, pose(0, 0, 0), 0), message(5, pose(6, 1, 0.3), 1, agent=1)]
     with torch.no_grad():
         a, b = trimmed([frame]), full([frame])
-    assert b.valid.shape == (1, CFG.max_agents * CFG.fusion_queries) and a.valid.shape == (1, 2 * 5)
+    assert b.valid.shape == (1, CFG.max_agents * CFG.fusion_queries) and a.valid.shape == (1, 3 + 5)
     torch.testing.assert_close(a.layer_codes[:, a.valid], b.layer_codes[:, b.valid])
     torch.testing.assert_close(a.scores[a.valid], b.scores[b.valid])
 
@@ -79,8 +76,9 @@ def test_centres_are_moved_into_the_ego_frame():
     batch = fusion.pack([[ego, cav]])
     t = relative_pose(cav_pose, ego_pose)
     expected = cav.centres.double().numpy() @ t[:3, :3].T + t[:3, 3]
-    np.testing.assert_allclose(batch.centres[0, 1, :4].numpy(), expected, atol=1e-4)
-    torch.testing.assert_close(batch.centres[0, 0, :2], ego.centres)  # the ego's own unchanged
+    assert batch.agent[0].tolist() == [0, 0, 1, 1, 1, 1]
+    np.testing.assert_allclose(batch.centres[0, 2:].numpy(), expected, atol=1e-4)
+    torch.testing.assert_close(batch.centres[0, :2], ego.centres)  # the ego's own unchanged
     # a world point seen by both agents lands on the same ego-frame position
     world = np.array([105.0, 45.0, 1.0, 1.0])
     seen_by_cav = np.linalg.inv(cav_pose) @ world
@@ -121,8 +119,8 @@ def test_reordering_cavs_only_permutes_fused_outputs(order, seed):
     with torch.no_grad():
         a = fusion([frame])
         b = fusion([[frame[0]] + [frame[i] for i in order]])
-    slots = a.valid.shape[1] // 3
-    rows = torch.cat([torch.arange(i * slots, (i + 1) * slots) for i in [0, *order]])
+    start = [0, 6, 10]  # each message's first slot: the messages lie end to end
+    rows = torch.cat([torch.arange(start[i], start[i] + ks[i]) for i in [0, *order]])
     torch.testing.assert_close(b.layer_codes, a.layer_codes[:, :, rows], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(b.valid, a.valid[:, rows])
 
@@ -148,15 +146,15 @@ def test_residual_coheads_start_from_each_senders_box_and_score():
     with torch.no_grad():
         out = fusion([[ego, cav]])
         sent, _ = fusion.prior(cav.queries[None], torch.rand(1, 4, 3))   # the sender's reading
-    boxes = codes_to_boxes(out.layer_codes[:, 0]).double().numpy()       # (layers, 2 * 4, 7)
+    boxes = codes_to_boxes(out.layer_codes[:, 0]).double().numpy()       # (layers, 3 + 4, 7)
     cav_boxes = codes_to_boxes(sent[0]).double().numpy()
     cav_boxes[:, :3] = cav.centres.numpy()
-    want = np.concatenate([own_boxes.double().numpy(), np.zeros((1, 7)),
+    want = np.concatenate([own_boxes.double().numpy(),
                            transform_boxes(cav_boxes, relative_pose(cav_pose, ego_pose))])
     for layer in boxes:
         np.testing.assert_allclose(layer[:3], want[:3], atol=1e-4)
-        np.testing.assert_allclose(layer[4:, :6], want[4:, :6], atol=1e-4)
-        yaw_error = np.angle(np.exp(1j * (layer[4:, 6] - want[4:, 6])))
+        np.testing.assert_allclose(layer[3:, :6], want[3:, :6], atol=1e-4)
+        yaw_error = np.angle(np.exp(1j * (layer[3:, 6] - want[3:, 6])))
         np.testing.assert_allclose(yaw_error, 0.0, atol=1e-4)
     torch.testing.assert_close(out.scores[0, out.valid[0]], torch.cat([ego.scores, cav.scores]))
 
@@ -174,8 +172,7 @@ def test_residual_coheads_start_from_the_box_a_cav_sent():
     cav = QueryMessage(cav.queries, sent[:, :3], cav.scores, cav_pose, 1, 0, codes=boxes_to_codes(sent))
     with torch.no_grad():
         out = fusion([[message(2, ego_pose, 0), cav]])
-    n = out.valid.shape[1] // 2
-    got = codes_to_boxes(out.layer_codes[:, 0, n:n + 4]).double().numpy()   # (layers, 4, 7)
+    got = codes_to_boxes(out.layer_codes[:, 0, 2:6]).double().numpy()   # (layers, 4, 7): after the ego's 2
     want = transform_boxes(sent.double().numpy(), relative_pose(cav_pose, ego_pose))
     for layer in got:     # the sender's own sizes and yaw, not the prior head's reading
         np.testing.assert_allclose(layer[:, :6], want[:, :6], atol=1e-4)
@@ -260,10 +257,10 @@ def test_slots_that_overflow_are_dropped_before_attention_and_the_rest_is_unchan
     with torch.no_grad():
         alone = fusion([[ego]])
         out = fusion([[ego, absurd_cav(CFG.width, 4, {"features"})]])
-    n = out.valid.shape[1] // 2
-    assert out.valid[0, :6].all() and not out.valid[0, n:].any()   # the CAV's slots: padding
+    assert out.valid.shape == (1, 6 + 4)
+    assert out.valid[0, :6].all() and not out.valid[0, 6:].any()   # the CAV's slots: padding
     assert torch.isfinite(out.layer_codes).all() and torch.isfinite(out.scores).all()
-    assert (out.scores[0, n:] == 0).all()
+    assert (out.scores[0, 6:] == 0).all()
     torch.testing.assert_close(out.layer_codes[:, 0, :6], alone.layer_codes[:, 0, :6])
     torch.testing.assert_close(out.scores[0, :6], alone.scores[0, :6])
 

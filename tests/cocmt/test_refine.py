@@ -111,3 +111,51 @@ def test_a_residual_moves_a_box_in_its_own_frame():
     moved = apply_residual(boxes_to_codes(box), residual)
     want = torch.tensor([[9.5, -3.0, -0.9, 6.0, 2.0, 1.5, np.pi / 2 + 0.2]], dtype=torch.float32)  # along +y, across -x
     torch.testing.assert_close(codes_to_boxes(moved), want, atol=1e-5, rtol=1e-5)
+
+
+def crowded_choice(cloud: np.ndarray, box: np.ndarray, m: int, margin: float = 0.5,
+                   clearance: float = 0.2, cell: float = 0.8, cap: int = 1024) -> set[int]:
+    """A box whose bounding square holds more than ``cap`` points reads ``cap`` evenly
+    spaced slots of them (cells row-major, each cell's points in cloud order); of those
+    inside the grown box, the ``m`` of smallest hash. By plain loops."""
+    x, y, z, length, width, height, yaw = box
+    low = cloud[:, :2].min(0)
+    cells = ((cloud[:, :2] - low) / cell).astype(np.int64)
+    reach = min(np.hypot(length, width) / 2 + margin, 8.0)
+    first = np.floor((np.array([x, y]) - reach - low) / cell).astype(int)
+    last = np.floor((np.array([x, y]) + reach - low) / cell).astype(int)
+    window = [i for cy in range(first[1], last[1] + 1) for cx in range(first[0], last[0] + 1)
+              for i in np.flatnonzero((cells[:, 0] == cx) & (cells[:, 1] == cy))]
+    total = len(window)
+    assert total > cap, total  # the case under test
+    chosen = []
+    for index in (window[s * total // cap] for s in range(cap)):
+        px, py, pz, _ = cloud[index]
+        dx, dy, dz = px - x, py - y, pz - z
+        along = dx * np.cos(yaw) + dy * np.sin(yaw)
+        across = -dx * np.sin(yaw) + dy * np.cos(yaw)
+        if (abs(along) <= length / 2 + margin and abs(across) <= width / 2 + margin
+                and clearance - height / 2 <= dz <= height / 2 + margin):
+            chosen.append(((int(index) * _HASH) % 2**32, int(index)))
+    return {index for _, index in sorted(chosen)[:m]}
+
+
+def test_a_crowded_box_reads_evenly_spaced_candidates_of_its_window():
+    r = refiner(points=16)
+    rng = np.random.default_rng(7)
+    cs = [np.c_[rng.uniform(-6, 6, (n, 2)), rng.uniform(-2.0, 0.0, n), rng.random(n)].astype(np.float32)
+          for n in (6000, 300)]  # a dense cloud and a sparse one, in one batch
+    boxes = torch.tensor([[[0.3, -0.2, -1.0, 4.5, 1.9, 1.6, 0.4], [2.0, 2.0, -1.0, 4.0, 1.8, 1.5, -1.0]],
+                          [[0.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0], [9.0, 9.0, -1.0, 4.0, 1.8, 1.5, 0.0]]])
+    points, batch_index, _ = collate_points(cs)
+    feats, found = r.gather(boxes_to_codes(boxes), points, batch_index)
+    for q in range(2):  # the dense cloud's boxes are crowded; the sparse one's are not
+        box = boxes[0, q].double().numpy()
+        want = crowded_choice(cs[0], box, 16)
+        got = feats[0, q][found[0, q]]
+        assert len(got) == len(want) == 16
+        expect = torch.tensor(cs[0][sorted(want)][:, :3] - box[:3], dtype=torch.float32)
+        order = lambda t: t[torch.argsort(t[:, 0] * 1e4 + t[:, 1])]  # noqa: E731
+        torch.testing.assert_close(order(got[:, :3]), order(expect), atol=1e-4, rtol=0)
+    assert len(feats[1, 0][found[1, 0]]) == len(brute_force(cs[1], boxes[1, 0].double().numpy(), 16))
+    assert not found[1, 1].any()  # a box beyond its cloud's points finds none

@@ -10,6 +10,7 @@ import torch
 
 from cocmt.config import ModelConfig
 from cocmt.model import build_model
+from cosim.core.arrayfile import read_arrays, write_arrays
 from cosim.core.config import load_scenario
 from cosim.scene.perception import Perception
 
@@ -73,18 +74,16 @@ def _another_frames_file(path: Path, other: Path) -> None:
 
 
 def _altered_content(path: Path, other: Path) -> None:
-    """A valid npz, check value and key kept, the vehicles moved by a metre."""
-    with np.load(path) as d:
-        arrays = {k: d[k] for k in d.files}
+    """A valid array file, check value and key kept, the vehicles moved by a metre."""
+    arrays = {k: np.array(v) for k, v in read_arrays(path).items()}
     arrays["vehicle_boxes"] = arrays["vehicle_boxes"] + 1.0
-    np.savez(path, **arrays)
+    write_arrays(path, arrays)
 
 
 def _no_key(path: Path, other: Path) -> None:
-    """A valid npz as an earlier format wrote it: no key, no check value."""
-    with np.load(path) as d:
-        arrays = {k: d[k] for k in d.files if k not in ("entry_key", "check")}
-    np.savez(path, **arrays)
+    """A valid array file without key and check value (as an earlier format wrote it)."""
+    arrays = {k: np.array(v) for k, v in read_arrays(path).items() if k not in ("entry_key", "check")}
+    write_arrays(path, arrays)
 
 
 @pytest.mark.sumo
@@ -98,8 +97,8 @@ def test_a_damaged_entry_is_recomputed_with_one_warning(damage, fresh, scenario,
     shutil.copytree(directory.parents[1], cache)
     monkeypatch.setenv("COSIM_CACHE", str(cache))
     p = _perception(scenario, model)
-    bad = p.directory / "000001.npz"
-    damage(bad, p.directory / "000002.npz")
+    bad = p._path(1)
+    damage(bad, p._path(2))
     with caplog.at_level(logging.WARNING, logger="cosim.scene.perception"):
         again = list(p.frames(FRAMES))
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]

@@ -41,9 +41,11 @@ def pairs_blocked(overrides: dict) -> dict[str, bool]:
     width = model.config.width
     ego = message([[0.0, 0.0, -1.0], [3.0, 0.0, -1.0], [11.0, 0.0, -1.0]], [0.9, 0.1, 0.9], 0,
                   width)
-    cav = message([[0.0, 2.0, -1.0]], [0.9], 1, width)   # its other slots are padding
+    cav = message([[0.0, 2.0, -1.0]], [0.9], 1, width)
+    # A second, longer frame in the batch: the first is padded to its length.
+    other = message([[20.0, 0.0, -1.0], [20.0, 5.0, -1.0]], [0.9, 0.9], 2, width)
     with torch.no_grad():
-        fused = model.fuse(ego, [cav])
+        fused = model.fuse_batch([[ego, cav], [ego, cav, other]])
     blocked, valid = fused.blocked[0], fused.valid[0]
     cav_slot = int(valid.nonzero()[-1])
     pad = int((~valid[cav_slot:]).nonzero()[0]) + cav_slot   # 1 m from the ego's first query

@@ -50,6 +50,8 @@ def test_sweep_runs_every_point_once_and_resumes(setup):
     assert clean.loss_share == clean.collision_share < 0.5
     for name in ("sweep_ap_vs_bandwidth_ap50.png", "sweep_ap_vs_loss.png"):
         assert (out / name).stat().st_size > 0
+    point = out / "points" / "bw0.1Mb-loss0"
+    assert (point / "summary.json").exists() and not list(point.glob("*.png"))  # tables only
     # A sweep that was stopped: drop one finished point from the table, run again.
     table = pd.read_csv(out / "results.csv")
     table[table.point != "bw0.1Mb-loss0.5"].to_csv(out / "results.csv", index=False)
