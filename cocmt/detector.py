@@ -107,7 +107,8 @@ class CMTDetector(nn.Module):
     def forward(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
         """B point clouds, each (P_i, 4) x, y, z, intensity in its own sensor frame."""
         points, batch_index, batch_size = collate_points(clouds)
-        return self.forward_packed(points, batch_index, batch_size)
+        device = self.token_xy.device  # the model's
+        return self.forward_packed(points.to(device), batch_index.to(device), batch_size)
 
     def forward_packed(self, points: Tensor, batch_index: Tensor, batch_size: int) -> DetectorOutput:
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_base):

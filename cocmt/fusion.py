@@ -112,12 +112,13 @@ class CooperativeFusion(nn.Module):
             for m in frame:
                 if m.k > self.slots:
                     raise ValueError(f"message of agent {m.agent_id!r} holds {m.k} queries > {self.slots} slots")
+        device = self.mln.gamma.weight.device  # the model's: messages are moved there
+        frames = [[m.to(device) for m in frame] for frame in frames]
         full = not self.trim_padding
         l = self.max_agents if full else max(len(frame) for frame in frames)
         residual, num_logits = self.prior is not None, self.eqformer.heads[0].cls[-1].out_features
         packed, transforms = [], []
         for frame in frames:
-            device = frame[0].queries.device
             ego_pose = frame[0].pose_matrix()
             if residual:  # the prior head once over the frame's queries
                 codes, logits = self.prior(*(torch.cat(t)[None] for t in zip(

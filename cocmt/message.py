@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -46,6 +46,14 @@ class QueryMessage:
     @property
     def k(self) -> int:
         return self.queries.shape[0]
+
+    def to(self, device: torch.device | str) -> QueryMessage:
+        """The message with its tensors on ``device`` (itself where they already are)."""
+        if self.queries.device == torch.device(device):
+            return self
+        return replace(self, queries=self.queries.to(device), centres=self.centres.to(device),
+                       scores=self.scores.to(device),
+                       codes=None if self.codes is None else self.codes.to(device))
 
     def pose_matrix(self) -> np.ndarray:
         """The pose as a float64 numpy array (a tensor is detached and copied)."""

@@ -65,17 +65,17 @@ class PillarEncoder(nn.Module):
         if len(points) == 0:  # BatchNorm cannot normalise zero points; an empty grid is the answer
             return points.new_zeros(batch_size, self.channels, g, g)
 
-        count = torch.zeros(cells, dtype=points.dtype).index_add_(0, cell, torch.ones_like(ix, dtype=points.dtype))
-        mean = torch.zeros(cells, 3, dtype=points.dtype).index_add_(0, cell, points[:, :3])
+        count = points.new_zeros(cells).index_add_(0, cell, torch.ones_like(ix, dtype=points.dtype))
+        mean = points.new_zeros(cells, 3).index_add_(0, cell, points[:, :3])
         mean = mean / count.clamp_min(1.0)[:, None]  # (B*H*W, 3) per-pillar point mean
         if self.training:
             return self._train_forward(points, cell, ix, iy, mean, batch_size)
         return self._eval_forward(points, cell, mean, batch_size)
 
-    def _cell_centres(self, dtype: torch.dtype) -> Tensor:
+    def _cell_centres(self, dtype: torch.dtype, device: torch.device) -> Tensor:
         """(H*W, 3) pillar centres in metres, row-major (y, x)."""
         r, g = self.range_xy_m, self.grid
-        c = (torch.arange(g, dtype=dtype) + 0.5) * self.pillar_m - r
+        c = (torch.arange(g, dtype=dtype, device=device) + 0.5) * self.pillar_m - r
         cy, cx = torch.meshgrid(c, c, indexing="ij")
         cz = torch.full_like(cx, (self.z_min_m + self.z_max_m) / 2)
         return torch.stack([cx, cy, cz], dim=-1).view(g * g, 3)
@@ -117,14 +117,14 @@ class PillarEncoder(nn.Module):
         w_point = torch.cat([w[:, 0:3] + w[:, 4:7] + w[:, 7:10], w[:, 3:4]], dim=1)  # (C, 4)
         point_term = points @ w_point.T  # (M, C)
         # Only the pillars that hold points are computed; the rest of the grid stays 0.
-        occupied = torch.zeros(len(mean), dtype=torch.bool).index_fill_(0, cell, True)
+        occupied = torch.zeros(len(mean), dtype=torch.bool, device=cell.device).index_fill_(0, cell, True)
         pillars = occupied.nonzero()[:, 0]  # (N,) grid cells with points
-        compact = torch.zeros(len(mean), dtype=torch.long)
-        compact[pillars] = torch.arange(len(pillars))
+        compact = cell.new_zeros(len(mean))
+        compact[pillars] = torch.arange(len(pillars), device=cell.device)
         index = compact[cell][:, None].expand(-1, self.channels)  # (M, C) view, no copy
         best = point_term.new_full((len(pillars), self.channels), float("-inf"))
         best = best.scatter_reduce_(0, index, point_term, "amax")  # (N, C)
-        centres = self._cell_centres(points.dtype).repeat(batch_size, 1)[pillars]  # (N, 3)
+        centres = self._cell_centres(points.dtype, points.device).repeat(batch_size, 1)[pillars]  # (N, 3)
         cell_term = bias - mean[pillars] @ w[:, 4:7].T - centres @ w[:, 7:10].T  # (N, C)
         bev = point_term.new_zeros(len(mean), self.channels)
         bev[pillars] = torch.relu_(best.add_(cell_term))

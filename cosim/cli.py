@@ -71,6 +71,8 @@ def _run_overrides(args: argparse.Namespace) -> dict:
         overrides["run.frames"] = args.frames
     if args.no_ladder:
         overrides["run.ladder"] = [1.0]
+    if args.device is not None:
+        overrides["model.device"] = args.device
     return overrides
 
 
@@ -248,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CAVs in this process, one process each, or `cosim agent` elsewhere")
     p.add_argument("--no-ladder", action="store_true",
                    help="the budget alone, not the ladder of fractions of it (run.ladder)")
+    p.add_argument("--device", choices=("cpu", "cuda"),
+                   help="where stage 1 and the fusion run (model.device; default cpu)")
     p.add_argument("--no-figures", action="store_true",
                    help="write the tables only, not the run's PNG figures (~5 s a run)")
     p.add_argument("--quiet", action="store_true")

@@ -401,6 +401,10 @@ class ModelSettings:
     # The fused boxes' NMS merges duplicates above this IoU; 1 is plain NMS, the
     # reference's. 0.5 was chosen on the validation seeds (checkpoints/README.md).
     merge_iou: float = bounded(0.5, lo=0.15, hi=1.0)
+    # Where stage 1 and the fusion run: "cuda" is torch's current CUDA device (choose one
+    # with CUDA_VISIBLE_DEVICES). Everything else (SUMO, LiDAR, codec, channel) stays on
+    # the CPU; results on a GPU match the CPU's to float rounding, not to the byte.
+    device: Literal["cpu", "cuda"] = "cpu"
 
 
 # late_merged: late fusion whose ego merges duplicates as CoCMT's NMS does (a stronger

@@ -12,6 +12,7 @@ is noticed: it is recomputed, with one warning, and replaced.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -101,6 +102,8 @@ def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
                ("network", "traffic", "agents", "lidar", "evaluation", "frame_rate_hz")}
     content["evaluation"].pop("drop_self")      # what the ego reports, not what it perceives
     content.update(seed=seed, checkpoint=checkpoint_hash, format=CACHE_FORMAT)
+    if scenario.model.device != "cpu":  # another device rounds differently
+        content["device"] = scenario.model.device
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -184,6 +187,7 @@ class Perception:
         model = self.model
         slots = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
         det = model.detect([torch.from_numpy(views[i].points) for i in slots])  # one batched forward
+        det = dataclasses.replace(det, **{k: v.cpu() for k, v in vars(det).items() if torch.is_tensor(v)})
         agents = []
         for i, view in enumerate(views):
             if i not in slots:

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 import yaml
 
 from cocmt.checkpoint import CheckpointError
@@ -89,6 +90,11 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
     model = build_model(config)
     model.load_state_dict(checkpoint.model.state_dict())  # masks hold no weights
     model.eval()
+    if m.device == "cuda":
+        if not torch.cuda.is_available():
+            raise ModelLoadError(f"model.device: cuda, but torch {torch.__version__} finds no "
+                                 "CUDA device here")
+        model.to("cuda")
     digest = file_hash(path)
     return model, digest
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from cosim.cli import main
+from cosim.core.config import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
@@ -192,3 +193,19 @@ def test_an_mtu_that_carries_no_query_is_one_line(command, tiny, tmp_path, capsy
     err = capsys.readouterr().err
     assert _one_line(err) and "channel.codec.mtu_bytes" in err
     assert not (tmp_path / "cache").exists()
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")
+def test_cuda_without_a_gpu_is_one_line_and_exit_2(tiny, tmp_path, capsys):
+    code = main(["run", str(SCENARIOS / "intersection.yaml"), *tiny, "--frames", "1",
+                 "--device", "cuda", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 2 and _one_line(err) and "model.device" in err and "CUDA" in err
+    assert not (tmp_path / "cache").exists()    # refused before any frame
+
+
+def test_an_unknown_device_is_refused_by_the_scenario_loader():
+    from cosim.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="model.device"):
+        load_scenario(SCENARIOS / "intersection.yaml", {"model.device": "tpu"})

@@ -258,6 +258,7 @@ def test_own_box_target_adds_the_ego_to_the_fused_targets_only(data):
     ({"val_frames": 0}, "val_frames", "minimum"), ({"batchsize": 2}, "batchsize", "unknown key"),
     ({"augment": "yes"}, "augment", "true or false"), ({"steps": 2.5}, "steps", "integer"),
     ({"cohead_init": "ego"}, "cohead_init", "one of"), ({"model": {}}, "model", "--model"),
+    ({"precision": "fp16"}, "precision", "one of"),
 ])
 def test_training_options_are_validated_as_a_scenario_is(options, path, fragment):
     from cosim.core.errors import ConfigError
@@ -275,3 +276,41 @@ def test_training_options_from_the_command_line_keep_their_types():
                             {"num_queries": 8})
     assert (cfg.stage, cfg.lr, cfg.batch, cfg.augment) == (2, 3e-4, 3, False)
     assert cfg.model == {"num_queries": 8}
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+@pytest.mark.parametrize("stage", [1, 2])
+def test_bf16_runs_the_forward_in_bfloat16_and_keeps_weights_and_losses_fp32(data, stage):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.losses import SetLoss
+    from cocmt.model import build_model
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _step
+
+    store = FrameStore([data])
+    products = {}
+    results = {}
+    for precision in ("fp32", "bf16"):
+        model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0)
+        model.train() if stage == 1 else model.fusion.train()
+        seen = []
+        handles = [m.register_forward_hook(lambda mod, inp, out: seen.append(out.dtype))
+                   for m in model.modules() if isinstance(m, torch.nn.Linear)]
+        cfg = _cfg(stage=stage, precision=precision)
+        loss, parts, _ = _step(model, SetLoss(classification=model.config.classification), store,
+                               np.array([0, 1]), cfg, torch.Generator().manual_seed(0))
+        for h in handles:
+            h.remove()
+        loss.backward()
+        products[precision] = set(seen)
+        results[precision] = (loss, parts, model)
+    assert products["fp32"] == {torch.float32} and torch.bfloat16 in products["bf16"]
+    loss, parts, model = results["bf16"]
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    assert all(p.dtype == torch.float32 and (p.grad is None or p.grad.dtype == torch.float32)
+               for p in model.parameters())
+    # The same step in reduced precision: near the fp32 loss, not equal to it.
+    reduced, full = float(loss.detach()), float(results["fp32"][0].detach())
+    assert reduced == pytest.approx(full, rel=0.05) and reduced != full
