@@ -65,6 +65,10 @@ def main() -> None:
           f"{walls['cold single'] / walls['cached single']:.1f}x")
     print(f"ladder / single wall time: cold {walls['cold ladder'] / walls['cold single']:.2f}x, "
           f"cached {walls['cached ladder'] / walls['cached single']:.2f}x")
+    extra = {label: (walls[f"{label} ladder"] / walls[f"{label} single"] - 1) / (budgets - 1)
+             for label in ("cold", "cached")}
+    print(f"each of the ladder's {budgets - 1} extra budgets costs, of a single-budget run: "
+          f"cold {extra['cold']:.0%}, cached {extra['cached']:.0%}")
 
 if __name__ == "__main__":
     main()

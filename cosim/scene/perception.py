@@ -182,7 +182,7 @@ class Perception:
         if self.use_cache and produced < count:  # the ego left: the scene has no more frames
             (self.directory / "end.json").write_text(json.dumps({"frames": produced}))
 
-    @torch.no_grad()
+    @torch.inference_mode()  # no autograd state at all: faster than no_grad
     def _stage1(self, views) -> list[AgentPerception]:
         model = self.model
         slots = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]

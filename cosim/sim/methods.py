@@ -163,7 +163,7 @@ class CoCMTFusion:
                                         layout=self.layout, message_id=tail_id(message_id))
         return Offered(fragments, 8 * sum(map(len, fragments)), k + tail, precision)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
         ego = frame.agents[0]
         n = self.model.config.fusion_queries
