@@ -7,7 +7,9 @@ ladder (AP against bandwidth from one run) costs against a single budget.
 Four runs in one process, one after the other, so every ratio is measured under the
 same load: a single budget from an empty cache (SUMO, LiDAR and stage 1 all run), the
 default ladder of five budgets from another empty cache, then both again at another
-budget and loss rate, reading stage-1 outputs back.
+budget and loss rate, reading stage-1 outputs back. The runs write their tables, not
+their figures, as a sweep's points do (``--figures`` draws them too); drawing a run's
+figures is timed once on its own.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 from common import SCENARIO
 
 from cosim.core.config import load_scenario
+from cosim.sim.plots import plot_run
 from cosim.sim.runner import STAGES, run
 
 
@@ -28,6 +31,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--figures", action="store_true", help="every run draws its figures too")
     args = parser.parse_args()
     import torch
 
@@ -45,8 +49,12 @@ def main() -> None:
                 scenario = load_scenario(SCENARIO, overrides)
                 t0 = time.perf_counter()
                 result = run(scenario, out=Path(tmp) / name.replace(" ", "-"), budget_bits=bw,
-                             frames=args.frames)
+                             frames=args.frames, figures=args.figures)
                 walls[name] = time.perf_counter() - t0
+                if name == "cold ladder":
+                    t0 = time.perf_counter()
+                    plot_run(result, scenario)
+                    figures_s = time.perf_counter() - t0
                 tables[name] = result.timings
                 senders = float(result.frames.agents.mean()) - 1
         frames = len(tables["cold single"])
@@ -61,6 +69,8 @@ def main() -> None:
     print(f"{'wall total':<10}" + "".join(f"{w / frames * 1e3:>23.1f}" for w in walls.values()))
     print("real-time factor (sim s / wall s): " + ", ".join(
         f"{n} {sim_s / w:.2f}" for n, w in walls.items()))
+    print(f"drawing a run's figures (the ladder's): {figures_s:.1f} s, "
+          f"{'in' if args.figures else 'not in'} the wall times above")
     print(f"cached re-run speed-up (single budget): "
           f"{walls['cold single'] / walls['cached single']:.1f}x")
     print(f"ladder / single wall time: cold {walls['cold ladder'] / walls['cold single']:.2f}x, "
