@@ -1,11 +1,10 @@
 """Stage 2, cooperative fusion: messages of 1..L agents -> fused boxes in the ego frame.
 
 For every frame: T(agent -> ego) from the poses, centres moved into the ego frame
-(the ego's own stay as predicted), CAV queries aligned by MLN (ego untouched), each
-agent's queries zero-padded to N slots with a validity flag and the agents padded to L,
-then the EQFormer and its co-heads over the sequence of every agent's slots.
-Messages may hold any number of queries from 0 to N; padding is ordinary data, so no
-case is special.
+(the ego's own stay as predicted), CAV queries aligned by MLN (ego untouched), every
+query with a validity flag, then the EQFormer and its co-heads over the sequence of
+every agent's slots. Messages may hold any number of queries from 0 to N; padding is
+ordinary data, so no case is special.
 
 While the validity mask is on, padded slots can neither see nor be seen, so a frame's
 sequence is its messages end to end, as long as they are (frames of a batch padded to
@@ -29,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cocmt.boxes import relative_pose
@@ -116,37 +114,30 @@ class CooperativeFusion(nn.Module):
         frames = [[m.to(device) for m in frame] for frame in frames]
         full = not self.trim_padding
         l = self.max_agents if full else max(len(frame) for frame in frames)
-        residual, num_logits = self.prior is not None, self.eqformer.heads[0].cls[-1].out_features
+        residual = self.prior is not None
         packed, transforms = [], []
         for frame in frames:
             ego_pose = frame[0].pose_matrix()
             if residual:  # the prior head once over the frame's queries
-                codes, logits = self.prior(*(torch.cat(t)[None] for t in zip(
-                    *((m.queries, torch.full_like(m.centres, 0.5)) for m in frame))))
+                codes, logits = self.prior(torch.cat([m.queries for m in frame])[None],
+                                           torch.full((1, sum(m.k for m in frame), 3), 0.5, device=device))
                 codes, logits = codes[0].split([m.k for m in frame]), logits[0].split([m.k for m in frame])
-            columns: list[list[Tensor]] = [[] for _ in range(7 if residual else 5)]
-            for slot in range(l):
-                width = self.slots if full else 0
-                if slot < len(frame):
-                    m = frame[slot]
-                    t = torch.as_tensor(np.eye(4) if slot == 0 else relative_pose(m.pose_matrix(), ego_pose),
-                                        dtype=torch.float32, device=device)
-                    c = m.centres @ t[:3, :3].T + t[:3, 3]  # (k, 3) ego frame; the ego's own unchanged
-                    width = max(width, m.k)
-                    blocks = [m.queries, c, m.scores, torch.ones(m.k, dtype=torch.bool, device=device)]
-                    if residual:
-                        blocks += self._prior(m, t, c.detach(), codes[slot], logits[slot])
-                else:
-                    t = torch.eye(4, device=device)
-                    blocks = [frame[0].queries[:0], frame[0].centres[:0], frame[0].scores[:0],
-                              torch.zeros(0, dtype=torch.bool, device=device)]
-                    if residual:
-                        blocks += [torch.zeros(0, 8, device=device), torch.zeros(0, num_logits, device=device)]
-                blocks.insert(4, torch.full((len(blocks[0]),), slot, dtype=torch.long, device=device))
-                for column, block in zip(columns, blocks):
-                    column.append(_padded(block, width))
+            blocks = []  # per agent: queries, centres, scores, valid, agent[, prior codes, logits]
+            for slot, m in enumerate(frame):
+                t = torch.as_tensor(np.eye(4) if slot == 0 else relative_pose(m.pose_matrix(), ego_pose),
+                                    dtype=torch.float32, device=device)
+                c = m.centres @ t[:3, :3].T + t[:3, 3]  # (k, 3) ego frame; the ego's own unchanged
+                blocks.append([m.queries, c, m.scores, torch.ones(m.k, dtype=torch.bool, device=device),
+                               torch.full((m.k,), slot, dtype=torch.long, device=device)])
+                if residual:
+                    blocks[-1] += self._prior(m, t, c.detach(), codes[slot], logits[slot])
                 transforms.append(t)
-            packed.append([torch.cat(column) for column in columns])
+            for _ in range(len(frame), l):  # agents the frame lacks: padding in the full layout
+                blocks.append([b[:0] for b in blocks[0]])
+                transforms.append(torch.eye(4, device=device))
+            width = self.slots if full else 0  # the full layout pads each agent to N slots
+            packed.append([torch.cat([_padded(agent[i], width) for agent in blocks])
+                           for i in range(len(blocks[0]))])
         s = max(1, max(len(columns[0]) for columns in packed))  # frames padded to the longest
         stacked = [torch.stack([_padded(columns[i], s) for columns in packed]) for i in range(len(packed[0]))]
         return FusedBatch(*stacked[:5], transforms=torch.stack(transforms).view(len(frames), l, 4, 4),
