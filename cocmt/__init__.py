@@ -4,8 +4,9 @@ Shape glossary, used in every shape comment and assert of the package:
 
     B      batch (point clouds in stage 1, frames in stage 2)
     A      agents in a frame (ego + CAVs); L is the maximum, the padded agent count
-    Q      queries of the stage-1 decoder; k queries in a message; N slots per agent
-           in the fused sequence, S = L * N
+    Q      queries of the stage-1 decoder; k queries in a message; N slots an agent
+           may fill; S slots of the fused sequence (a frame's messages end to end;
+           L * N with the validity mask off)
     D      width (256)
     N      pillars (in the pillar encoder only)
     P      points (per pillar in the reference; this encoder scatters points without a cap)
@@ -30,9 +31,20 @@ from cocmt.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_
 from cocmt.config import ModelConfig
 from cocmt.detector import CMTDetector, DetectorOutput, build_detector
 from cocmt.fusion import CooperativeFusion, FusionOutput, build_fusion
-from cocmt.losses import CoCMTLossTerms, LossTerms, SetLoss, deep_supervision_loss
 from cocmt.message import QueryMessage, select_top_k
 from cocmt.model import CoCMT, build_model
+
+_TRAINING = ("CoCMTLossTerms", "LossTerms", "SetLoss", "deep_supervision_loss")
+
+
+def __getattr__(name: str):
+    """The losses on first use: they bring SciPy's assignment solver, which inference
+    (every run and sweep point) never needs."""
+    if name in _TRAINING:
+        from cocmt import losses
+
+        return getattr(losses, name)
+    raise AttributeError(f"module 'cocmt' has no attribute {name!r}")
 
 __all__ = [
     "Checkpoint", "CheckpointError", "CMTDetector", "CoCMT", "CoCMTLossTerms", "CooperativeFusion",
