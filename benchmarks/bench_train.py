@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from bench_model import matrix_flags
 from common import ROOT, SCENARIO
 
 from cosim.core.config import load_scenario
@@ -27,19 +28,6 @@ from cosim.learn.dataset import export
 from cosim.learn.training import TrainConfig, train
 
 CHECKPOINT = ROOT / "checkpoints" / "cocmt-cpu.pt"
-
-
-def matrix_extensions() -> str:
-    flags = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        return "unknown"
-    found = [f for f in ("amx_bf16", "amx_tile", "avx512_bf16", "avx512_vnni") if f in flags]
-    return ", ".join(found) or "none (no AMX, no AVX-512 BF16)"
 
 
 def main() -> None:
@@ -69,7 +57,7 @@ def main() -> None:
                              "loss (last)": last.loss,
                              **{c: last[c] for c in ("val_ap30", "val_ap50", "val_ap70")}})
     table = pd.DataFrame(rows)
-    print(f"torch {torch.__version__}, {args.threads} threads; matrix extensions: {matrix_extensions()}")
+    print(f"torch {torch.__version__}, {args.threads} threads; matrix extensions: {matrix_flags()}")
     print(f"{args.steps} steps from the shipped checkpoint, seed 0; {args.frames} train / "
           f"{args.frames} validation frames")
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
