@@ -399,8 +399,6 @@ def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = N
     ``config.yaml`` holds ``scenario`` as it ran (seed, budget and frames included, SI
     units) and, under ``invocation``, how it was asked for (``--set`` overrides, agents).
     """
-    from cosim.sim.plots import plot_run
-
     out = result.directory
     out.mkdir(parents=True, exist_ok=True)
     record = {**to_dict(scenario), "invocation": dict(invocation or {})}
@@ -409,7 +407,9 @@ def write_run(result: RunResult, scenario: Scenario, invocation: dict | None = N
     write_text(out / "links.csv", result.links.to_csv(index=False))
     write_text(out / "timings.csv", result.timings.to_csv(index=False))
     write_text(out / "summary.json", json.dumps(result.summary, indent=2, allow_nan=True))
-    if figures:
+    if figures:  # matplotlib is imported only then (a second a process)
+        from cosim.sim.plots import plot_run
+
         plot_run(result, scenario)
 
 

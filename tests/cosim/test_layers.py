@@ -66,16 +66,17 @@ def test_the_top_level_is_the_cli_alone():
 
 def test_a_run_does_not_import_the_training_losses():
     """A sweep point is a fresh interpreter: the losses (and SciPy's assignment solver)
-    are training's, so importing the run's modules leaves them out."""
+    are training's, and matplotlib only draws figures, so importing the run's modules
+    leaves them out."""
     import subprocess
     import sys
 
     probe = ("import sys, cosim.cli, cosim.sim.runner, cosim.sim.sweep; "
              "print(sorted(m for m in ('cocmt.losses', 'cocmt.matcher', 'scipy.optimize') "
-             "if m in sys.modules))")
+             "if m in sys.modules), 'matplotlib.pyplot' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "[]"
+    assert done.stdout.strip() == "[] False"
     import cocmt
 
     assert cocmt.SetLoss.__module__ == "cocmt.losses"    # still there on first use
