@@ -171,6 +171,7 @@ def _candidates(xy: Tensor, sizes: list[int], boxes: Tensor, margin_m: float) ->
     b, q, _ = boxes.shape
     device = xy.device
     low = xy.new_zeros(b, 2)
+    extent = torch.ones(b, 2, dtype=torch.long, device=device)  # each cloud's nx, ny
     cells = torch.empty(len(xy), 2, dtype=torch.long, device=device)  # column (x), row (y)
     row0 = 0
     for i, size in enumerate(sizes):
@@ -178,9 +179,8 @@ def _candidates(xy: Tensor, sizes: list[int], boxes: Tensor, margin_m: float) ->
             part = xy[row0:row0 + size]
             low[i] = part.min(0).values
             cells[row0:row0 + size] = ((part - low[i]) / _CELL_M).long()
+            extent[i] = cells[row0:row0 + size].max(0).values + 1
         row0 += size
-    extent = torch.stack([c.max(0).values + 1 if len(c) else torch.ones(2, dtype=torch.long, device=device)
-                          for c in cells.split(sizes)])  # (B, 2) each cloud's nx, ny
     nx, ny = int(extent[:, 0].max()), int(extent[:, 1].max())
     cloud = torch.arange(b, device=device).repeat_interleave(torch.tensor(sizes, device=device))
     cell_id = ((cloud * ny + cells[:, 1]) * nx + cells[:, 0]).int()  # (P,)

@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "cuda"),
                    help="where stage 1 and the fusion run (model.device; default cpu)")
     p.add_argument("--no-figures", action="store_true",
-                   help="write the tables only, not the run's PNG figures (~5 s a run)")
+                   help="write the tables only, not the run's PNG figures (a few seconds a run)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run)
 

@@ -58,8 +58,8 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
               threads: int | None = None, figures: bool = False) -> dict:
     """One sweep point in a fresh interpreter; returns its summary (raises on failure).
     ``threads``: the point's torch threads (``OMP_NUM_THREADS``); None leaves the
-    machine's setting. ``figures``: the point's run figures too (drawing them costs
-    about as much as 15 cached frames)."""
+    machine's setting. ``figures``: the point's run figures too (a few seconds a point,
+    ``benchmarks/bench_run.py``)."""
     directory = Path(out) / "points" / point.name
     argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
             "--loss", str(point.loss), "--out", str(directory), "--quiet", "--no-ladder",
