@@ -16,9 +16,11 @@ SCENARIO = ROOT / "scenarios" / "intersection.yaml"
 TEST_SEEDS = (200, 201, 202, 203, 204)
 
 # An ideal link, so AP measures the model alone: no loss, a collision-free schedule at
-# the fastest 802.11p rate, a deadline no message misses.
+# the fastest 802.11p rate, a deadline no message misses, and so no parity chunks
+# (whole messages carry what per-fragment ones do).
 IDEAL_CHANNEL = {"channel.loss.model": "none", "channel.medium.rate": "27Mbps",
-                 "channel.medium.access": "scheduled", "channel.deadline": "10s"}
+                 "channel.medium.access": "scheduled", "channel.deadline": "10s",
+                 "channel.codec.parity": 0.0}
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:

@@ -93,3 +93,4 @@ channel:
     layout: per_fragment      # or whole_message
     mtu_bytes: 1398
     query_boxes: true         # each query with its sender's box; false: centre only (paper)
+    parity: 0.5               # whole messages: erasure-coded, a parity chunk per 2 data chunks

@@ -346,6 +346,12 @@ class CodecConfig:
     # every detection, so a query part lost on the air leaves its boxes (the ego keeps
     # a box only where none of that sender's arrived queries covers it).
     box_tail: Literal["none", "uncovered", "all"] = "none"
+    # Erasure coding of messages that travel whole (cocmt_whole, and any with layout
+    # whole_message): parity chunks per data chunk, rounded up. 0 sends none (one lost
+    # chunk loses the message); with 1 a message survives the loss of half its chunks,
+    # in twice the air. The budget counts the parity: it buys robustness with queries.
+    # 0.5 was chosen on the validation seeds (README, "Whole messages").
+    parity: float = bounded(0.5, lo=0.0, hi=4.0)
 
     @property
     def query_kind(self) -> str:

@@ -9,8 +9,9 @@ Every method sees the same frames and the same channel realisation.
   merged in the ego frame with rotated NMS.
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
   budget allows), per-fragment layout, so every arrived fragment is fused;
-  ``cocmt_whole``: the same queries in the whole-message layout, where one lost
-  fragment loses the message. With ``channel.codec.box_tail`` a CoCMT message also
+  ``cocmt_whole``: the same queries in the whole-message layout, which the ego fuses
+  only whole: one lost chunk loses the message, unless the chunks are erasure-coded
+  (``channel.codec.parity``, 0.5 by default), when any ``data`` of them rebuild it. With ``channel.codec.box_tail`` a CoCMT message also
   carries boxes (a box message of its own beside the queries): for the detections
   its queries leave out, or for all of them; they fill what the fusion lacks.
 """
@@ -92,15 +93,17 @@ class LateFusion:
     def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
               budget_bits: float, message_id: int) -> Offered:
         n_max = min(len(agent.box_scores), self.max_boxes)
+        parity = parity_of(self.codec, self.codec.layout)
         n, _, bits = wire.fit_k(budget_bits, n_max, kind="box", layout=self.codec.layout,
-                                 mtu_bytes=self.codec.mtu_bytes)
+                                 mtu_bytes=self.codec.mtu_bytes, parity=parity)
         if bits == 0:
             return NOTHING
         packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
                                  agent.boxes[:n].astype(np.float32),
                                  agent.box_scores[:n].astype(np.float32))
         fragments = wire.fragment(packet, "fp32", mtu_bytes=self.codec.mtu_bytes,
-                                   layout=self.codec.layout, message_id=message_id)
+                                   layout=self.codec.layout, message_id=message_id,
+                                   parity=parity)
         return Offered(fragments, 8 * sum(map(len, fragments)), n, "fp32")
 
     def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
@@ -132,8 +135,9 @@ class CoCMTFusion:
               budget_bits: float, message_id: int) -> Offered:
         width = agent.queries.shape[1]
         k_max = min(self.k_max, len(agent.scores))      # no more than the agent has
+        parity = parity_of(self.codec, self.layout)
         fit = dict(precisions=self.codec.precisions, kind=self.codec.query_kind, width=width,
-                   layout=self.layout, mtu_bytes=self.codec.mtu_bytes)
+                   layout=self.layout, mtu_bytes=self.codec.mtu_bytes, parity=parity)
         ranks = None
         if self.codec.box_tail != "none":
             # the rank of the query that covers each detection; "all": none does
@@ -153,14 +157,15 @@ class CoCMTFusion:
             packet = wire.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
                                        boxes, agent.scores[:k], precision)
             fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
-                                       layout=self.layout, message_id=message_id)
+                                       layout=self.layout, message_id=message_id, parity=parity)
         if tail:        # the detections the k queries leave out, best-scored first
             order = np.flatnonzero(ranks >= k)[:tail]
             packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
                                      agent.boxes[order].astype(np.float32),
                                      agent.box_scores[order].astype(np.float32))
             fragments += wire.fragment(packet, "fp32", mtu_bytes=self.codec.mtu_bytes,
-                                        layout=self.layout, message_id=tail_id(message_id))
+                                        layout=self.layout, message_id=tail_id(message_id),
+                                        parity=parity)
         return Offered(fragments, 8 * sum(map(len, fragments)), k + tail, precision)
 
     @torch.inference_mode()
@@ -195,6 +200,11 @@ class CoCMTFusion:
             boxes, scores = fill_gaps(boxes, scores, tails, range_m=self.range_m)
             items += sum(len(t.scores) for t in tails)
         return Fused(boxes, scores, items)
+
+
+def parity_of(codec: CodecConfig, layout: str) -> float:
+    """The erasure code's parity for a message in ``layout``: whole messages only."""
+    return codec.parity if layout == "whole_message" else 0.0
 
 
 def cover_rank(agent: AgentPerception, k_max: int) -> np.ndarray:

@@ -7,8 +7,8 @@ them back with a :class:`Reassembler` (or :func:`decode`). Everything raises onl
 
 Modules: ``format`` (the byte layout, its constants, the packets and the bounds of
 their values), ``sizes`` (exact bits, the largest k within a budget), ``pose``
-(compact and full poses), ``checks`` (check values and value scans), ``encoding``,
-``decoding``, ``reassembly``.
+(compact and full poses), ``checks`` (check values and value scans), ``erasure`` (the
+Reed-Solomon code of whole messages' chunks), ``encoding``, ``decoding``, ``reassembly``.
 """
 
 from cosim.core.errors import PacketError

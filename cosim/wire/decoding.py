@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import struct
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -15,11 +16,12 @@ import numpy as np
 from cosim.core.errors import PacketError
 from cosim.wire.checks import (FINITE_LIMIT, check_features, check_items, check_value, crc16,
                                words_below)
-from cosim.wire.format import (BOX_DIM, CHECK, CHECK_BYTES, CHUNK, CHUNK_HEADER_BYTES, F4,
-                               FEATURE_DTYPE, FRAG, FRAGMENT_CHECK_BYTES,
-                               FRAGMENT_HEADER_BYTES, FRAGMENT_OVERHEAD_BYTES, FRAGMENT_TAG,
-                               HEADER, HEADER_BYTES, MAGIC, MAX_TIMESTAMP_S, PRECISIONS,
-                               RECORD_OVERHEAD_BYTES, T_BOX, T_BOX_FRAG, T_CHUNK, T_QUERY,
+from cosim.wire.format import (BOX_DIM, CHECK, CHECK_BYTES, CHUNK, CHUNK_HEADER_BYTES, CODED,
+                               CODED_HEADER_BYTES, F4, FEATURE_DTYPE, FRAG,
+                               FRAGMENT_CHECK_BYTES, FRAGMENT_HEADER_BYTES,
+                               FRAGMENT_OVERHEAD_BYTES, FRAGMENT_TAG, HEADER, HEADER_BYTES, MAGIC,
+                               MAX_CODED_CHUNKS, MAX_TIMESTAMP_S, PRECISIONS,
+                               RECORD_OVERHEAD_BYTES, T_BOX, T_BOX_FRAG, T_CHUNK, T_CODED, T_QUERY,
                                T_QUERY_FRAG, U4, VERSION, BoxPacket, Expected, Packet,
                                Precision, QueryPacket, box_dim, record_kind)
 from cosim.wire.pose import pose_of_compact, pose_of_full
@@ -250,8 +252,55 @@ def read_chunk(data: bytes | bytearray | memoryview) -> tuple[int, int, int, byt
     return mid, index, count, bytes(view[CHUNK_HEADER_BYTES:])
 
 
+@dataclass(frozen=True)
+class CodedChunk:
+    """One erasure-coded chunk as its header describes it (layout: :mod:`cosim.wire.format`)."""
+
+    message_id: int
+    index: int
+    data: int
+    count: int
+    length: int            # of the full record
+    part: bytes
+
+    @property
+    def piece_bytes(self) -> int:
+        """L: the bytes of every chunk but the record's last piece."""
+        return -(-self.length // self.data)
+
+    def expected_bytes(self) -> int:
+        """The bytes this chunk must hold after its header."""
+        if self.index >= self.data:
+            return self.piece_bytes
+        return min(self.piece_bytes, self.length - self.index * self.piece_bytes)
+
+
+def read_coded(data: bytes | bytearray | memoryview) -> CodedChunk:
+    """A coded chunk's header and bytes, checked against each other; PacketError if not."""
+    view = as_view(data)
+    if len(view) <= CODED_HEADER_BYTES:
+        raise PacketError(f"truncated coded chunk of {len(view)} B")
+    magic, vt, mid, index, data_chunks, count, length = CODED.unpack_from(view, 0)
+    if magic != MAGIC or vt != (VERSION << 4 | T_CODED):
+        raise PacketError(f"not a version {VERSION} coded chunk (magic 0x{magic:02X}, "
+                          f"0x{vt:02X})")
+    if not (1 <= data_chunks <= count <= MAX_CODED_CHUNKS and index < count):
+        raise PacketError(f"coded chunk {index} of {data_chunks} data / {count} chunks is "
+                          f"not a valid code (at most {MAX_CODED_CHUNKS} chunks)")
+    if not data_chunks <= length:
+        raise PacketError(f"a record of {length} B cannot fill {data_chunks} chunks")
+    chunk = CodedChunk(mid, index, data_chunks, count, length, bytes(view[CODED_HEADER_BYTES:]))
+    if not (data_chunks - 1) * chunk.piece_bytes < length:
+        raise PacketError(f"a record of {length} B does not make {data_chunks} chunks")
+    if len(chunk.part) != chunk.expected_bytes():
+        raise PacketError(f"coded chunk {index} holds {len(chunk.part)} B, its header says "
+                          f"{chunk.expected_bytes()}")
+    return chunk
+
+
 def packet_type(data: bytes | bytearray | memoryview) -> str:
-    """``"chunk"`` or ``"record"`` from the first bytes; PacketError for anything else."""
+    """``"chunk"``, ``"coded"`` or ``"record"`` from the first bytes; PacketError for
+    anything else."""
     view = as_view(data)
     if len(view) < 2:
         raise PacketError("truncated: no header")
@@ -262,4 +311,4 @@ def packet_type(data: bytes | bytearray | memoryview) -> str:
         raise PacketError(f"bad magic 0x{magic:02X}")
     if vt >> 4 != VERSION:
         raise PacketError(f"version {vt >> 4} is not the supported {VERSION}")
-    return "chunk" if vt & 0x0F == T_CHUNK else "record"
+    return {T_CHUNK: "chunk", T_CODED: "coded"}.get(vt & 0x0F, "record")

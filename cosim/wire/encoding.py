@@ -12,14 +12,17 @@ import numpy as np
 from cosim.core.errors import PacketError
 from cosim.wire.checks import (CRC_TABLES, check_features, check_items, crc16_rows_kernel,
                                xxh3_64)
-from cosim.wire.format import (BOX_DIM, CHECK, CHUNK, CHUNK_HEADER_BYTES, DEFAULT_MTU_BYTES, F4,
+from cosim.wire.erasure import parity_chunks
+from cosim.wire.format import (BOX_DIM, CHECK, CHUNK, CHUNK_HEADER_BYTES, CODED,
+                               DEFAULT_MTU_BYTES, F4,
                                FEATURE_DTYPE, FRAG, FRAGMENT_CHECK_BYTES, FRAGMENT_HEADER_BYTES,
                                FRAGMENT_OVERHEAD_BYTES, FRAGMENT_TAG, HEADER, MAGIC,
                                MAX_COMPACT_POSITION_M, MAX_FRAGMENT_AGENT, MAX_FRAGMENTED_K,
-                               MAX_TIMESTAMP_S, PRECISIONS, T_BOX, T_CHUNK, T_QUERY, U16, U32,
+                               MAX_TIMESTAMP_S, PRECISIONS, T_BOX, T_CHUNK, T_CODED, T_QUERY, U16,
+                               U32,
                                VERSION, BoxPacket, Kind, Layout, Packet, Precision)
 from cosim.wire.pose import pose_bytes
-from cosim.wire.sizes import fragment_count, item_bytes, items_per_fragment
+from cosim.wire.sizes import coded_chunks, fragment_count, item_bytes, items_per_fragment
 
 
 def _context(msg: Packet) -> tuple[int, int, float, tuple[bytes, bytes | None]]:
@@ -113,21 +116,26 @@ def encode(msg: Packet, precision: Precision = "fp32", *, message_id: int = 0) -
 
 
 def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEFAULT_MTU_BYTES,
-             layout: Layout = "per_fragment", message_id: int = 0) -> list[bytes]:
+             layout: Layout = "per_fragment", message_id: int = 0,
+             parity: float = 0.0) -> list[bytes]:
     """The packets of one message, each at most ``mtu_bytes`` long, in send order.
 
     Per-fragment records hold whole items, the best-scored first when the message is
     sorted by score, so a sender whose last fragments miss the deadline loses its
-    weakest queries.
+    weakest queries. A whole message with ``parity`` (parity chunks per data chunk) is
+    erasure-coded: its data chunks, then its parity chunks.
     """
     if layout == "message":
         return [encode(msg, precision, message_id=message_id)]
     context, rtype, width, blocks, k = _prepare(msg, precision, message_id)
     kind = _kind_of(msg)
     count = fragment_count(k, kind=kind, precision=precision, width=width, layout=layout,
-                           mtu_bytes=mtu_bytes)
+                           mtu_bytes=mtu_bytes, parity=parity)
     if count > U16:
         raise ValueError(f"{count} fragments exceed the {U16} a message may have")
+    if layout == "whole_message" and parity:
+        record = _full_record(rtype, precision, message_id, context, k, width, blocks, kind)
+        return _coded(record, message_id, parity, mtu_bytes)
     if layout == "whole_message":
         record = _full_record(rtype, precision, message_id, context, k, width, blocks, kind)
         room = mtu_bytes - CHUNK_HEADER_BYTES
@@ -136,6 +144,19 @@ def fragment(msg: Packet, precision: Precision = "fp32", *, mtu_bytes: int = DEF
     if layout != "per_fragment":
         raise ValueError(f"unknown layout {layout!r}")
     return _fragments(rtype, precision, message_id, context, k, width, blocks, kind, mtu_bytes)
+
+
+def _coded(record: bytes, message_id: int, parity: float, mtu_bytes: int) -> list[bytes]:
+    """The coded chunks of a full record: data chunks of L bytes (the last shorter),
+    then the parity chunks of the record zero-padded to data x L."""
+    data, extra, length = coded_chunks(len(record), parity, mtu_bytes)
+    padded = np.zeros(data * length, np.uint8)
+    padded[:len(record)] = np.frombuffer(record, np.uint8)
+    pieces = [record[i * length:(i + 1) * length] for i in range(data)]
+    pieces += [row.tobytes() for row in parity_chunks(padded.reshape(data, length), extra)]
+    count = data + extra
+    return [CODED.pack(MAGIC, VERSION << 4 | T_CODED, message_id, i, data, count, len(record))
+            + piece for i, piece in enumerate(pieces)]
 
 
 def _fragments(rtype: int, precision: Precision, message_id: int, context: tuple, k: int,

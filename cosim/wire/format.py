@@ -14,6 +14,9 @@ three layouts:
   its own and the ego fuses the queries it holds.
 * ``whole_message``: one full record cut into byte chunks behind a 10-byte chunk
   header; one lost chunk loses the message (what the peers do; kept for comparison).
+  With parity (``channel.codec.parity``) the chunks are erasure-coded instead (type 4
+  below): any ``data`` of them rebuild the record, so the message survives the loss
+  of its parity chunks' worth of any chunks.
 * ``message``: one full record, unfragmented (``encode``/``decode``).
 
 Byte layout (version 4, little-endian)
@@ -90,6 +93,21 @@ XXH3-64 of the record it carries checks the reassembled bytes)::
       6    2 u16  index
       8    2 u16  count
      10    .      bytes [index * (mtu - 10), ...) of the encoded full record
+
+Coded chunk (type 4, the ``whole_message`` layout with parity), 16 bytes of header, no
+check value of its own either (the record's XXH3-64 checks what the code rebuilt)::
+
+      0    1 u8   magic 0xC7
+      1    1 u8   version << 4 | 4
+      2    4 u32  message id
+      6    2 u16  index: below ``data`` a piece of the record, from ``data`` on a parity chunk
+      8    2 u16  data: chunks the record is cut into, ceil(length / (mtu - 16))
+     10    2 u16  count: data + parity, at most 255
+     12    4 u32  length: bytes of the encoded full record
+     16    .      data chunk i: bytes [i * L, (i + 1) * L) of the record, L =
+                  ceil(length / data) (the last one shorter); parity chunk: L bytes,
+                  a Reed-Solomon combination of the data chunks zero-padded to L
+                  (:mod:`cosim.wire.erasure`)
 
 What the compact fragment rounds, and why it may
 ------------------------------------------------
@@ -186,6 +204,9 @@ FRAGMENT_HEADER_BYTES = 29
 FRAGMENT_CHECK_BYTES = 2
 FRAGMENT_OVERHEAD_BYTES = FRAGMENT_HEADER_BYTES + FRAGMENT_CHECK_BYTES
 CHUNK_HEADER_BYTES = 10
+CODED_HEADER_BYTES = 16
+MAX_CODED_CHUNKS = 255         # data + parity: distinct elements of GF(2^8) (erasure.py)
+MAX_PARITY = 4.0               # parity chunks per data chunk
 MAX_FRAGMENT_ITEMS = 0xFF      # n is 8 bits
 MAX_FRAGMENTED_K = 0xFFF       # k and first are 12 bits
 MAX_FRAGMENT_AGENT = 0xFF
@@ -290,14 +311,15 @@ class BoxPacket:
 
 Packet = Union[QueryPacket, BoxPacket]
 
-# record types: 1, 2, 3 travel in a full record's or chunk's header; compact fragments
+# record types: 1 to 4 travel in a full record's or chunk's header; compact fragments
 # carry theirs in the tag, and 6, 7 name them in a decoded Header only
-T_QUERY, T_BOX, T_CHUNK = 1, 2, 3
+T_QUERY, T_BOX, T_CHUNK, T_CODED = 1, 2, 3, 4
 T_QUERY_FRAG, T_BOX_FRAG = 6, 7
 PRECISIONS: tuple[Precision, ...] = ("fp32", "fp16", "int8")
 HEADER = struct.Struct("<BBBBIIIHHHHd")    # a full record up to and including timestamp_s (32 B)
 FRAG = struct.Struct("<BHBHII")             # a fragment up to and including k | first | n (14 B)
 CHUNK = struct.Struct("<BBIHH")
+CODED = struct.Struct("<BBIHHHI")
 CHECK = struct.Struct("<Q")
 FEATURE_DTYPE = {"fp32": np.dtype("<f4"), "fp16": np.dtype("<f2"), "int8": np.dtype("i1")}
 F4 = np.dtype("<f4")

@@ -3,7 +3,8 @@
 The byte layouts live in :mod:`cosim.wire.format`; this module only keeps what
 arrived of each message and, in ``finish``, hands over what the ego can fuse: every
 compact fragment that passed its checks (``per_fragment``), or a whole message when
-every chunk came (``whole_message``), or an unfragmented record (``message``).
+every chunk came (``whole_message``; when coded, when any ``data`` of its chunks came,
+rebuilt by :mod:`cosim.wire.erasure`), or an unfragmented record (``message``).
 
 Memory is bounded by the limits, never by a length field in the input: no packet
 longer than the MTU is kept, and every packet held is charged its length plus
@@ -19,8 +20,9 @@ from typing import Literal
 import numpy as np
 
 from cosim.core.errors import PacketError
-from cosim.wire.decoding import (Header, as_view, body_arrays, body_of, decode_record, packet_of,
-                               packet_type, read_chunk, read_header)
+from cosim.wire.decoding import (CodedChunk, Header, as_view, body_arrays, body_of, decode_record,
+                               packet_of, packet_type, read_chunk, read_coded, read_header)
+from cosim.wire.erasure import recover
 from cosim.wire.format import DEFAULT_MTU_BYTES, Expected, Packet
 
 # What the objects that keep one packet cost beyond its bytes (its header tuple, the
@@ -67,10 +69,18 @@ class Received:
 
 
 class _Chunks:
-    def __init__(self, count: int):
+    """What came of one whole message; ``coded`` is the header of its first coded
+    chunk (every other must agree with it), None for plain chunks."""
+
+    def __init__(self, count: int, coded: CodedChunk | None = None):
         self.count = count
+        self.coded = coded
         self.parts: dict[int, bytes] = {}
         self.duplicates = 0
+
+    @property
+    def needed(self) -> int:
+        return self.count if self.coded is None else self.coded.data
 
 
 class _Pieces:
@@ -114,8 +124,11 @@ class Reassembler:
         view = as_view(data)
         if len(view) > self.mtu_bytes:
             raise PacketError(f"a packet of {len(view)} B exceeds the MTU of {self.mtu_bytes} B")
-        if packet_type(view) == "chunk":
+        kind = packet_type(view)
+        if kind == "chunk":
             self._add_chunk(view, sender)
+        elif kind == "coded":
+            self._add_coded(read_coded(view), sender)
         else:
             view = as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
             self._add_record(read_header(view, max_items=self.max_items,
@@ -142,7 +155,7 @@ class Reassembler:
         self._slot(key)
         known = self._open.get(key)
         state = _Chunks(count) if known is None else known
-        if not isinstance(state, _Chunks) or state.count != count:
+        if not isinstance(state, _Chunks) or state.coded is not None or state.count != count:
             raise PacketError(f"chunk {index}/{count} contradicts message {mid} of sender "
                               f"{sender}")
         if index in state.parts:
@@ -152,6 +165,26 @@ class Reassembler:
             return
         self._charge(len(part))
         state.parts[index] = part
+        self._open[key] = state
+
+    def _add_coded(self, chunk: CodedChunk, sender: int) -> None:
+        key = (sender, chunk.message_id)
+        self._slot(key)
+        known = self._open.get(key)
+        state = _Chunks(chunk.count, chunk) if known is None else known
+        if not (isinstance(state, _Chunks) and state.coded is not None
+                and (state.coded.data, state.coded.count, state.coded.length)
+                == (chunk.data, chunk.count, chunk.length)):
+            raise PacketError(f"coded chunk {chunk.index}/{chunk.count} contradicts message "
+                              f"{chunk.message_id} of sender {sender}")
+        if chunk.index in state.parts:
+            if state.parts[chunk.index] != chunk.part:
+                raise PacketError(f"chunk {chunk.index} of message {chunk.message_id} arrived "
+                                  f"twice, different")
+            state.duplicates += 1
+            return
+        self._charge(len(chunk.part))
+        state.parts[chunk.index] = chunk.part
         self._open[key] = state
 
     def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
@@ -208,10 +241,14 @@ class Reassembler:
 
     def _whole(self, sender: int, mid: int, state: _Chunks) -> Received:
         got = len(state.parts)
-        if got < state.count:
+        if got < state.needed:
             return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
                             state.count, state.duplicates)
-        blob = b"".join(state.parts[i] for i in range(state.count))
+        try:
+            blob = _record_of(state)
+        except PacketError as exc:    # cannot happen for chunks read_coded passed
+            return Received(sender, mid, "whole_message", None, _NO_ITEMS, None, got,
+                            state.count, state.duplicates, got, str(exc))
         try:
             header, packet = decode_record(blob, max_items=self.max_items,
                                            max_width=self.max_width, expect=self.expect)
@@ -250,6 +287,23 @@ class Reassembler:
         indices = np.concatenate([np.arange(h.first, h.first + h.n) for h, _ in kept])
         return Received(sender, mid, "per_fragment", packet_of(state.header, arrays), indices,
                         state.header.k, len(records), None, state.duplicates, rejected)
+
+
+def _record_of(state: _Chunks) -> bytes:
+    """The full record a whole message's chunks carry (rebuilt, when coded, from any
+    ``data`` of them)."""
+    coded = state.coded
+    if coded is None:
+        return b"".join(state.parts[i] for i in range(state.count))
+    if all(i in state.parts for i in range(coded.data)):
+        return b"".join(state.parts[i] for i in range(coded.data))
+    length = coded.piece_bytes
+    rows = {}
+    for index, part in state.parts.items():
+        row = np.zeros(length, np.uint8)
+        row[:len(part)] = np.frombuffer(part, np.uint8)
+        rows[index] = row
+    return recover(rows, coded.data, coded.count).tobytes()[:coded.length]
 
 
 def _joined(records: list[tuple[Header, memoryview]]) -> list[np.ndarray]:

@@ -6,13 +6,16 @@ message or checking a scenario's MTU costs no kernel compilation.
 
 from __future__ import annotations
 
+import math
+
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cosim.core.errors import ConfigError
-from cosim.wire.format import (BOX_DIM, CHUNK_HEADER_BYTES, FEATURE_DTYPE,
-                               FRAGMENT_OVERHEAD_BYTES, MAX_FRAGMENT_ITEMS, MAX_FRAGMENTED_K,
+from cosim.wire.format import (BOX_DIM, CHUNK_HEADER_BYTES, CODED_HEADER_BYTES, FEATURE_DTYPE,
+                               FRAGMENT_OVERHEAD_BYTES, MAX_CODED_CHUNKS, MAX_FRAGMENT_ITEMS,
+                               MAX_FRAGMENTED_K, MAX_PARITY,
                                PRECISIONS, RECORD_OVERHEAD_BYTES, DEFAULT_MTU_BYTES, Kind,
                                Layout, Precision, box_dim)
 
@@ -39,10 +42,35 @@ def items_per_fragment(kind: Kind = "query", precision: Precision = "fp32", widt
     return max(0, min(MAX_FRAGMENT_ITEMS, fit))
 
 
+def coded_chunks(record_bytes: int, parity: float,
+                 mtu_bytes: int = DEFAULT_MTU_BYTES) -> tuple[int, int, int]:
+    """(data, parity chunks, L) of an erasure-coded whole message of ``record_bytes``:
+    the record in ``data`` chunks of L bytes (the last shorter), and ceil(parity x data)
+    parity chunks of L bytes each."""
+    room = mtu_bytes - CODED_HEADER_BYTES
+    if room <= 0:
+        raise ValueError(f"an MTU of {mtu_bytes} B cannot carry a chunk")
+    data = -(-record_bytes // room)
+    extra = math.ceil(parity * data - 1e-9)
+    if data + extra > MAX_CODED_CHUNKS:
+        raise ValueError(f"{data} data and {extra} parity chunks exceed the {MAX_CODED_CHUNKS} a "
+                         f"coded message may have")
+    return data, extra, -(-record_bytes // data)
+
+
+def _check_parity(parity: float, layout: Layout) -> None:
+    if not (0.0 <= parity <= MAX_PARITY):
+        raise ValueError(f"parity must lie in [0, {MAX_PARITY:g}], got {parity!r}")
+    if parity and layout != "whole_message":
+        raise ValueError(f"parity codes whole messages only, not the {layout} layout")
+
+
 def fragment_count(k: int, *, kind: Kind = "query", precision: Precision = "fp32",
                    width: int = 256, layout: Layout = "per_fragment",
-                   mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
-    """Packets a message of k items becomes (1 for the unfragmented ``message`` layout)."""
+                   mtu_bytes: int = DEFAULT_MTU_BYTES, parity: float = 0.0) -> int:
+    """Packets a message of k items becomes (1 for the unfragmented ``message`` layout);
+    ``parity``: parity chunks per data chunk of an erasure-coded whole message."""
+    _check_parity(parity, layout)
     if layout == "message":
         return 1
     if layout == "per_fragment":
@@ -51,30 +79,48 @@ def fragment_count(k: int, *, kind: Kind = "query", precision: Precision = "fp32
             raise ValueError(f"an MTU of {mtu_bytes} B cannot carry one {precision} {kind}")
         return max(1, -(-k // per))
     if layout == "whole_message":
+        record = RECORD_OVERHEAD_BYTES + k * item_bytes(kind, precision, width)
+        if parity:
+            data, extra, _ = coded_chunks(record, parity, mtu_bytes)
+            return data + extra
         room = mtu_bytes - CHUNK_HEADER_BYTES
         if room <= 0:
             raise ValueError(f"an MTU of {mtu_bytes} B cannot carry a chunk")
-        return -(-(RECORD_OVERHEAD_BYTES + k * item_bytes(kind, precision, width)) // room)
+        return -(-record // room)
     raise ValueError(f"unknown layout {layout!r}")
 
 
 def encoded_bits(k: int, *, kind: Kind = "query", precision: Precision = "fp32",
                  width: int = 256, layout: Layout = "per_fragment",
-                 mtu_bytes: int = DEFAULT_MTU_BYTES) -> int:
-    """Exact bits on the wire for a message of k items: every header, chunk and check."""
+                 mtu_bytes: int = DEFAULT_MTU_BYTES, parity: float = 0.0) -> int:
+    """Exact bits on the wire for a message of k items: every header, chunk and check
+    (and parity chunk)."""
     body = k * item_bytes(kind, precision, width)
     count = fragment_count(k, kind=kind, precision=precision, width=width, layout=layout,
-                           mtu_bytes=mtu_bytes)
+                           mtu_bytes=mtu_bytes, parity=parity)
     if layout == "per_fragment":
         return 8 * (count * FRAGMENT_OVERHEAD_BYTES + body)
+    if layout == "whole_message" and parity:
+        record = RECORD_OVERHEAD_BYTES + body
+        _, extra, length = coded_chunks(record, parity, mtu_bytes)
+        return 8 * (record + count * CODED_HEADER_BYTES + extra * length)
     if layout == "whole_message":
         return 8 * (RECORD_OVERHEAD_BYTES + body + count * CHUNK_HEADER_BYTES)
     return 8 * (RECORD_OVERHEAD_BYTES + body)
 
 
+def _bits_or_inf(k: int, **shape) -> float:
+    """:func:`encoded_bits`, or infinity where the MTU cannot carry the message or a coded
+    one would need more chunks than the code allows: a size no budget admits."""
+    try:
+        return encoded_bits(k, **shape)
+    except ValueError:
+        return math.inf
+
+
 def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] = ("fp32",),
           kind: Kind = "query", width: int = 256, layout: Layout = "per_fragment",
-          mtu_bytes: int = DEFAULT_MTU_BYTES) -> tuple[int, Precision, int]:
+          mtu_bytes: int = DEFAULT_MTU_BYTES, parity: float = 0.0) -> tuple[int, Precision, int]:
     """The largest k <= k_max (and a precision) whose encoded size fits ``budget_bits``.
 
     ``precisions`` is in order of preference: the first that carries all k_max items
@@ -82,21 +128,20 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
     (the earlier on a tie), since a missing query costs more AP than a coarse one.
     Returns (k, precision, bits). When not even an empty message fits, returns
     (0, precisions[0], 0): send nothing. In the ``per_fragment`` layout k is at most
-    4,095, what a compact fragment can number.
+    4,095, what a compact fragment can number; with parity, k is at most what 255
+    coded chunks carry.
     """
     if not precisions:
         raise ValueError("precisions must name at least one precision")
+    _check_parity(parity, layout)
     if layout == "per_fragment":
         k_max = min(k_max, MAX_FRAGMENTED_K)
     best: tuple[int, Precision, int] | None = None
     for precision in precisions:
-        def bits(k: int) -> int:
-            return encoded_bits(k, kind=kind, precision=precision, width=width, layout=layout,
-                                mtu_bytes=mtu_bytes)
-        try:
-            if bits(0) > budget_bits:
-                continue
-        except ValueError:          # the MTU cannot carry this precision at all
+        def bits(k: int) -> float:
+            return _bits_or_inf(k, kind=kind, precision=precision, width=width,
+                                layout=layout, mtu_bytes=mtu_bytes, parity=parity)
+        if bits(0) > budget_bits:
             continue
         lo, hi = 0, k_max           # bits(lo) fits; find the largest k that does
         while lo < hi:
@@ -115,7 +160,8 @@ def fit_k(budget_bits: float, k_max: int, *, precisions: tuple[Precision, ...] =
 def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
               precisions: tuple[Precision, ...] = ("fp32",), kind: Kind = "query",
               width: int = 256, layout: Layout = "per_fragment",
-              mtu_bytes: int = DEFAULT_MTU_BYTES) -> tuple[int, Precision, int, int]:
+              mtu_bytes: int = DEFAULT_MTU_BYTES,
+              parity: float = 0.0) -> tuple[int, Precision, int, int]:
     """The mixed message within ``budget_bits``: the top k queries and, as a box message
     beside them, the detections those k queries leave to boxes.
 
@@ -127,25 +173,28 @@ def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
     best-scored that fit. Returns (k, precision, boxes, bits).
     """
     rank = np.sort(np.asarray(cover_rank, dtype=np.int64))
+    _check_parity(parity, layout)
     if layout == "per_fragment":
         k_max = min(k_max, MAX_FRAGMENTED_K)
 
-    def box_bits(n: int) -> int:
-        return encoded_bits(n, kind="box", layout=layout, mtu_bytes=mtu_bytes) if n else 0
+    def box_bits(n: int) -> float:
+        return _bits_or_inf(n, kind="box", layout=layout, mtu_bytes=mtu_bytes,
+                            parity=parity) if n else 0
 
     best: tuple[int, Precision, int, int] | None = None
     for precision in precisions:
+        def query_bits(k: int) -> float:
+            return _bits_or_inf(k, kind=kind, precision=precision, width=width,
+                                layout=layout, mtu_bytes=mtu_bytes, parity=parity)
+        if math.isinf(query_bits(0)):         # the MTU cannot carry this precision at all
+            continue
         found = None
         for k in range(k_max, -1, -1):        # the largest k first; <= 64 steps in practice
-            try:
-                bits = encoded_bits(k, kind=kind, precision=precision, width=width,
-                                    layout=layout, mtu_bytes=mtu_bytes) if k else 0
-            except ValueError:                # the MTU cannot carry this precision at all
-                break
+            bits = query_bits(k) if k else 0
             boxes = int(len(rank) - np.searchsorted(rank, k, side="left"))
             total = bits + box_bits(boxes)
             if total <= budget_bits and (k or boxes):
-                found = (k, precision, boxes, total)
+                found = (k, precision, boxes, int(total))
                 break
         if found is None:
             continue
@@ -156,7 +205,8 @@ def fit_mixed(budget_bits: float, k_max: int, cover_rank, *,
     if best is not None:
         return best
     # not every box fits: as many of the best-scored detections as do, boxes alone
-    n, _, bits = fit_k(budget_bits, len(rank), kind="box", layout=layout, mtu_bytes=mtu_bytes)
+    n, _, bits = fit_k(budget_bits, len(rank), kind="box", layout=layout, mtu_bytes=mtu_bytes,
+                       parity=parity)
     return 0, precisions[0], n, bits
 
 

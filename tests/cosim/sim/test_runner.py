@@ -66,9 +66,11 @@ def test_bytes_cross_zenoh_and_ap_is_scored(model, cache, tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(300)
 def test_per_fragment_keeps_more_queries_than_whole_message_under_loss(model, cache, tmp_path):
-    # fragment loss alone: the scheduled medium has no collisions to add to it
+    # fragment loss alone: the scheduled medium has no collisions to add to it; whole
+    # messages without parity (one lost chunk loses the message)
     links = _run(model, tmp_path / "a", overrides={"channel.loss.probability": 0.5,
-                                                   "channel.medium.access": "scheduled"}).links
+                                                   "channel.medium.access": "scheduled",
+                                                   "channel.codec.parity": 0.0}).links
     held = links.groupby("method").items_held.sum()
     sent = links.groupby("method")["items"].sum()
     frags = links[links.method == "cocmt_whole"].fragments
@@ -77,6 +79,32 @@ def test_per_fragment_keeps_more_queries_than_whole_message_under_loss(model, ca
     # message survives only when all of its fragments do (0.5^4 ~ 6 %).
     assert held["cocmt"] > 0.35 * sent["cocmt"]
     assert held["cocmt"] > 3 * held["cocmt_whole"]
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_parity_lets_a_whole_message_lose_half_its_chunks(model, cache, tmp_path):
+    loss = {"channel.loss.probability": 0.5, "channel.medium.access": "scheduled"}
+    # a budget below the tiny model's 16 queries, so that it decides how many travel
+    plain = _run(model, tmp_path / "a", overrides={**loss, "channel.codec.parity": 0.0},
+                 budget_bits=0.03e6).links
+    coded = _run(model, tmp_path / "b", overrides={**loss, "channel.codec.parity": 1.0},
+                 budget_bits=0.03e6).links
+    whole = coded[(coded.method == "cocmt_whole") & (coded.fragments > 0)]
+    # parity 1: as many parity chunks as data chunks, so any half of them rebuild it
+    assert (whole.fragments % 2 == 0).all()
+    arrived = whole.fragments - whole.lost - whole.late
+    assert (whole.items_held[arrived >= whole.fragments // 2]
+            == whole["items"][arrived >= whole.fragments // 2]).all()
+    assert (whole.items_held[arrived < whole.fragments // 2] == 0).all()
+    assert (arrived < whole.fragments).any() and (whole.items_held > 0).any()
+    # the budget counts the parity: half the queries a message, more of them held
+    assert whole["items"].mean() < 0.6 * plain[plain.method == "cocmt_whole"]["items"].mean()
+    held = lambda t: t[t.method == "cocmt_whole"].items_held.sum()
+    assert held(coded) > held(plain)
+    # per-fragment messages carry no parity
+    assert coded[coded.method == "cocmt"].equals(plain[plain.method == "cocmt"])
 
 
 @pytest.mark.sumo

@@ -51,8 +51,14 @@ CHUNK_HEADER = (
 )
 CHUNK_BODY_AT = 10
 
+CODED_HEADER = (
+    (0, "B", "magic"), (1, "B", "version_type"), (2, "I", "message_id"), (6, "H", "index"),
+    (8, "H", "data"), (10, "H", "count"), (12, "I", "length"),
+)
+CODED_BODY_AT = 16
+
 MAGIC_BYTE, VERSION_4 = 0xC7, 4
-TYPE_QUERY, TYPE_BOX, TYPE_CHUNK = 1, 2, 3
+TYPE_QUERY, TYPE_BOX, TYPE_CHUNK, TYPE_CODED = 1, 2, 3, 4
 PRECISION_CODE = {"fp32": 0, "fp16": 1, "int8": 2}
 ANGLE_UNIT_RAD = 2 * math.pi / 65536
 
@@ -87,7 +93,8 @@ def signed_fragment(header: bytes, body: bytes) -> bytes:
 
 @pytest.mark.parametrize("table, body_at", [(FULL_HEADER, FULL_BODY_AT),
                                             (FRAGMENT_HEADER, FRAGMENT_BODY_AT),
-                                            (CHUNK_HEADER, CHUNK_BODY_AT)])
+                                            (CHUNK_HEADER, CHUNK_BODY_AT),
+                                            (CODED_HEADER, CODED_BODY_AT)])
 def test_the_table_is_contiguous(table, body_at):
     # the table as transcribed leaves no gap and no overlap, and ends where the body starts
     at = 0
@@ -423,3 +430,121 @@ def test_chunks_of_every_other_version_are_refused(version):
         carried = chunks(full_record("query", "fp32", version), 400)
         (got,), rejected = wire.reassemble(carried, mtu_bytes=400)
         assert rejected == 0 and got.packet is None and "version" in got.error
+
+
+# ---------------------------------------------------------------- coded chunks
+
+def gf_mul(a: int, b: int) -> int:
+    """GF(2^8) product modulo x^8 + x^4 + x^3 + x^2 + 1 (0x11D), shift and add: no tables."""
+    out = 0
+    while b:
+        if b & 1:
+            out ^= a
+        a <<= 1
+        if a & 0x100:
+            a ^= 0x11D
+        b >>= 1
+    return out
+
+
+def gf_inv(a: int) -> int:
+    return next(b for b in range(1, 256) if gf_mul(a, b) == 1)
+
+
+def coded_chunks(record: bytes, mtu: int, parity: int) -> list[bytes]:
+    """The documented coded layout, from the table: data pieces of L = ceil(length /
+    data) bytes, then parity chunk j = sum over i of 1 / (x_j + y_i) x piece i, with
+    x_j = data + j, y_i = i, over the zero-padded pieces."""
+    data = -(-len(record) // (mtu - 16))
+    length = -(-len(record) // data)
+    pieces = [record[i * length:(i + 1) * length] for i in range(data)]
+    padded = [p + bytes(length - len(p)) for p in pieces]
+    for j in range(parity):
+        row = bytearray(length)
+        for i, piece in enumerate(padded):
+            c = gf_inv((data + j) ^ i)
+            for b in range(length):
+                row[b] ^= gf_mul(c, piece[b])
+        pieces.append(bytes(row))
+    return [bytes(pack(CODED_HEADER, {"magic": MAGIC_BYTE,
+                                      "version_type": VERSION_4 << 4 | TYPE_CODED,
+                                      "message_id": FULL_IDS["message_id"], "index": i,
+                                      "data": data, "count": data + parity,
+                                      "length": len(record)}))
+            + piece for i, piece in enumerate(pieces)]
+
+
+@pytest.mark.parametrize("kind, precision", [("query", "fp16"), ("box", "fp32")])
+def test_the_encoder_writes_the_documented_coded_chunks(kind, precision):
+    record = full_record(kind, precision)
+    mtu = 16 + len(record) // 3 + 1         # three data chunks, the last one shorter
+    ours = coded_chunks(record, mtu, parity=2)       # parity 2/3: ceil(0.667 x 3) = 2
+    theirs = wire.fragment(message(kind, FULL_IDS), precision, mtu_bytes=mtu,
+                           layout="whole_message", message_id=FULL_IDS["message_id"],
+                           parity=2 / 3)
+    assert len(ours) == 5 and len(ours[2]) < len(ours[0]) == len(ours[4])
+    assert theirs == ours
+    assert wire.encoded_bits(K, kind=kind, precision=precision, width=WIDTH,
+                             layout="whole_message", mtu_bytes=mtu, parity=2 / 3) == \
+        8 * sum(map(len, ours))
+
+
+@pytest.mark.parametrize("lost", [(0,), (1, 2), (0, 2), (3, 4), ()])
+def test_the_reassembler_rebuilds_hand_packed_coded_chunks_from_any_three(lost):
+    record = full_record("query", "int8")
+    mtu = 16 + len(record) // 3 + 1
+    ours = coded_chunks(record, mtu, parity=2)
+    arrived = [c for i, c in enumerate(ours) if i not in lost][::-1]     # any order
+    (got,), rejected = wire.reassemble(arrived, sender=4, mtu_bytes=mtu)
+    assert rejected == 0 and got.complete and got.layout == "whole_message"
+    assert (got.fragments, got.expected) == (5 - len(lost), 5)
+    assert_carries(got.packet, "query", "int8", FULL_IDS, pose=full_pose())
+
+
+def test_a_coded_message_with_fewer_than_data_chunks_is_lost_not_an_error():
+    record = full_record("query", "fp32")
+    mtu = 16 + len(record) // 3 + 1
+    ours = coded_chunks(record, mtu, parity=2)
+    (got,), rejected = wire.reassemble([ours[0], ours[4]], mtu_bytes=mtu)
+    assert rejected == 0 and got.packet is None and got.error is None
+    assert (got.fragments, got.expected) == (2, 5)
+
+
+def test_a_corrupted_parity_chunk_fails_the_record_check_and_is_counted():
+    record = full_record("query", "fp32")
+    mtu = 16 + len(record) // 3 + 1
+    ours = coded_chunks(record, mtu, parity=2)
+    bad = bytearray(ours[3])
+    bad[40] ^= 0x10
+    (got,), rejected = wire.reassemble([ours[0], ours[2], bytes(bad)], mtu_bytes=mtu)
+    assert rejected == 0 and got.packet is None and got.rejected == 3
+    assert "check" in got.error
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("data", 0, "not a valid code"), ("count", 256, "not a valid code"),
+    ("index", 5, "not a valid code"), ("length", 2, "cannot fill"),
+    ("length", 10_000, "does not make|holds")])
+def test_coded_chunks_whose_header_lies_are_refused(field, value, match):
+    record = full_record("query", "fp32")
+    mtu = 16 + len(record) // 3 + 1
+    chunk = coded_chunks(record, mtu, parity=2)[1]
+    fields = dict(zip([name for _, _, name in CODED_HEADER],
+                      struct.unpack_from("<BBIHHHI", chunk)))
+    fields[field] = value
+    forged = bytes(pack(CODED_HEADER, fields)) + chunk[CODED_BODY_AT:]
+    with pytest.raises(PacketError, match=match):
+        Reassembler(mtu_bytes=mtu).add(forged)
+
+
+def test_coded_chunks_of_one_message_must_agree_on_the_code():
+    record = full_record("query", "fp32")
+    mtu = 16 + len(record) // 3 + 1
+    ours = coded_chunks(record, mtu, parity=2)
+    other = coded_chunks(record, mtu, parity=1)[3]        # count 4, not 5
+    r = Reassembler(mtu_bytes=mtu)
+    r.add(ours[0])
+    with pytest.raises(PacketError, match="contradicts"):
+        r.add(other)
+    with pytest.raises(PacketError, match="contradicts"):
+        r.add(chunks(record, mtu)[1])                      # a plain chunk of the same id
