@@ -15,7 +15,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from cosim.core.config import Scenario, load_scenario, parse_override
+from cosim.core import units
+from cosim.core.config import Scenario, load_scenario, parse_override, parse_pose_noise
 from cosim.core.errors import ConfigError, CosimError
 from cosim.core.runtime import END_WITH_PARENT_ENV, end_with_parent, flush_denormals
 
@@ -65,6 +66,12 @@ def _run_overrides(args: argparse.Namespace) -> dict:
         overrides["channel.loss.probability"] = args.loss
     if args.latency is not None:
         overrides["channel.latency.fixed"] = args.latency
+    if getattr(args, "pose_noise", None) is not None:
+        xy, yaw = parse_pose_noise(args.pose_noise)
+        overrides["agents.pose_noise.xy"] = f"{xy:g}m"
+        overrides["agents.pose_noise.yaw"] = f"{yaw:g}deg"
+    if getattr(args, "age", None) is not None:
+        overrides["agents.age"] = args.age
     if args.bw is not None:
         overrides["run.budget"] = args.bw
     if args.frames is not None:
@@ -162,6 +169,19 @@ def _sweep(args: argparse.Namespace) -> int:
         raise ConfigError(f"--loss {args.loss!r}: expected comma-separated probabilities") from None
     if any(not 0 <= x <= 1 for x in losses):
         raise ConfigError(f"--loss {args.loss!r}: probabilities lie in [0, 1]")
+    poses = [parse_pose_noise(p, what="--pose-noise")
+             for p in args.pose_noise.split(",")]
+    ages = []
+    for text in args.age.split(","):
+        try:
+            ages.append(units.duration_s(text.strip()) * 1e3)
+        except ValueError as exc:
+            raise ConfigError(f"--age {args.age!r}: {exc}") from None
+    for a in ages:       # each point's `cosim run` checks its age so: refuse one now
+        try:
+            load_scenario(args.scenario, {**overrides, "agents.age": f"{a:g}ms"})
+        except ConfigError as exc:
+            raise ConfigError(f"--age {a:g}ms: {exc.detail}") from None
     extra = [f"--set={t}" for t in args.set or []]
     if args.frames is not None:
         extra += ["--frames", str(args.frames)]
@@ -170,12 +190,15 @@ def _sweep(args: argparse.Namespace) -> int:
     out = writable_directory(Path(args.out) if args.out else Path("runs") / f"{scenario.name}-sweep")
     if args.scheduler and args.executor != "dask":
         raise ConfigError("--scheduler names a Dask scheduler: give --executor dask with it")
-    results = sweep(str(args.scenario), budgets, losses, out, workers=args.workers,
+    results = sweep(str(args.scenario), budgets, losses, out, poses=poses, ages_ms=ages,
+                    workers=args.workers,
                     executor=args.executor, scheduler=args.scheduler, extra=extra,
                     point_figures=args.point_figures,
                     on_point=lambda p: print(f"done {p.name}", flush=True))
-    table = results.pivot_table(index=["budget_bits", "loss"], columns="method", values="ap50")
-    print("AP@0.5 by budget (bits) and loss:")
+    axes = ["budget_bits", "loss"] + [a for a in ("pose_xy_m", "pose_yaw_deg", "age_ms")
+                                      if results[a].nunique() > 1]
+    table = results.pivot_table(index=axes, columns="method", values="ap50")
+    print(f"AP@0.5 by {', '.join(axes)}:")
     print(table.round(3).to_string())
     print(f"results in {out}")
     return 0
@@ -243,6 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=float,
                    help="Bernoulli fragment loss probability (collisions come on top)")
     p.add_argument("--latency", help="fixed latency on top of airtime, e.g. 20ms")
+    p.add_argument("--pose-noise", help="every agent's pose error per frame: standard "
+                   "(0.2 m / 0.2 deg), none, or X/Y in metres / degrees (agents.pose_noise)")
+    p.add_argument("--age", help="each CAV captures this long before the ego, e.g. 100ms "
+                   "(agents.age)")
     p.add_argument("--frames", type=int)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
@@ -267,10 +294,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ladder", action="store_true", help="as the run it joins")
     p.set_defaults(func=_agent)
 
-    p = scenario_command("sweep", "run a grid of budgets x loss rates, resumable")
+    p = scenario_command("sweep", "run a grid of budgets x loss rates (x pose errors x "
+                         "ages), resumable")
     p.add_argument("--bw", required=True,
                    help="comma-separated budgets as run's --bw, e.g. 0.05Mb,0.1Mb,5Mbps")
     p.add_argument("--loss", default="0", help="comma-separated Bernoulli loss rates")
+    p.add_argument("--pose-noise", default="none",
+                   help="comma-separated pose errors as run's --pose-noise, e.g. "
+                   "none,standard,0.4/0.4")
+    p.add_argument("--age", default="0ms",
+                   help="comma-separated capture ages as run's --age, e.g. 0ms,50ms,100ms")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--executor", choices=("local", "dask"), default="local")
     p.add_argument("--scheduler", metavar="ADDRESS",

@@ -86,6 +86,9 @@ class TrafficConfig:
     cav_share: float = bounded(0.5, lo=0.0, hi=1.0)   # CAV penetration rate
     warmup_s: float = quantity("duration", 30.0, lo=0.0, hi=3600.0)
     max_duration_s: float = quantity("duration", 120.0, lo=0.1, hi=36000.0)
+    # How long a lane change takes (SUMO's --lanechange.duration): 0 is SUMO's default,
+    # a jump of a lane width within one step; above 0 the car moves across continuously.
+    lane_change_duration_s: float = quantity("duration", 0.0, lo=0.0, hi=10.0)
 
     def problem(self) -> tuple[str, str] | None:
         for name, share in self.mix.items():
@@ -96,6 +99,48 @@ class TrafficConfig:
         if sum(self.mix.values()) <= 0:
             return "mix", "the shares must add up to more than 0"
         return None
+
+
+@dataclass(frozen=True)
+class PoseNoiseConfig:
+    """What each agent's reported pose (GNSS/INS) gets wrong, the ego's too: a Gaussian
+    error per frame on x, y (``xy`` per axis) and yaw, and optionally a slowly varying
+    bias of its own per vehicle (``bias_xy``, ``bias_yaw``: standard deviations; it
+    wanders over about ``bias_period``). Messages carry the reported pose and the ego
+    aligns with it; the simulated world, the sensors and the ground truth stay exact.
+    The field's standard setting is 0.2 m / 0.2 deg (``cosim run --pose-noise standard``)."""
+
+    xy_m: float = quantity("distance", 0.0, lo=0.0, hi=10.0)
+    yaw_rad: float = quantity("angle", 0.0, lo=0.0, hi=math.radians(10.0))
+    bias_xy_m: float = quantity("distance", 0.0, lo=0.0, hi=10.0)
+    bias_yaw_rad: float = quantity("angle", 0.0, lo=0.0, hi=math.radians(10.0))
+    bias_period_s: float = quantity("duration", 10.0, lo=0.1, hi=1e5)
+
+    @property
+    def enabled(self) -> bool:
+        return any((self.xy_m, self.yaw_rad, self.bias_xy_m, self.bias_yaw_rad))
+
+
+POSE_NOISE_PRESETS = {"none": (0.0, 0.0), "standard": (0.2, 0.2)}   # (m, deg)
+
+
+def parse_pose_noise(text: str, *, what: str = "--pose-noise") -> tuple[float, float]:
+    """``standard``, ``none``/``0`` or ``X/Y`` (X metres on x and y, Y degrees of yaw,
+    per frame) -> (sigma_xy_m, sigma_yaw_deg); ConfigError naming ``what`` otherwise."""
+    text = str(text).strip()
+    if text in POSE_NOISE_PRESETS:
+        return POSE_NOISE_PRESETS[text]
+    if text == "0":
+        return 0.0, 0.0
+    xy, slash, yaw = text.partition("/")
+    try:
+        values = float(xy.removesuffix("m")), float(yaw.removesuffix("deg"))
+    except ValueError:
+        values = None
+    if not slash or values is None or not all(math.isfinite(v) and v >= 0 for v in values):
+        raise ConfigError(f"{what} {text!r}: expected standard, none, or X/Y (metres / "
+                          f"degrees, e.g. 0.2/0.2)")
+    return values
 
 
 @dataclass(frozen=True)
@@ -116,6 +161,15 @@ class AgentsConfig:
     # Classes that may carry the V2V unit; the detector is trained on a roof LiDAR at
     # car/van height, so buses and trucks are traffic only by default.
     cav_classes: tuple[str, ...] = ("car", "van")
+    pose_noise: PoseNoiseConfig = PoseNoiseConfig()
+    # When each CAV's LiDAR captures: with the ego's (aligned), or at a phase of its own
+    # in the frame period (random_phase: drawn per vehicle), so its latest sweep is up to
+    # a frame older than the ego's; ``age`` makes every CAV's capture older still. A CAV
+    # senses, and its message describes, the scene at its own capture time (SUMO's
+    # states interpolated between steps: cosim.scene.capture); the ground truth is the
+    # ego's capture time.
+    sync: Literal["aligned", "random_phase"] = "aligned"
+    age_s: float = quantity("duration", 0.0, lo=0.0, hi=2.0)
 
     @property
     def cav_slots(self) -> int:

@@ -28,6 +28,7 @@ import xxhash
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario, to_dict
 from cosim.core.arrayfile import read_arrays, write_arrays
+from cosim.scene.capture import capture_offsets
 from cosim.scene.network import cache_root
 from cosim.scene.sensing import sense
 from cosim.scene.traffic import Traffic
@@ -61,6 +62,20 @@ class AgentPerception:
     boxes: np.ndarray
     box_scores: np.ndarray
     points: int
+    # The pose the agent reports (GNSS/INS, with its error: cosim.scene.localisation);
+    # None where it reports the true ``pose``. Messages carry it and the ego aligns with
+    # it; the agent's sensing and its ground truth use ``pose``.
+    reported_pose: np.ndarray | None = None
+    # When its LiDAR captured (sim time, s): None at the frame's time. ``pose`` is its
+    # pose then (cosim.scene.capture).
+    capture_s: float | None = None
+
+    def captured(self, frame_time_s: float) -> float:
+        return frame_time_s if self.capture_s is None else self.capture_s
+
+    @property
+    def pose_as_reported(self) -> np.ndarray:
+        return self.pose if self.reported_pose is None else self.reported_pose
 
 
 @dataclass(frozen=True)
@@ -101,6 +116,11 @@ def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
     content = {k: to_dict(getattr(scenario, k)) for k in
                ("network", "traffic", "agents", "lidar", "evaluation", "frame_rate_hz")}
     content["evaluation"].pop("drop_self")      # what the ego reports, not what it perceives
+    content["agents"].pop("pose_noise")         # what the agents report, not what they sense
+    for section, name, default in (("agents", "sync", "aligned"), ("agents", "age_s", 0.0),
+                                   ("traffic", "lane_change_duration_s", 0.0)):
+        if content[section].get(name) == default:    # in the key only when set, so the
+            content[section].pop(name)               # keys of runs without them stay valid
     content.update(seed=seed, checkpoint=checkpoint_hash, format=CACHE_FORMAT)
     if scenario.model.device != "cpu":  # another device rounds differently
         content["device"] = scenario.model.device
@@ -162,12 +182,16 @@ class Perception:
                     continue
                 timings = {"sumo_s": time.perf_counter() - t0}
                 t1 = time.perf_counter()
-                views = sense(world, self.scenario.lidar, self.seed)
+                offsets = capture_offsets(world, self.scenario.agents, self.seed,
+                                          self.scenario.dt_s)
+                views = sense(world, self.scenario.lidar, self.seed,
+                              offsets if offsets.any() else None)
                 timings["lidar_s"] = time.perf_counter() - t1
                 truth = ground_truth(world, views[0].pose, [v.labels for v in views],
                                      self.scenario.evaluation)
                 t2 = time.perf_counter()
-                agents = self._stage1(views)
+                agents = [a if not lag else dataclasses.replace(a, capture_s=world.time_s - lag)
+                          for a, lag in zip(self._stage1(views), offsets)]
                 timings["stage1_s"] = time.perf_counter() - t2
                 frame = FramePerception(
                     frame=world.frame, time_s=world.time_s, agents=agents,
@@ -236,6 +260,8 @@ class Perception:
             for name in ("pose", "queries", "centres", "scores", "codes", "boxes", "box_scores"):
                 arrays[f"{name}_{i}"] = getattr(a, name)
             arrays[f"points_{i}"] = np.array(a.points)
+            if a.capture_s is not None:
+                arrays[f"capture_s_{i}"] = np.array(a.capture_s)
         arrays["entry_key"] = np.array(self._entry_key(frame.frame))
         arrays["check"] = np.array(check_value(arrays))
         write_arrays(self._path(frame.frame), arrays)
@@ -285,7 +311,9 @@ def _frame(d: dict[str, np.ndarray]) -> FramePerception:
         queries=d[f"queries_{a}"], centres=d[f"centres_{a}"], scores=d[f"scores_{a}"],
         codes=d[f"codes_{a}"],
         boxes=d[f"boxes_{a}"], box_scores=d[f"box_scores_{a}"],
-        points=int(d[f"points_{a}"])) for a, vid in enumerate(d["agent_ids"])]
+        points=int(d[f"points_{a}"]),
+        capture_s=float(d[f"capture_s_{a}"]) if f"capture_s_{a}" in d else None)
+        for a, vid in enumerate(d["agent_ids"])]
     return FramePerception(
         frame=int(d["frame"]), time_s=float(d["time_s"]), agents=agents,
         agent_vehicles=d["agent_vehicles"], gt_boxes=d["gt_boxes"],

@@ -9,6 +9,7 @@ import numpy as np
 from cosim.scene import lidar
 from cosim.core.config import LidarConfig
 from cosim.core.seeding import stream
+from cosim.scene.capture import world_at
 from cosim.scene.world import WorldState
 
 GROUND = -1     # label of a ground return
@@ -28,14 +29,18 @@ class AgentView:
     labels: np.ndarray
 
 
-def sense(world: WorldState, cfg: LidarConfig, seed: int) -> list[AgentView]:
-    """Scan from the ego and each CAV (ego first); noise streams keyed by (frame, vehicle id)."""
+def sense(world: WorldState, cfg: LidarConfig, seed: int,
+          offsets_s: np.ndarray | None = None) -> list[AgentView]:
+    """Scan from the ego and each CAV (ego first); noise streams keyed by (frame, vehicle
+    id). ``offsets_s`` (A,): how long before the frame's time each agent captured
+    (:func:`cosim.scene.capture.capture_offsets`); it scans the scene as it was then."""
     vehicles = len(world.vehicle_ids)
-    boxes = np.concatenate([world.vehicle_boxes, world.building_boxes], axis=0)
     reflectivity = lidar.materials(vehicles, len(world.building_boxes))
     views = []
-    for agent in world.agents:
-        pose = lidar.sensor_pose(world.vehicle_boxes[agent], cfg.mount_height_m)
+    for i, agent in enumerate(world.agents):
+        at = world if offsets_s is None else world_at(world, world.time_s - offsets_s[i])
+        boxes = np.concatenate([at.vehicle_boxes, at.building_boxes], axis=0)
+        pose = lidar.sensor_pose(at.vehicle_boxes[agent], cfg.mount_height_m)
         rng = stream(seed, "lidar", world.frame, world.vehicle_ids[agent])
         scan = lidar.scan(boxes, pose, cfg, rng, exclude=agent, reflectivity=reflectivity)
         labels = scan.labels.astype(np.int32, copy=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ import numpy as np
 
 from cosim.core.config import AgentsConfig, Scenario
 from cosim.core.errors import SumoError
+from cosim.scene.capture import oldest_s
 from cosim.scene.network import SceneFiles, build_scene
 from cosim.scene.world import WorldState
 
@@ -94,6 +96,8 @@ class Traffic:
                 "--step-length", f"{self.scenario.dt_s:g}", "--no-step-log", "true",
                 "--no-warnings", "true", "--collision.action", "warn",
                 "--time-to-teleport", "-1"]
+        if self.scenario.traffic.lane_change_duration_s > 0:
+            args += ["--lanechange.duration", f"{self.scenario.traffic.lane_change_duration_s:g}"]
         try:
             libsumo.start(args)
         except Exception as exc:  # libsumo raises its own TraCIException types
@@ -148,11 +152,15 @@ class Traffic:
         used: set[str] = set()
         inside_before = self._inside(self.snapshot())
         frame = 0
+        past: deque = deque(maxlen=self.history_steps)
         for _ in range(limit if not follow_next_ego else 10**9):
             if max_frames is not None and frame >= max_frames:
                 return
             self.step()
             snap = self.snapshot()
+            history = tuple(past)
+            if past.maxlen:
+                past.append((self.time_s, snap.ids, snap.boxes))
             if ego_id is not None and ego_id not in snap.ids:
                 log.info("ego %s left the scene at t=%.1f s", ego_id, self.time_s)
                 if not follow_next_ego:
@@ -174,11 +182,19 @@ class Traffic:
                 frame=frame, time_s=self.time_s, vehicle_ids=snap.ids,
                 vehicle_classes=snap.classes, vehicle_boxes=snap.boxes,
                 speeds_mps=snap.speeds, is_cav=snap.cav, building_boxes=self.scene.buildings,
-                ego=ego, cavs=select_cavs(snap.boxes, snap.cav, ego, self.scenario.agents))
+                ego=ego, cavs=select_cavs(snap.boxes, snap.cav, ego, self.scenario.agents),
+                history=history)
             frame += 1
         if not used:
             raise SumoError(f"no ego found within {traffic.max_duration_s:g} s after warm-up "
                             f"(agents.ego = {self.scenario.agents.ego!r})")
+
+    @property
+    def history_steps(self) -> int:
+        """SUMO steps a frame keeps of the scene before it: enough for the oldest capture
+        the scenario's agents may make (cosim.scene.capture), none when all are aligned."""
+        oldest = oldest_s(self.scenario.agents, self.scenario.dt_s)
+        return math.ceil(oldest / self.scenario.dt_s - 1e-9) + 1 if oldest > 0 else 0
 
     def _inside(self, snap: _Snapshot) -> set[str]:
         cx, cy = self.scene.centre_xy

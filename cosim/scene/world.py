@@ -39,6 +39,9 @@ class WorldState:
     building_boxes: np.ndarray
     ego: int
     cavs: tuple[int, ...]
+    # The scene at the SUMO steps before this one, oldest first, as (time_s, vehicle ids,
+    # (V', 7) boxes): what a CAV that captured earlier saw (cosim.scene.capture)
+    history: tuple[tuple[float, tuple[str, ...], np.ndarray], ...] = ()
 
     def __post_init__(self) -> None:
         v = len(self.vehicle_ids)

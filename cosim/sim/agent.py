@@ -20,6 +20,7 @@ from cosim.core.config import Scenario
 from cosim.link.channel import build_medium
 from cosim.link.sizing import build_sizing
 from cosim.link.transport import AgentLink, LinkSpec, transport_frame
+from cosim.scene.localisation import localise
 from cosim.scene.perception import Perception
 from cosim.sim.exchange import (AGENT_WAIT_S, message_id, offer_note, read_medium_report,
                                 vehicle_number)
@@ -53,6 +54,7 @@ def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: i
         with link.publisher(slot) as sender:
             sender.wait_for_receiver()
             for fp in perception.frames(frames):
+                fp = localise(fp, scenario.agents.pose_noise, seed)
                 stations = {s: vehicle_number(fp.agents[s].vehicle_id)
                             for s in range(1, len(fp.agents))}
                 for vi, (budget, method) in enumerate(variants):   # the ego's order
@@ -64,7 +66,8 @@ def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: i
                     if slot < len(fp.agents):   # else no CAV holds this slot now: close the frame
                         allowed = sizings[vi].budget_bits(stations[slot], budget,
                                                           neighbours=len(stations))
-                        offer = method.offer(fp.agents[slot], slot, fp.frame, fp.time_s,
+                        agent = fp.agents[slot]
+                        offer = method.offer(agent, slot, fp.frame, agent.captured(fp.time_s),
                                              allowed, message_id=message_id(frame))
                         sender.send(frame, offer.fragments, note=offer_note(offer))
                     else:

@@ -87,7 +87,8 @@ class InProcess:
         """``budget_bits``: what each CAV slot may send this frame (its sizing's call);
         ``backlog``: the senders' queues on this method's medium."""
         t0 = time.perf_counter()
-        offers = {slot: method.offer(agent, slot, fp.frame, fp.time_s, budget_bits[slot],
+        offers = {slot: method.offer(agent, slot, fp.frame, agent.captured(fp.time_s),
+                                     budget_bits[slot],
                                      message_id=message_id(transport_frame))
                   for slot, agent in enumerate(fp.agents[1:], start=1)}
         offered = {slot: o.fragments for slot, o in offers.items()}

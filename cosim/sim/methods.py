@@ -98,7 +98,7 @@ class LateFusion:
                                  mtu_bytes=self.codec.mtu_bytes, parity=parity)
         if bits == 0:
             return NOTHING
-        packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
+        packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose_as_reported,
                                  agent.boxes[:n].astype(np.float32),
                                  agent.box_scores[:n].astype(np.float32))
         fragments = wire.fragment(packet, "fp32", mtu_bytes=self.codec.mtu_bytes,
@@ -113,7 +113,7 @@ class LateFusion:
             for r in parts:
                 if r.packet is None or not isinstance(r.packet, wire.BoxPacket):
                     continue
-                to_ego = relative_pose(r.packet.pose, ego.pose)
+                to_ego = relative_pose(r.packet.pose, ego.pose_as_reported)
                 messages.append(AgentDetections(r.packet.boxes.astype(np.float64),
                                                 r.packet.scores.astype(np.float64), to_ego))
                 items += r.packet.k
@@ -154,13 +154,13 @@ class CoCMTFusion:
                 boxes = codes_to_boxes(torch.from_numpy(agent.codes[:k])).numpy()
             else:
                 boxes = agent.centres[:k]                # the paper's message
-            packet = wire.QueryPacket(agent_id, frame, time_s, agent.pose, agent.queries[:k],
-                                       boxes, agent.scores[:k], precision)
+            packet = wire.QueryPacket(agent_id, frame, time_s, agent.pose_as_reported,
+                                       agent.queries[:k], boxes, agent.scores[:k], precision)
             fragments = wire.fragment(packet, precision, mtu_bytes=self.codec.mtu_bytes,
                                        layout=self.layout, message_id=message_id, parity=parity)
         if tail:        # the detections the k queries leave out, best-scored first
             order = np.flatnonzero(ranks >= k)[:tail]
-            packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose,
+            packet = wire.BoxPacket(agent_id, frame, time_s, agent.pose_as_reported,
                                      agent.boxes[order].astype(np.float32),
                                      agent.box_scores[order].astype(np.float32))
             fragments += wire.fragment(packet, "fp32", mtu_bytes=self.codec.mtu_bytes,
@@ -173,13 +173,14 @@ class CoCMTFusion:
         ego = frame.agents[0]
         n = self.model.config.fusion_queries
         own = QueryMessage(torch.from_numpy(ego.queries[:n]), torch.from_numpy(ego.centres[:n]),
-                           torch.from_numpy(ego.scores[:n]), ego.pose, agent_id=0, frame=frame.frame,
-                           codes=torch.from_numpy(ego.codes[:n]))
+                           torch.from_numpy(ego.scores[:n]), ego.pose_as_reported, agent_id=0,
+                           frame=frame.frame, codes=torch.from_numpy(ego.codes[:n]))
         messages, tails, items = [], [], 0
         for agent_id in sorted(received):
             packets = [r.packet for r in received[agent_id]
                        if r.packet is not None and isinstance(r.packet, wire.QueryPacket)]
-            tails += [boxes_left(r.packet, packets, ego.pose) for r in received[agent_id]
+            tails += [boxes_left(r.packet, packets, ego.pose_as_reported)
+                      for r in received[agent_id]
                       if r.packet is not None and isinstance(r.packet, wire.BoxPacket)]
             if not packets:
                 continue

@@ -239,10 +239,35 @@ def sweep_curves(points: pd.DataFrame, out: Path) -> list[Path]:
     return paths
 
 
+EXTRA_AXES = {"age_ms": "age of the CAVs' captures [ms]",
+              "pose_xy_m": "pose error sigma [m on x, y; the yaw's in deg alike]"}
+
+
 def sweep_figures(points: pd.DataFrame) -> dict[str, Figure]:
     """By file name: AP-vs-bandwidth (one curve per method and loss) and AP-vs-loss (per
-    method and budget)."""
+    method and budget) at the first pose error and age; where the sweep has several,
+    AP@0.7 against the age and against the pose error (per method and budget, at the
+    first loss rate and the first of the other axis)."""
     figures = {}
+    extra = [a for a in EXTRA_AXES if a in points and points[a].nunique() > 1]
+    for axis in extra:
+        rows = points[points.loss == points.loss.min()]
+        for other in extra:
+            if other != axis:
+                rows = rows[rows[other] == rows[other].min()]
+        fig, ax = plt.subplots(figsize=(8, 5))
+        _families(ax, rows, x=axis, shade="budget_bits", key="ap70", x_scale=1.0,
+                  alpha=(0.4, 1.0), label=lambda name, budget: f"{name}, {budget / 1e6:g} Mb")
+        ax.set_xlabel(EXTRA_AXES[axis])
+        ax.set_ylabel("AP@0.7")
+        ax.set_ylim(0, 1)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=6, ncol=2)
+        ax.set_title(f"AP@0.7 vs {'message age' if axis == 'age_ms' else 'pose error'}"
+                     " (budgets shaded)")
+        figures[f"sweep_ap_vs_{'age' if axis == 'age_ms' else 'pose_noise'}.png"] = fig
+    for axis in extra:
+        points = points[points[axis] == points[axis].min()]
     for key in ("ap50", "ap70"):
         fig, ax = plt.subplots(figsize=(8, 5))
         _families(ax, points, x="budget_bits", shade="loss", key=key, x_scale=1e6,

@@ -41,6 +41,8 @@ from cosim.core.config import Scenario, to_dict
 from cosim.core.errors import ConfigError, ModelLoadError, PacketError
 from cosim.core.files import writable_directory, write_text
 from cosim.sim.methods import Fused, Method, build_methods, without_own_box
+from cosim.scene.capture import oldest_s
+from cosim.scene.localisation import localise
 from cosim.scene.perception import FramePerception, Perception, file_hash
 from cosim.sim.agent import spawn
 from cosim.sim.exchange import (NO_OFFER, AgentProcesses, Exchange, InProcess, Traffic,
@@ -163,6 +165,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     frame_rows, link_rows, timing_rows = [], [], []
     bev: dict = {}
     slots = list(range(1, scenario.agents.cav_slots + 1))
+    max_age = oldest_s(scenario.agents, scenario.dt_s)
     bar = _progress(count, progress)
     processes = []
     with build_bus(scenario.transport) as bus:
@@ -179,6 +182,7 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                 log.warning("agents %s did not join", sorted(set(slots) - alive))
         try:
             for fp in perception.frames(count):
+                fp = localise(fp, scenario.agents.pose_noise, seed)
                 timings = {k: 0.0 for k in STAGES}
                 timings.update(fp.timings_s)
                 fused_boxes, seen = {}, {}
@@ -206,7 +210,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                         fused, rows = _one_method(fp, method, traffic, timings,
                                                   mtu_bytes=scenario.channel.codec.mtu_bytes,
                                                   fuse=scenario.agents.fuse,
-                                                  fusable=scenario.agents.max_agents - 1)
+                                                  fusable=scenario.agents.max_agents - 1,
+                                                  max_age_s=max_age)
                         if scenario.evaluation.drop_self:
                             fused = without_own_box(fused, fp)
                         t0 = time.perf_counter()
@@ -260,15 +265,17 @@ def fused_slots(received: dict[int, list[wire.Received]], slots: int, fusable: i
 
 def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: dict, *,
                 mtu_bytes: int = wire.DEFAULT_MTU_BYTES, fuse: str = "nearest_received",
-                fusable: int = 15) -> tuple[Fused, list[dict]]:
+                fusable: int = 15, max_age_s: float = 0.0) -> tuple[Fused, list[dict]]:
     """One method on one frame: decode what arrived (once), fuse the messages of the
     senders :func:`fused_slots` picks, and the links' rows. A fragment longer than the
-    MTU, or of another frame or time, counts as malformed."""
+    MTU, or of another frame, or captured after the frame or more than ``max_age_s``
+    before it, counts as malformed."""
     offered, fates, arrived = traffic.offered, traffic.fates, traffic.arrived
     t0 = time.perf_counter()
     # one reassembler per transport frame: it holds one message per sender, so message
     # ids never repeat within its lifetime (cosim.wire.format, "Message ids")
-    reassembler = wire.Reassembler(mtu_bytes=mtu_bytes, expect=wire.Expected(fp.frame, fp.time_s))
+    reassembler = wire.Reassembler(mtu_bytes=mtu_bytes,
+                                   expect=wire.Expected(fp.frame, fp.time_s, max_age_s=max_age_s))
     malformed = defaultdict(int)
     for slot, fragments in arrived.items():
         for data in fragments:
@@ -309,7 +316,12 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
                      "queue_dropped": traffic.queued.get(slot, (0, 0))[1],
                      "bits_delivered": 8 * sum(map(len, arrived.get(slot, ()))),
                      "malformed": malformed.get(slot, 0), "items_held": held,
-                     "latency_ms": float(np.mean(latency)), "missing": missing,
+                     "latency_ms": float(np.mean(latency)),
+                     # how long before the ego's capture the sender captured: the age of
+                     # what its message describes is this plus the latency
+                     "capture_age_ms": round((fp.time_s - fp.agents[slot].captured(fp.time_s))
+                                             * 1e3, 6),
+                     "missing": missing,
                      "fused": slot in chosen,
                      "cbr": round(traffic.cbr, 9)})   # every station senses the same
     return fused, rows

@@ -1,4 +1,5 @@
-"""``cosim sweep``: a grid of budgets x loss rates, each point its own ``cosim run``.
+"""``cosim sweep``: a grid of budgets x loss rates (x pose errors x message ages), each
+point its own ``cosim run``.
 
 Every point runs as a subprocess (libsumo allows one simulation per process and
 Zenoh does not survive fork), on a local process pool or a Dask cluster. A point's
@@ -44,14 +45,32 @@ log = logging.getLogger(__name__)
 class Point:
     budget: str        # as the user wrote it, e.g. "0.5Mb"
     loss: float
+    pose_noise: tuple[float, float] = (0.0, 0.0)     # sigma x, y (m) and yaw (deg)
+    age_ms: float = 0.0                              # each CAV's capture before the ego's
 
     @property
     def name(self) -> str:
-        return f"bw{self.budget}-loss{self.loss:g}"
+        name = f"bw{self.budget}-loss{self.loss:g}"
+        if self.pose_noise != (0.0, 0.0):
+            name += f"-pose{self.pose_noise[0]:g}m{self.pose_noise[1]:g}deg"
+        if self.age_ms:
+            name += f"-age{self.age_ms:g}ms"
+        return name
+
+    def arguments(self) -> list[str]:
+        """What ``cosim run`` is told of this point beyond the budget and loss."""
+        out = []
+        if self.pose_noise != (0.0, 0.0):
+            out += ["--pose-noise", f"{self.pose_noise[0]:g}/{self.pose_noise[1]:g}"]
+        if self.age_ms:
+            out += ["--age", f"{self.age_ms:g}ms"]
+        return out
 
 
-def grid(budgets: Sequence[str], losses: Sequence[float]) -> list[Point]:
-    return [Point(b, l) for b, l in itertools.product(budgets, losses)]
+def grid(budgets: Sequence[str], losses: Sequence[float],
+         poses: Sequence[tuple[float, float]] = ((0.0, 0.0),),
+         ages_ms: Sequence[float] = (0.0,)) -> list[Point]:
+    return [Point(b, l, p, a) for b, l, p, a in itertools.product(budgets, losses, poses, ages_ms)]
 
 
 def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
@@ -62,8 +81,8 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
     ``benchmarks/bench_run.py``)."""
     directory = Path(out) / "points" / point.name
     argv = [sys.executable, "-m", "cosim.cli", "run", scenario, "--bw", point.budget,
-            "--loss", str(point.loss), "--out", str(directory), "--quiet", "--no-ladder",
-            *([] if figures else ["--no-figures"]), *extra]
+            "--loss", str(point.loss), *point.arguments(), "--out", str(directory), "--quiet",
+            "--no-ladder", *([] if figures else ["--no-figures"]), *extra]
     # The child arms its own parent-death signal (``cosim`` reads the variable at start):
     # after exec, not in a preexec_fn, which is unsafe in a process with threads.
     env = {**os.environ, END_WITH_PARENT_ENV: str(os.getpid())}
@@ -77,13 +96,16 @@ def run_point(scenario: str, point: Point, out: str, extra: Sequence[str],
 
 
 def sweep(scenario: str, budgets: Sequence[str], losses: Sequence[float], out: Path, *,
+          poses: Sequence[tuple[float, float]] = ((0.0, 0.0),),
+          ages_ms: Sequence[float] = (0.0,),
           workers: int = 1, executor: str = "local", scheduler: str | None = None,
           extra: Sequence[str] = (), point_figures: bool = False,
           on_point: Callable[[Point], None] | None = None) -> pd.DataFrame:
-    """Run every point not yet in ``out/results.csv``; returns all rows. Each point
-    writes its tables; its figures only with ``point_figures`` (the sweep draws its own)."""
+    """Run every point of budgets x losses x pose errors x ages not yet in
+    ``out/results.csv``; returns all rows. Each point writes its tables; its figures only
+    with ``point_figures`` (the sweep draws its own)."""
     out = writable_directory(Path(out))
-    points = grid(budgets, losses)
+    points = grid(budgets, losses, poses, ages_ms)
     todo = [p for p in points if p.name not in done_points(out)]
     log.info("%d of %d points to run", len(todo), len(points))
     if todo:
@@ -120,13 +142,22 @@ def done_points(out: Path) -> set[str]:
     return set(pd.read_csv(results)["point"])
 
 
+AXES = {"pose_xy_m": 0.0, "pose_yaw_deg": 0.0, "age_ms": 0.0}   # and their values when unset
+
+
 def load_results(out: Path) -> pd.DataFrame:
-    return pd.read_csv(out / "results.csv")
+    """Every point's rows; points of sweeps older than an axis hold its default."""
+    results = pd.read_csv(out / "results.csv")
+    for name, default in AXES.items():
+        results[name] = results[name].fillna(default) if name in results else default
+    return results
 
 
 def _record(out: Path, point: Point, summary: dict) -> None:
     rows = [{"point": point.name, "budget": point.budget, "budget_bits": summary["budget_bits"],
-             "loss": point.loss, "frames": summary["frames"], "method": method, **values}
+             "loss": point.loss, "pose_xy_m": point.pose_noise[0],
+             "pose_yaw_deg": point.pose_noise[1], "age_ms": point.age_ms,
+             "frames": summary["frames"], "method": method, **values}
             for method, values in summary["methods"].items()]
     with _lock(out / ".results.lock"):
         path = out / "results.csv"

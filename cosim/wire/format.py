@@ -241,21 +241,25 @@ MAX_TIMESTAMP_S = 0xFFFFFFFF / 1000.0
 @dataclass(frozen=True)
 class Expected:
     """What a receiver knows of the frame it collects: a record of another frame, or
-    captured more than ``tolerance_s`` from ``time_s``, is malformed. The decoder
+    captured more than ``tolerance_s`` after ``time_s`` or before ``time_s - max_age_s``,
+    is malformed. The decoder
     compares the frame modulo 65,536 for a compact fragment, which carries no more."""
 
     frame: int
     time_s: float
     tolerance_s: float = 1e-3     # a compact fragment rounds time to the millisecond
+    max_age_s: float = 0.0        # a record may describe the scene this much earlier
 
     def problem(self, frame: int, timestamp_s: float, compact: bool) -> str | None:
         """What contradicts this expectation, or None."""
         want = self.frame & 0xFFFF if compact else self.frame
         if frame != want:
             return f"frame {frame} is not the expected {want}"
-        if not abs(timestamp_s - self.time_s) <= self.tolerance_s:
-            return (f"timestamp {timestamp_s:.3f} s is more than {self.tolerance_s:g} s "
-                    f"from the frame's {self.time_s:.3f} s")
+        early = self.time_s - self.max_age_s - self.tolerance_s
+        if not early <= timestamp_s <= self.time_s + self.tolerance_s:
+            return (f"timestamp {timestamp_s:.3f} s is not within [{early:.3f}, "
+                    f"{self.time_s + self.tolerance_s:.3f}] s, what is expected from the "
+                    f"frame at {self.time_s:.3f} s")
         return None
 
 

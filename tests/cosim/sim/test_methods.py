@@ -58,6 +58,36 @@ def test_a_cav_sends_its_refined_boxes_and_the_ego_fuses_from_them():
     np.testing.assert_allclose(np.angle(np.exp(1j * (got[:, 6] - want[:, 6]))), 0.0, atol=1e-3)
 
 
+@pytest.mark.parametrize("name", ["late", "cocmt"])
+def test_the_ego_aligns_what_it_receives_with_the_reported_poses(name):
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    with torch.no_grad():
+        for head in model.fusion.eqformer.heads:
+            head.zero_residuals()
+    method = (CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt",
+                          range_m=51.2) if name == "cocmt" else LateFusion(CodecConfig(), 51.2))
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
+    # what GNSS/INS tells each: the CAV 0.8 m east and 3 deg off, the ego 0.4 m south
+    cav_said, ego_said = pose_matrix(104.8, 47.0, 1.9, 1.9 + np.radians(3.0)), \
+        pose_matrix(100.0, 49.6, 1.9, 0.3)
+    sent = np.array([[12.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4]])
+    ego = replace(agent(ego_pose, np.zeros((0, 7)), model.config.width, 0), reported_pose=ego_said)
+    cav = agent(cav_pose, sent, model.config.width, 1)
+    cav = replace(cav, boxes=sent, box_scores=np.array([0.9]), reported_pose=cav_said)
+    offered = method.offer(cav, 1, 0, 0.0, 1e6, 0)
+    (received,), _ = wire.reassemble(offered.fragments, sender=1)
+    np.testing.assert_allclose(received.packet.pose[:2, 3], cav_said[:2, 3], atol=1e-3)
+    frame = FramePerception(frame=0, time_s=0.0, agents=[ego, cav], agent_vehicles=np.zeros(2, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    fused = method.fuse(frame, {1: [received]})
+    got = fused.boxes[np.argmax(fused.scores)]
+    want = transform_boxes(sent, relative_pose(cav_said, ego_said))[0]
+    truth = transform_boxes(sent, relative_pose(cav_pose, ego_pose))[0]
+    np.testing.assert_allclose(got[:2], want[:2], atol=1e-3)
+    assert np.hypot(*(got[:2] - truth[:2])) > 0.2      # not where the car is
+
+
 def test_the_papers_message_carries_centres_only():
     model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
     boxed = CoCMTFusion(model, CodecConfig(), layout="per_fragment", k_max=8, name="cocmt",

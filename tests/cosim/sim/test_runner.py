@@ -110,6 +110,42 @@ def test_parity_lets_a_whole_message_lose_half_its_chunks(model, cache, tmp_path
 @pytest.mark.sumo
 @pytest.mark.zenoh
 @pytest.mark.timeout(300)
+def test_pose_error_moves_what_the_ego_aligns_never_what_it_senses(model, cache, tmp_path):
+    exact = _run(model, tmp_path / "a")
+    noisy = _run(model, tmp_path / "b", overrides={"agents.pose_noise.xy": "1m",
+                                                   "agents.pose_noise.yaw": "2deg"})
+    # the same scene, sensing, messages and channel: sizes and fates are equal
+    columns = ["frame", "method", "slot", "items", "bits_sent", "fragments", "lost"]
+    pd.testing.assert_frame_equal(exact.links[columns], noisy.links[columns])
+    frames = lambda r, m: r.frames[r.frames.method == m].reset_index(drop=True)
+    # the ego alone is not aligned with anyone: no fusion is unchanged to the byte
+    pd.testing.assert_frame_equal(frames(exact, "no_fusion"), frames(noisy, "no_fusion"))
+    # the fusing methods align through the reported poses: their outcomes move
+    # (where the boxes land: test_methods.py)
+    for m in ("late", "cocmt"):
+        assert (frames(noisy, m)["gt"] == frames(exact, m)["gt"]).all()
+        assert not frames(noisy, m).detections.equals(frames(exact, m).detections)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_stale_captures_are_fused_with_their_age_recorded(model, cache, tmp_path):
+    stale = {"agents.sync": "random_phase", "agents.age": "100ms"}
+    first = _run(model, tmp_path / "a", overrides=stale)
+    links = first.links[first.links.method == "cocmt"]
+    assert ((links.capture_age_ms >= 100) & (links.capture_age_ms < 200)).all()
+    assert links.capture_age_ms.nunique() > 1
+    # a message up to 200 ms old is the frame's, not malformed, and is fused
+    assert links.malformed.sum() == 0 and links.items_held.sum() > 0
+    again = _run(model, tmp_path / "b", overrides=stale, use_cache=False)
+    pd.testing.assert_frame_equal(first.links, again.links)
+    pd.testing.assert_frame_equal(first.frames, again.frames)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
 def test_one_seed_gives_identical_tables_from_scratch_and_from_the_cache(model, cache, tmp_path):
     first = _run(model, tmp_path / "a", use_cache=True)      # fills the perception cache
     again = _run(model, tmp_path / "b", use_cache=True)      # reads it back
@@ -143,11 +179,14 @@ def test_agent_processes_give_the_same_tables_as_one_process(model, cache, tmp_p
     # 3 Mbps, a 35 ms deadline and background beacons: some fragments are lost in both
     # modes; two budgets, which the agents must size and send in the ego's order, under
     # fair sharing with the precision chosen per message (the agents read each frame's
-    # medium from the ego to size the next)
+    # medium from the ego to size the next), and with pose error
     tight = {"channel.medium.rate": "3Mbps", "channel.deadline": "35ms",
              "channel.background.enabled": True, "run.ladder": [0.5, 1.0],
              "channel.sizing.policy": "fair_share",
-             "channel.codec.precisions": ["fp32", "fp16", "int8"]}
+             "channel.codec.precisions": ["fp32", "fp16", "int8"],
+             # every process reports the pose the ego's would: error and bias included
+             "agents.pose_noise.xy": "0.3m", "agents.pose_noise.yaw": "0.5deg",
+             "agents.pose_noise.bias_xy": "0.2m"}
     inline = _run(model, tmp_path / "a", use_cache=False, overrides=tight)
     spawned = _run(model, tmp_path / "b", agents="spawn", overrides=tight)
     columns = ["frame", "method", "budget_bits", "slot", "vehicle", "items", "precision",

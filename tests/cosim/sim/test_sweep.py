@@ -63,6 +63,40 @@ def test_sweep_runs_every_point_once_and_resumes(setup):
     assert len(resumed) == len(results)
 
 
+@pytest.mark.slow
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(600)
+def test_pose_error_and_age_are_axes_of_a_sweep(setup):
+    tmp_path, extra = setup
+    extra = [*extra, "--set=traffic.warmup=40s", "--set=seed=1"]   # objects near the ego
+    out = tmp_path / "sweep"
+    results = sweep(str(SCENARIO), ["0.1Mb"], [0.0], out, poses=[(0.0, 0.0), (1.0, 2.0)],
+                    ages_ms=[0.0, 200.0], workers=2, extra=extra)
+    assert sorted(results.point.unique()) == [
+        "bw0.1Mb-loss0", "bw0.1Mb-loss0-age200ms", "bw0.1Mb-loss0-pose1m2deg",
+        "bw0.1Mb-loss0-pose1m2deg-age200ms"]
+    # the ego captures at the frame's time and aligns nothing alone: no fusion is the same
+    # at every point, while what the CAVs' boxes become moves
+    alone = results[results.method == "no_fusion"]
+    assert alone.ap30.notna().all() and alone.ap30.nunique() == 1 and alone.ap50.nunique() == 1
+    late = results[results.method == "late"].set_index(["pose_xy_m", "age_ms"])
+    assert late.loc[(0.0, 0.0), "mb_sent_per_message"] > 0
+    for name in ("sweep_ap_vs_age.png", "sweep_ap_vs_pose_noise.png",
+                 "sweep_ap_vs_bandwidth_ap70.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_bad_pose_noise_or_age_is_rejected_before_any_point(tmp_path, capsys):
+    assert main(["sweep", str(SCENARIO), "--bw", "0.1Mb", "--pose-noise", "none,0.2",
+                 "--out", str(tmp_path)]) == 2
+    assert "0.2" in capsys.readouterr().err
+    assert main(["sweep", str(SCENARIO), "--bw", "0.1Mb", "--age", "0ms,3s",
+                 "--out", str(tmp_path)]) == 2
+    assert "--age 3000ms" in capsys.readouterr().err
+    assert not (tmp_path / "results.csv").exists()
+
+
 def test_bad_budget_is_rejected_before_any_point(tmp_path, capsys):
     assert main(["sweep", str(SCENARIO), "--bw", "0.1Mb,3 parsecs", "--out", str(tmp_path)]) == 2
     assert "3 parsecs" in capsys.readouterr().err

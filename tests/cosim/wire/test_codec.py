@@ -813,6 +813,14 @@ def test_records_of_another_frame_or_time_are_malformed_when_the_receiver_says_s
                 assert got.packet is None and ("expected" in got.error or "from" in got.error)
             else:
                 assert rejected == len(packets) and messages == []
+    # a receiver that takes captures up to 150 ms old: 12.3 s is the frame at 12.4 s's,
+    # one captured after the frame or older still is not
+    for layout in ("whole_message", "per_fragment"):
+        packets = wire.fragment(msg, layout=layout, mtu_bytes=300)
+        for time_s, ok in ((12.4, True), (12.45, True), (12.46, False), (12.29, False)):
+            aged = wire.Expected(70_007, time_s, max_age_s=0.15)
+            messages, _ = wire.reassemble(packets, expect=aged, mtu_bytes=2000)
+            assert bool(messages and messages[0].complete) == ok, (layout, time_s)
     # a compact fragment carries the frame modulo 65,536
     assert wire.decode(wire.encode(msg), expect=expect).frame == 70_007
     with pytest.raises(PacketError):
