@@ -1,7 +1,8 @@
 """AP against message age and against pose error, on the held-out intersection frames.
 
 Ideal channel (as bench_ap.py), k = 50: what the staleness of a CAV's capture and the
-error of every agent's reported pose cost each method, and the field's standard noisy
+error of every agent's reported pose cost no fusion, late fusion (plain, merged, and
+compensated for the age) and CoCMT, and the field's standard noisy
 setting (0.2 m / 0.2 deg with 100 ms) beside the perfect one. Age points need their own
 perception (a CAV senses the scene at its capture time); pose points share the aligned
 one. Every finished setting is appended to OUT/robustness.csv, so a rerun resumes.
@@ -22,7 +23,7 @@ from common import IDEAL_CHANNEL, ROOT, SCENARIO, TEST_SEEDS, parse_seeds, run_s
 from cosim.core.config import load_scenario, parse_pose_noise
 from cosim.core.files import write_text
 
-METHODS = ["no_fusion", "late", "late_merged", "cocmt"]
+METHODS = ["no_fusion", "late", "late_merged", "late_compensated", "cocmt"]
 
 
 def settings(ages: list[float], poses: list[tuple[float, float]]) -> list[dict]:
@@ -84,8 +85,9 @@ def report(done: pd.DataFrame, out: Path) -> None:
         print(f"\nAP@0.7 against {axis} ({int(rows.frames.iloc[0])} frames a point):")
         print(wide.round(3).to_string())
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for method in METHODS:
-            ax.plot(wide.index, wide[method], marker="o", label=method)
+        for method in METHODS:     # dashed where it would hide a line it equals
+            ax.plot(wide.index, wide[method], marker="o", label=method,
+                    linestyle="--" if method == "late_compensated" else "-")
         ax.set_xlabel(label)
         ax.set_ylabel("AP@0.7")
         ax.set_ylim(0, 1)

@@ -468,8 +468,9 @@ class ModelSettings:
 
 
 # late_merged: late fusion whose ego merges duplicates as CoCMT's NMS does (a stronger
-# baseline than the paper's); runs only when named.
-METHODS = ("no_fusion", "late", "late_merged", "cocmt", "cocmt_whole")
+# baseline than the paper's); late_compensated: late fusion whose ego moves stale boxes to
+# its capture time; both run only when named.
+METHODS = ("no_fusion", "late", "late_merged", "late_compensated", "cocmt", "cocmt_whole")
 DEFAULT_METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
 
 

@@ -6,7 +6,9 @@ Every method sees the same frames and the same channel realisation.
 
 * ``no_fusion``: the ego's own detections; sends nothing.
 * ``late``: each CAV's post-processed boxes (highest scores first, as many as fit),
-  merged in the ego frame with rotated NMS.
+  merged in the ego frame with rotated NMS; ``late_compensated``: the same boxes, each
+  moved to the ego's capture time at the velocity its sender's previous message gives
+  it (no bits added; :mod:`cosim.sim.compensation`).
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
   budget allows), per-fragment layout, so every arrived fragment is fused;
   ``cocmt_whole``: the same queries in the whole-message layout, which the ego fuses
@@ -24,7 +26,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from cocmt.boxes import relative_pose
+from cocmt.boxes import relative_pose, transform_boxes
 from cocmt.heads import boxes_to_codes, codes_to_boxes
 from cocmt.late import AgentDetections, fill_gaps, late_fusion
 from cocmt.message import QueryMessage
@@ -33,6 +35,7 @@ from cocmt.postprocess import drop_own_box
 from cosim import wire
 from cosim.core.config import CodecConfig
 from cosim.scene.perception import AgentPerception, FramePerception
+from cosim.sim.compensation import Tracks, compensated
 
 
 @dataclass(frozen=True)
@@ -83,12 +86,20 @@ class NoFusion:
 
 
 class LateFusion:
-    """The paper's late fusion; with ``merge_iou`` its NMS merges duplicates instead."""
+    """The paper's late fusion; with ``merge_iou`` its NMS merges duplicates instead; with
+    ``compensate`` each received box moves to the ego's capture time at the velocity of
+    its sender's previous arrived detection of it (:mod:`cosim.sim.compensation`)."""
 
     def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256, *,
-                 merge_iou: float | None = None, name: str = "late"):
+                 merge_iou: float | None = None, name: str = "late", compensate: bool = False):
         self.codec, self.range_m, self.max_boxes = codec_cfg, range_m, max_boxes
         self.merge_iou, self.name = merge_iou, name
+        self.tracks = Tracks() if compensate else None
+
+    @property
+    def stateful(self) -> bool:
+        """Whether what it makes of a frame depends on the frames before."""
+        return self.tracks is not None
 
     def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
               budget_bits: float, message_id: int) -> Offered:
@@ -109,13 +120,20 @@ class LateFusion:
     def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
         ego = frame.agents[0]
         messages, items = [], 0
-        for parts in received.values():
-            for r in parts:
+        for slot in sorted(received):
+            for r in received[slot]:
                 if r.packet is None or not isinstance(r.packet, wire.BoxPacket):
                     continue
                 to_ego = relative_pose(r.packet.pose, ego.pose_as_reported)
-                messages.append(AgentDetections(r.packet.boxes.astype(np.float64),
-                                                r.packet.scores.astype(np.float64), to_ego))
+                boxes = r.packet.boxes.astype(np.float64)
+                if self.tracks is not None:
+                    station = frame.agents[slot].vehicle_id
+                    speed = self.tracks.velocities(station, r.packet.timestamp_s,
+                                                   transform_boxes(boxes, r.packet.pose))
+                    boxes = compensated(boxes, r.packet.pose, speed,
+                                        frame.time_s - r.packet.timestamp_s)
+                messages.append(AgentDetections(boxes, r.packet.scores.astype(np.float64),
+                                                to_ego))
                 items += r.packet.k
         boxes, scores = late_fusion(ego.boxes, ego.box_scores, messages, range_m=self.range_m,
                                     merge_iou=self.merge_iou)
@@ -260,6 +278,8 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
         "late": lambda: LateFusion(codec_cfg, range_m),
         "late_merged": lambda: LateFusion(codec_cfg, range_m, name="late_merged",
                                           merge_iou=model.config.merge_iou or DEFAULT_MERGE_IOU),
+        "late_compensated": lambda: LateFusion(codec_cfg, range_m, name="late_compensated",
+                                               compensate=True),
         "cocmt": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout, k_max=k_max,
                                      name="cocmt", range_m=range_m),
         "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,

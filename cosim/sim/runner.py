@@ -156,7 +156,13 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     channel = build_channel(scenario.channel, seed, scenario.channel_environment, scenario.dt_s)
     thresholds = scenario.evaluation.iou_thresholds
     budgets = scenario.run.ladder_bits(budget)
-    variants = [(b, m) for b in budgets for m in methods]     # the agents' order too
+    # the agents' order too; a method whose fusion keeps state across frames gets an
+    # instance per budget, so that each rung's state sees that rung's messages alone
+    rungs = {b: methods if not any(_stateful(m) for m in methods) or b == budgets[-1]
+             else build_methods(scenario.run.methods, model, scenario.channel.codec,
+                                k_max=scenario.model.k_max, range_m=range_m)
+             for b in budgets}
+    variants = [(b, m) for b in budgets for m in rungs[b]]
     ladder = {b: {m.name: APAccumulator(thresholds) for m in methods} for b in budgets}
     sizings = [build_sizing(scenario.channel, channel.medium, scenario.dt_s) for _ in variants]
     queue = scenario.channel.queue
@@ -202,9 +208,11 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
                                          medium_report(traffic.cbr, held))
                     # A message that fits a lower budget whole is the same at a higher one:
                     # the same offers meet the same channel, so what the ego makes of them
-                    # is what it made before (the channel is a pure function of the offers).
+                    # is what it made before (the channel is a pure function of the offers);
+                    # a stateful method fuses every rung itself.
                     key = _signature(traffic)
-                    if method.name in seen and seen[method.name][0] == key:
+                    if (method.name in seen and seen[method.name][0] == key
+                            and not _stateful(method)):
                         _, fused, match, rows = seen[method.name]
                     else:
                         fused, rows = _one_method(fp, method, traffic, timings,
@@ -249,6 +257,10 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     write_run(result, ran, {"seed": seed, "budget_bits": budget, "frames": count,
                             "agents": agents, **(invocation or {})}, figures=figures)
     return result
+
+
+def _stateful(method: Method) -> bool:
+    return getattr(method, "stateful", False)
 
 
 def fused_slots(received: dict[int, list[wire.Received]], slots: int, fusable: int,

@@ -34,7 +34,7 @@ FAST = {"seed": 1, "lidar.beams": 8, "traffic.warmup": "40s", "evaluation.range"
 
 def _run(model, out, **kw):
     scenario = load_scenario(SCENARIO, {**FAST, **kw.pop("overrides", {})})
-    return run(scenario, out=out, model=model, checkpoint_hash="tiny", frames=4,
+    return run(scenario, out=out, model=model, checkpoint_hash="tiny", frames=kw.pop("frames", 4),
                budget_bits=kw.pop("budget_bits", 0.15e6), **kw)
 
 
@@ -141,6 +141,27 @@ def test_stale_captures_are_fused_with_their_age_recorded(model, cache, tmp_path
     again = _run(model, tmp_path / "b", overrides=stale, use_cache=False)
     pd.testing.assert_frame_equal(first.links, again.links)
     pd.testing.assert_frame_equal(first.frames, again.frames)
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_compensated_late_fusion_moves_only_stale_boxes_and_keeps_the_ladder(model, cache,
+                                                                             tmp_path):
+    methods = {"run.methods": ["late", "late_compensated"]}
+    fresh = _run(model, tmp_path / "a", overrides=methods).frames
+    rows = lambda t, m: t[t.method == m].drop(columns="method").reset_index(drop=True)
+    # captures at the ego's instant: nothing is stale, nothing moves
+    pd.testing.assert_frame_equal(rows(fresh, "late"), rows(fresh, "late_compensated"))
+    stale = {**methods, "agents.age": "300ms", "run.ladder": [0.5, 1.0]}
+    ladder = _run(model, tmp_path / "b", overrides=stale, frames=6)
+    top = ladder.frames[ladder.frames.budget_bits == 0.15e6]
+    assert not rows(top, "late").detections.equals(rows(top, "late_compensated").detections) \
+        or not rows(top, "late").tp30.equals(rows(top, "late_compensated").tp30)
+    # the top rung of a ladder is the run at that budget alone, state and all
+    single = _run(model, tmp_path / "c", overrides={**stale, "run.ladder": [1.0]},
+                  frames=6).frames
+    pd.testing.assert_frame_equal(top.reset_index(drop=True), single.reset_index(drop=True))
 
 
 @pytest.mark.sumo
