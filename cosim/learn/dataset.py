@@ -11,7 +11,11 @@ V vehicles in the scene):
 
     points_<a>     (P_a, 4) float32  x, y, z, intensity in agent a's sensor frame
     labels_<a>     (P_a,)   int32    vehicle index hit, -1 ground, -2 building
-    poses          (A, 4, 4) float64 sensor -> world of each agent
+    poses          (A, 4, 4) float64 sensor -> world of each agent, at its capture
+    capture_s      (A,)     float64  each agent's capture time (sim s): the frame's time
+                                     unless ``agents.sync`` / ``agents.age`` make a CAV's
+                                     earlier (cosim.scene.capture); ``poses`` are exact
+                                     (``agents.pose_noise`` applies to runs, not here)
     agent_ids      (A,)     str      SUMO vehicle ids of the agents
     gt_boxes       (G, 7)   float64  x, y, z, l, w, h, yaw in the ego sensor frame
     gt_ids         (G,)     str
@@ -41,6 +45,7 @@ import yaml
 
 from cosim.core.config import Scenario, to_dict
 from cosim.core.files import replacing, writable_directory, write_bytes
+from cosim.scene.capture import capture_offsets
 from cosim.scene.sensing import sense
 from cosim.scene.traffic import Traffic
 from cosim.scene.truth import ground_truth
@@ -67,18 +72,21 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
     (out / "frames").mkdir(exist_ok=True)
     write_bytes(out / "scenario.yaml", yaml.safe_dump(
         {"format": FORMAT_VERSION, "seed": seed, "scenario": to_dict(scenario)}).encode())
+    if scenario.agents.pose_noise.enabled:
+        log.warning("agents.pose_noise applies to runs, not datasets: poses are written exact")
     rows = []
     bar = _progress(frames, progress)
     with Traffic(scenario, seed=seed) as traffic:
         for world in traffic.frames(frames, follow_next_ego=True):
-            views = sense(world, scenario.lidar, seed)
+            offsets = capture_offsets(world, scenario.agents, seed, scenario.dt_s)
+            views = sense(world, scenario.lidar, seed, offsets if offsets.any() else None)
             truth = ground_truth(world, views[0].pose, [v.labels for v in views],
                                  scenario.evaluation)
             name = f"frames/{world.frame:06d}.npz"
             arrays = {f"points_{a}": v.points for a, v in enumerate(views)}
             arrays.update({f"labels_{a}": v.labels for a, v in enumerate(views)})
             arrays.update(
-                poses=np.stack([v.pose for v in views]),
+                poses=np.stack([v.pose for v in views]), capture_s=world.time_s - offsets,
                 agent_ids=np.array([v.vehicle_id for v in views]),
                 gt_boxes=truth.boxes, gt_ids=np.array(truth.ids, dtype=str),
                 gt_classes=np.array(truth.classes, dtype=str), gt_points=truth.points,

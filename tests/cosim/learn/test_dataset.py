@@ -53,6 +53,28 @@ def test_same_seed_writes_identical_arrays(dataset, tmp_path):
 
 
 @pytest.mark.sumo
+def test_a_dataset_keeps_each_agents_capture_time(dataset, tmp_path):
+    _, out = dataset
+    export(load_scenario(SCENARIO, {**SMALL, "agents.age": "200ms"}), tmp_path, frames=4,
+           seed=5)
+    index = pd.read_csv(out / "index.csv")
+    for row in index.head(4).itertuples():
+        aligned, aged = load_frame(out / row.file), load_frame(tmp_path / row.file)
+        assert aligned["capture_s"] == pytest.approx([row.time_s] * row.agents)
+        assert aged["capture_s"] == pytest.approx([row.time_s] + [row.time_s - 0.2] * (row.agents - 1))
+        # the ego and the truth at the frame's time; each CAV where it was 200 ms before
+        assert np.array_equal(aligned["poses"][0], aged["poses"][0])
+        assert np.array_equal(aligned["gt_boxes"], aged["gt_boxes"])
+        if row.frame >= 2 and row.agents > 1:
+            assert not np.allclose(aligned["poses"][1:], aged["poses"][1:])
+            earlier = load_frame(out / f"frames/{row.frame - 2:06d}.npz")
+            vid = aged["agent_ids"][1]
+            ids = list(earlier["world_ids"])
+            then = earlier["world_boxes"][ids.index(vid)]
+            assert aged["poses"][1][:2, 3] == pytest.approx(then[:2])
+
+
+@pytest.mark.sumo
 def test_cli_writes_a_dataset(tmp_path, capsys):
     code = main(["dataset", str(SCENARIO), "--frames", "2", "--out", str(tmp_path), "--quiet",
                  "--set", "lidar.beams=4"])
