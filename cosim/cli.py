@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
@@ -41,6 +42,13 @@ def _validate(args: argparse.Namespace) -> int:
           f"at most {agents.max_agents} agents fused, "
           f"{'every CAV in range' if agents.senders == 'in_range' else 'only those'} on the air "
           f"(at most {agents.cav_slots})")
+    noise = agents.pose_noise
+    print(f"  time and pose: captures {agents.sync}"
+          + (f", CAVs {agents.age_s * 1e3:g} ms older" if agents.age_s else "")
+          + (f"; pose error {noise.xy_m:g} m / {math.degrees(noise.yaw_rad):g} deg"
+             + (f" + bias {noise.bias_xy_m:g} m / {math.degrees(noise.bias_yaw_rad):g} deg"
+                if noise.bias_xy_m or noise.bias_yaw_rad else "")
+             if noise.enabled else "; exact poses"))
     print(f"  lidar: {lidar.beams} beams x {lidar.azimuth_steps} steps = {lidar.rays} rays, "
           f"range {lidar.range_m:g} m")
     print(f"  evaluation: +-{s.evaluation.range_m:g} m, IoU {s.evaluation.iou_thresholds}")

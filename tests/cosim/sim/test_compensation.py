@@ -45,3 +45,22 @@ def test_each_box_continues_the_nearest_one_within_the_gate_at_most_once():
     # stations are tracked apart, and a message older than the last gives no velocity
     assert tracks.velocities("other", 0.2, now) == pytest.approx(np.zeros((4, 2)))
     assert tracks.velocities("cav", 0.05, now) == pytest.approx(np.zeros((4, 2)))
+
+
+def test_the_filter_averages_noisy_positions_and_equal_gains_of_one_take_differences():
+    rng = np.random.default_rng(4)
+    times = np.arange(40) * 0.1
+    truth = np.c_[3.0 + 10.0 * times, -2.0 + 0.0 * times]          # 10 m/s east
+    noisy = truth + rng.normal(0.0, 0.2, truth.shape)
+    smooth, raw = Tracks(alpha=0.3, beta=0.05), Tracks(alpha=1.0, beta=1.0)
+    got = {id(t): [] for t in (smooth, raw)}
+    for t, (x, y) in zip(times, noisy):
+        for tracks in (smooth, raw):
+            got[id(tracks)].append(tracks.velocities("cav", t, np.array([box(x, y)]))[0])
+    raw_v, smooth_v = np.array(got[id(raw)]), np.array(got[id(smooth)])
+    # gains of one: the difference of the last two positions, exactly
+    assert raw_v[1:] == pytest.approx(np.diff(noisy, axis=0) / 0.1)
+    # after the filter settles its velocity error is a fraction of the differences'
+    err = lambda v: np.sqrt(np.mean((v[20:] - [10.0, 0.0]) ** 2))
+    assert err(smooth_v) < 0.4 * err(raw_v)
+    assert np.mean(smooth_v[20:, 0]) == pytest.approx(10.0, abs=0.5)
