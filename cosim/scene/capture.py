@@ -8,8 +8,9 @@ behind the ego's: each vehicle's phase is drawn once (per seed and vehicle) in
 SUMO moves the traffic in steps of one frame period. The scene at a time between two
 steps is the linear interpolation of the two: positions along the line, the heading
 along the shorter turn. A vehicle that entered the scene between the two steps is in
-the sweep from their midpoint on; before, it is left out (moved far below the ground). ``benchmarks/bench_capture.py`` measures what
-the interpolation misses against SUMO stepped at the capture instants.
+the sweep from their midpoint on; before, it is left out (moved far below the ground).
+``benchmarks/bench_capture.py`` measures what the interpolation misses against SUMO
+stepped at the capture instants.
 """
 
 from __future__ import annotations

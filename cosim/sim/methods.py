@@ -7,15 +7,16 @@ Every method sees the same frames and the same channel realisation.
 * ``no_fusion``: the ego's own detections; sends nothing.
 * ``late``: each CAV's post-processed boxes (highest scores first, as many as fit),
   merged in the ego frame with rotated NMS; ``late_compensated``: the same boxes, each
-  moved to the ego's capture time at the velocity its sender's previous message gives
-  it (no bits added; :mod:`cosim.sim.compensation`).
+  moved to the ego's capture time at the velocity of its track over the sender's
+  arrived messages (no bits added; :mod:`cosim.sim.compensation`).
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
   budget allows), per-fragment layout, so every arrived fragment is fused;
   ``cocmt_whole``: the same queries in the whole-message layout, which the ego fuses
   only whole: one lost chunk loses the message, unless the chunks are erasure-coded
-  (``channel.codec.parity``, 0.5 by default), when any ``data`` of them rebuild it. With ``channel.codec.box_tail`` a CoCMT message also
-  carries boxes (a box message of its own beside the queries): for the detections
-  its queries leave out, or for all of them; they fill what the fusion lacks.
+  (``channel.codec.parity``, 0.5 by default), when any ``data`` of them rebuild it.
+  With ``channel.codec.box_tail`` a CoCMT message also carries boxes (a box message
+  of its own beside the queries): for the detections its queries leave out, or for
+  all of them; they fill what the fusion lacks.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ class NoFusion:
 class LateFusion:
     """The paper's late fusion; with ``merge_iou`` its NMS merges duplicates instead; with
     ``compensate`` each received box moves to the ego's capture time at the velocity of
-    its sender's previous arrived detection of it (:mod:`cosim.sim.compensation`)."""
+    its track over its sender's arrived messages (:mod:`cosim.sim.compensation`)."""
 
     def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256, *,
                  merge_iou: float | None = None, name: str = "late", compensate: bool = False):
