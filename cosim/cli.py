@@ -74,11 +74,11 @@ def _run_overrides(args: argparse.Namespace) -> dict:
         overrides["channel.loss.probability"] = args.loss
     if args.latency is not None:
         overrides["channel.latency.fixed"] = args.latency
-    if getattr(args, "pose_noise", None) is not None:
+    if args.pose_noise is not None:
         xy, yaw = parse_pose_noise(args.pose_noise)
         overrides["agents.pose_noise.xy"] = f"{xy:g}m"
         overrides["agents.pose_noise.yaw"] = f"{yaw:g}deg"
-    if getattr(args, "age", None) is not None:
+    if args.age is not None:
         overrides["agents.age"] = args.age
     if args.bw is not None:
         overrides["run.budget"] = args.bw

@@ -37,10 +37,14 @@ def sense(world: WorldState, cfg: LidarConfig, seed: int,
     vehicles = len(world.vehicle_ids)
     reflectivity = lidar.materials(vehicles, len(world.building_boxes))
     views = []
+    scenes: dict[float, np.ndarray] = {}    # the scene's boxes per capture offset, once each
     for i, agent in enumerate(world.agents):
-        at = world if offsets_s is None else world_at(world, world.time_s - offsets_s[i])
-        boxes = np.concatenate([at.vehicle_boxes, at.building_boxes], axis=0)
-        pose = lidar.sensor_pose(at.vehicle_boxes[agent], cfg.mount_height_m)
+        lag = 0.0 if offsets_s is None else float(offsets_s[i])
+        if lag not in scenes:
+            at = world_at(world, world.time_s - lag)
+            scenes[lag] = np.concatenate([at.vehicle_boxes, at.building_boxes], axis=0)
+        boxes = scenes[lag]
+        pose = lidar.sensor_pose(boxes[agent], cfg.mount_height_m)
         rng = stream(seed, "lidar", world.frame, world.vehicle_ids[agent])
         scan = lidar.scan(boxes, pose, cfg, rng, exclude=agent, reflectivity=reflectivity)
         labels = scan.labels.astype(np.int32, copy=True)

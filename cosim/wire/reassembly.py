@@ -158,14 +158,7 @@ class Reassembler:
         if not isinstance(state, _Chunks) or state.coded is not None or state.count != count:
             raise PacketError(f"chunk {index}/{count} contradicts message {mid} of sender "
                               f"{sender}")
-        if index in state.parts:
-            if state.parts[index] != part:
-                raise PacketError(f"chunk {index} of message {mid} arrived twice, different")
-            state.duplicates += 1
-            return
-        self._charge(len(part))
-        state.parts[index] = part
-        self._open[key] = state
+        self._keep(key, state, index, part)
 
     def _add_coded(self, chunk: CodedChunk, sender: int) -> None:
         key = (sender, chunk.message_id)
@@ -177,14 +170,18 @@ class Reassembler:
                 == (chunk.data, chunk.count, chunk.length)):
             raise PacketError(f"coded chunk {chunk.index}/{chunk.count} contradicts message "
                               f"{chunk.message_id} of sender {sender}")
-        if chunk.index in state.parts:
-            if state.parts[chunk.index] != chunk.part:
-                raise PacketError(f"chunk {chunk.index} of message {chunk.message_id} arrived "
-                                  f"twice, different")
+        self._keep(key, state, chunk.index, chunk.part)
+
+    def _keep(self, key: tuple[int, int], state: _Chunks, index: int, part: bytes) -> None:
+        """Hold chunk ``index`` of a whole message: a duplicate is counted, a different
+        chunk under a held index is malformed."""
+        if index in state.parts:
+            if state.parts[index] != part:
+                raise PacketError(f"chunk {index} of message {key[1]} arrived twice, different")
             state.duplicates += 1
             return
-        self._charge(len(chunk.part))
-        state.parts[chunk.index] = chunk.part
+        self._charge(len(part))
+        state.parts[index] = part
         self._open[key] = state
 
     def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
