@@ -4,10 +4,16 @@ Loaded with ``torch.load(weights_only=True)``, so a file can hold only tensors a
 plain data and loading never runs pickled code. Anything missing, truncated, foreign,
 of another format version or inconsistent with its own config raises
 :class:`CheckpointError` (cocmt's own type; the simulator maps it to its error).
+
+A fusion checkpoint (``part="fusion"``) holds only stage 2's weights, fine-tuned on a
+frozen detector, with a digest of that detector's weights: it loads onto the checkpoint
+whose detector it was trained with (``base``), and onto no other. The two models then
+share stage 1, so their queries (and a run's perception cache) are the same.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import zipfile
 from dataclasses import dataclass
@@ -34,19 +40,40 @@ class Checkpoint:
     metadata: dict[str, Any]
 
 
+PARTS = ("fusion",)
+
+
+def detector_digest(model: CoCMT) -> str:
+    """SHA-256 of the detector's weights and buffers (names, dtypes, shapes, float32 bytes)."""
+    h = hashlib.sha256()
+    for name, value in sorted(model.detector.state_dict().items()):
+        v = value.detach().cpu()
+        v = v.float() if v.is_floating_point() else v
+        h.update(f"{name}:{v.dtype}:{tuple(v.shape)};".encode())
+        h.update(v.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, Any] | None = None,
-                    *, half: bool = False) -> None:
+                    *, half: bool = False, part: str | None = None) -> None:
     """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
 
     ``half`` stores floating-point weights as float16 (half the size, for shipping);
-    loading always gives float32 weights.
+    loading always gives float32 weights. ``part="fusion"`` writes the fusion's weights
+    only, with the digest of the detector they were trained on.
     """
     path = Path(path)
+    if part is not None and part not in PARTS:
+        raise ValueError(f"part must be one of {PARTS} or None, got {part!r}")
     state = model.state_dict()
+    if part is not None:
+        state = {k: v for k, v in state.items() if k.startswith(part + ".")}
     if half:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     payload = {"format": FORMAT, "version": VERSION, "config": model.config.to_dict(),
                "state_dict": state, "metadata": dict(metadata or {})}
+    if part is not None:
+        payload.update(part=part, detector=detector_digest(model))
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -64,8 +91,12 @@ def _unreadable(path: Path, exc: Exception) -> str:
     return f"{type(exc).__name__}: {lines[-1] if lines else 'unreadable'}"
 
 
-def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
-    """Rebuild the model from the stored config and load its weights (eval mode)."""
+def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Checkpoint:
+    """Rebuild the model from the stored config and load its weights (eval mode).
+
+    A fusion checkpoint needs ``base``, the model whose detector it was trained on: the
+    result is that detector with the file's fusion. A whole checkpoint ignores ``base``.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
@@ -77,10 +108,22 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise CheckpointError(f"{path}: not a {FORMAT} file")
     if payload.get("version") != VERSION:
         raise CheckpointError(f"{path}: format version {payload.get('version')!r}, expected {VERSION}")
+    part = payload.get("part")
+    if part is not None and part not in PARTS:
+        raise CheckpointError(f"{path}: unknown checkpoint part {part!r}")
+    if part is not None and base is None:
+        raise CheckpointError(f"{path}: a {part} checkpoint, which loads only onto the model "
+                              "whose detector it was trained on")
+    if part is not None and payload.get("detector") != detector_digest(base):
+        raise CheckpointError(f"{path}: a {part} checkpoint trained on another detector "
+                              f"(digest {str(payload.get('detector'))[:12]}, this model's "
+                              f"{detector_digest(base)[:12]})")
     try:
         config = ModelConfig.from_dict(payload["config"])
         model = build_model(config)
         state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+        if part is not None:
+            state = {**base.detector.state_dict(prefix="detector."), **state}
         model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

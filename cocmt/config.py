@@ -114,6 +114,10 @@ class ModelConfig:
     use_proximity_mask: bool = True
     use_score_mask: bool = True
     mln_frequencies: int = 6         # 2^0 .. 2^5
+    # MLN also conditions on each message's age (cocmt/mln.py), as StreamPETR's MLN takes
+    # the time between frames; a fine-tune with stale messages teaches it what to do with
+    # it. Off by default, so configs stored before it existed load as they were.
+    mln_time: bool = False
 
     def __post_init__(self) -> None:
         problems = []

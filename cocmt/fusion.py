@@ -44,7 +44,7 @@ class FusedBatch:
     """B frames packed as S slots each: ``queries`` (B, S, D) as received, ``centres``
     (B, S, 3, ego frame), ``scores`` (B, S), ``valid`` (B, S), ``agent`` (B, S) the message
     each slot came from (0 = the ego; padding's is arbitrary), ``transforms`` (B, L, 4, 4)
-    agent -> ego; with residual co-heads the priors ``prior_codes`` (B, S, 8, ego frame)
+    agent -> ego, ``ages`` (B, L) each message's age in seconds; with residual co-heads the priors ``prior_codes`` (B, S, 8, ego frame)
     and ``prior_logits`` (B, S, C), detached."""
 
     queries: Tensor
@@ -53,6 +53,7 @@ class FusedBatch:
     valid: Tensor
     agent: Tensor
     transforms: Tensor
+    ages: Tensor
     prior_codes: Tensor | None = None
     prior_logits: Tensor | None = None
 
@@ -77,12 +78,13 @@ class FusionOutput:
 class CooperativeFusion(nn.Module):
     def __init__(self, *, width: int, max_agents: int, slots: int, range_xy_m: float, z_min_m: float,
                  z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str,
-                 trim_padding: bool = True, prior: DetectionHead | None = None):
+                 trim_padding: bool = True, prior: DetectionHead | None = None,
+                 mln_time: bool = False):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
         self.trim_padding = trim_padding
         self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
-        self.mln = MotionLayerNorm(width, mln_frequencies)
+        self.mln = MotionLayerNorm(width, mln_frequencies, time=mln_time)
         self.eqformer = eqformer
         self.classification = classification
         self.prior = prior  # registered last: a model without one draws the same weights
@@ -115,7 +117,7 @@ class CooperativeFusion(nn.Module):
         full = not self.trim_padding
         l = self.max_agents if full else max(len(frame) for frame in frames)
         residual = self.prior is not None
-        packed, transforms = [], []
+        packed, transforms, ages = [], [], []
         for frame in frames:
             ego_pose = frame[0].pose_matrix()
             if residual:  # the prior head once over the frame's queries
@@ -132,15 +134,18 @@ class CooperativeFusion(nn.Module):
                 if residual:
                     blocks[-1] += self._prior(m, t, c.detach(), codes[slot], logits[slot])
                 transforms.append(t)
+                ages.append(0.0 if slot == 0 else float(m.age_s))
             for _ in range(len(frame), l):  # agents the frame lacks: padding in the full layout
                 blocks.append([b[:0] for b in blocks[0]])
                 transforms.append(torch.eye(4, device=device))
+                ages.append(0.0)
             width = self.slots if full else 0  # the full layout pads each agent to N slots
             packed.append([torch.cat([_padded(agent[i], width) for agent in blocks])
                            for i in range(len(blocks[0]))])
         s = max(1, max(len(columns[0]) for columns in packed))  # frames padded to the longest
         stacked = [torch.stack([_padded(columns[i], s) for columns in packed]) for i in range(len(packed[0]))]
         return FusedBatch(*stacked[:5], transforms=torch.stack(transforms).view(len(frames), l, 4, 4),
+                          ages=torch.tensor(ages, dtype=torch.float32, device=device).view(len(frames), l),
                           prior_codes=stacked[5] if residual else None,
                           prior_logits=stacked[6] if residual else None)
 
@@ -149,7 +154,7 @@ class CooperativeFusion(nn.Module):
         return self.forward_packed(self.pack(frames))
 
     def forward_packed(self, batch: FusedBatch) -> FusionOutput:
-        aligned = self.mln(batch.queries, batch.transforms, batch.agent)  # (B, S, D)
+        aligned = self.mln(batch.queries, batch.transforms, batch.agent, batch.ages)  # (B, S, D)
         x = torch.where((batch.agent == 0)[..., None], batch.queries, aligned)  # the ego untouched
         valid, centres, scores, prior_codes, prior_logits = _finite_slots(batch, x)
         x = torch.where(valid[..., None], x, 0.0)  # padding stays zero after MLN's shift
@@ -225,7 +230,7 @@ def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = Non
         width=cfg.width, max_agents=cfg.max_agents, slots=cfg.fusion_queries, range_xy_m=cfg.range_xy_m,
         z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
         eqformer=build_eqformer(cfg), classification=cfg.classification,
-        trim_padding=cfg.use_validity_mask, prior=prior()), generator)
+        trim_padding=cfg.use_validity_mask, prior=prior(), mln_time=cfg.mln_time), generator)
     if cfg.cohead_residual:
         for head in fusion.eqformer.heads:
             head.zero_residuals()  # at the start the co-heads return the senders' boxes

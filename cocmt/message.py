@@ -22,6 +22,8 @@ class QueryMessage:
     arrived). ``codes`` (k, 8) are the queries' box codes in the sender's frame, the
     boxes it refined (their centres are ``centres``); they travel with the queries, and
     a message without them (None) leaves the fusion to read sizes and yaw from the queries.
+    ``age_s`` is how long before the fusion its sender captured what it describes (the
+    receiver's fusion time less the message's capture time; 0 for the ego's own).
     """
 
     queries: Tensor
@@ -31,6 +33,7 @@ class QueryMessage:
     agent_id: str | int
     frame: int
     codes: Tensor | None = None
+    age_s: float = 0.0
 
     def __post_init__(self) -> None:
         k = self.queries.shape[0]

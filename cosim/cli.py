@@ -130,7 +130,7 @@ def format_summary(summary: dict) -> str:
 
 def _agent(args: argparse.Namespace) -> int:
     from cosim.sim.agent import serve
-    from cosim.sim.runner import load_model
+    from cosim.sim.weights import load_model
     from cosim.link.transport import Keys, LinkSpec
 
     overrides = dict(parse_override(t) for t in args.set or [])

@@ -451,6 +451,9 @@ class ModelSettings:
     """
 
     checkpoint: str = "../checkpoints/cocmt-cpu.pt"
+    # The fusion cocmt_compensated runs (a fusion-only checkpoint fine-tuned on
+    # ``checkpoint``'s detector with stale messages and pose error; read only when named).
+    compensated_checkpoint: str = "../checkpoints/cocmt-cpu-compensated.pt"
     k_max: int = bounded(64, lo=0, hi=1024)          # at most this many queries per message
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
@@ -469,8 +472,10 @@ class ModelSettings:
 
 # late_merged: late fusion whose ego merges duplicates as CoCMT's NMS does (a stronger
 # baseline than the paper's); late_compensated: late fusion whose ego moves stale boxes to
-# its capture time; both run only when named.
-METHODS = ("no_fusion", "late", "late_merged", "late_compensated", "cocmt", "cocmt_whole")
+# its capture time; cocmt_compensated: CoCMT fused by the fusion fine-tuned for stale
+# messages and pose error; these run only when named.
+METHODS = ("no_fusion", "late", "late_merged", "late_compensated", "cocmt", "cocmt_compensated",
+           "cocmt_whole")
 DEFAULT_METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
 
 

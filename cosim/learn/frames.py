@@ -100,6 +100,7 @@ class FrameSample:
     poses: list[np.ndarray]    # per agent 4x4 sensor -> world
     targets: np.ndarray        # (G, 7) in the ego frame
     own_box: np.ndarray        # (7,) the ego's own vehicle in its frame (never a target)
+    ages: list[float]          # per agent, seconds its capture precedes the ego's (0: ego)
 
 
 def own_box(frame: dict[str, np.ndarray]) -> np.ndarray:
@@ -119,7 +120,17 @@ def stage2_sample(frame: dict[str, np.ndarray], range_m: float, max_agents: int,
         keep &= points.sum(axis=1) > 0
     return FrameSample(clouds=[frame[f"points_{a}"].astype(np.float32) for a in range(agents)],
                        poses=[frame["poses"][a] for a in range(agents)], targets=boxes[keep],
-                       own_box=own_box(frame))
+                       own_box=own_box(frame), ages=capture_ages(frame)[:agents])
+
+
+def capture_ages(frame: dict[str, np.ndarray]) -> list[float]:
+    """Seconds each agent's capture precedes the ego's (``capture_s``; a dataset written
+    before capture times existed captured every agent at once: all 0)."""
+    agents = len(frame["agent_ids"])
+    if "capture_s" not in frame:
+        return [0.0] * agents
+    capture = np.asarray(frame["capture_s"], dtype=np.float64)
+    return [float(capture[0] - capture[a]) for a in range(agents)]
 
 
 def flip_frame(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

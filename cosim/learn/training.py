@@ -47,6 +47,7 @@ from cosim.core.errors import ConfigError, ModelLoadError
 from cosim.core.files import replacing, writable_directory
 from cosim.learn.dataset import describe
 from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
+from cosim.scene.localisation import with_error
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +107,12 @@ class TrainConfig:
     # decoder, which has no points on it), so the co-heads need not learn to score the
     # CAVs' boxes of the ego down: the ego drops those anyway (evaluation.drop_self).
     own_box_target: bool = False
+    # Stage 2: each step, every agent's reported pose (the ego's too) carries a Gaussian
+    # error on x, y (metres) and yaw (degrees), at sigmas drawn per frame uniformly between
+    # 0 and these, so the fusion learns to align queries a localisation error has moved
+    # (cosim.scene.localisation applies the same error in runs). 0: exact poses.
+    pose_noise_xy: float = bounded(0.0, lo=0.0, hi=10.0)
+    pose_noise_yaw_deg: float = bounded(0.0, lo=0.0, hi=90.0)
     checkpoint_every_s: float = bounded(120.0, lo=0.0, hi=1e6)
     val_every: int = bounded(250, lo=0, hi=10**8)  # steps; 0 disables
     val_frames: int = bounded(40, lo=1, hi=10**6)
@@ -122,7 +129,8 @@ class TrainConfig:
             raise ConfigError(f"--option precision={self.precision!r}: accepted fp32, bf16")
         if self.cohead_init not in ("random", "detector"):
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
-        for name in ("quality_assign", "bag_assign", "own_box_target"):
+        for name in ("quality_assign", "bag_assign", "own_box_target", "pose_noise_xy",
+                     "pose_noise_yaw_deg"):
             if getattr(self, name) and self.stage != 2:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
         if self.bag_assign and self.quality_assign:
@@ -288,6 +296,8 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
             if cache is not None:
                 cache[key] = sample
         samples.append(sample)
+    if cfg.pose_noise_xy or cfg.pose_noise_yaw_deg:
+        samples = [replace(s, messages=_misplaced(s.messages, cfg, rng)) for s in samples]
     targets = [s.targets for s in samples]
     fused_targets = ([torch.cat([s.targets, s.own_box[None]]) for s in samples]
                      if cfg.own_box_target else targets)
@@ -301,6 +311,16 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
     return terms.total, parts, len(samples)
+
+
+def _misplaced(messages: list[QueryMessage], cfg: TrainConfig,
+               rng: np.random.Generator) -> list[QueryMessage]:
+    """``messages`` with each sender's pose moved by a localisation error (see
+    ``TrainConfig.pose_noise_xy``): sigmas scaled by one uniform draw for the frame."""
+    scale = rng.uniform(0.0, 1.0)
+    sigma = scale * np.array([cfg.pose_noise_xy, cfg.pose_noise_xy, np.radians(cfg.pose_noise_yaw_deg)])
+    return [replace(m, pose=with_error(m.pose_matrix(), rng.standard_normal(3) * sigma))
+            for m in messages]
 
 
 def _autocast(cfg: TrainConfig):
@@ -335,18 +355,20 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
     with torch.set_grad_enabled(not cfg.freeze_detector), _autocast(cfg):
         det = _as_fp32(model.detect([torch.from_numpy(p) for p in sample.clouds]))
-    messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes)
+    messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes, sample.ages)
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float(),
                        torch.from_numpy(sample.own_box).float())
 
 
 def _messages(model: CoCMT, det, poses: list[np.ndarray], cav_k: int,
-              cav_boxes: bool) -> list[QueryMessage]:
-    """Every agent's message of one frame, the ego's first; without ``cav_boxes`` the
-    CAVs' lack their boxes, as the paper's message does."""
-    messages = [model.message(det, a, k=_message_k(model, a, cav_k), pose=poses[a], agent_id=a,
-                              frame=0) for a in range(len(poses))]
+              cav_boxes: bool, ages: list[float] | None = None) -> list[QueryMessage]:
+    """Every agent's message of one frame, the ego's first, each with its capture's age;
+    without ``cav_boxes`` the CAVs' lack their boxes, as the paper's message does."""
+    ages = ages or [0.0] * len(poses)
+    messages = [replace(model.message(det, a, k=_message_k(model, a, cav_k), pose=poses[a],
+                                      agent_id=a, frame=0), age_s=ages[a])
+                for a in range(len(poses))]
     if not cav_boxes:
         messages[1:] = [replace(m, codes=None) for m in messages[1:]]
     return messages
@@ -374,7 +396,8 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
         if stage == 1:
             boxes, scores = model.single_boxes(det, 0)
         else:
-            messages = _messages(model, det, sample.poses[:len(clouds)], cav_k, cav_boxes)
+            messages = _messages(model, det, sample.poses[:len(clouds)], cav_k, cav_boxes,
+                                 sample.ages)
             boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
         acc.add(*drop_own_box(boxes, scores, sample.own_box), sample.targets)
     return acc.ap()
@@ -385,7 +408,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
 
 def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if cfg.stage == 1 and init is not None:
-        return _extended_model(cfg, init, "detector.refiner.")
+        return _extended_model(cfg, init, ("detector.refiner.",))
     if cfg.stage == 1:
         sizes = dict(cfg.model)
         preset = sizes.pop("preset", "cpu")
@@ -398,7 +421,8 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
         return build_model(model_cfg, generator=cfg.seed)
     if init is None:
         raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
-    model = _extended_model(cfg, init, "fusion.prior.") if cfg.model else _load_init(init).model
+    model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.")) if cfg.model
+             else _load_init(init).model)
     if cfg.cohead_init == "detector":
         copy_detector_head(model)
     return model
@@ -412,10 +436,10 @@ def _load_init(init: Path):
         raise ModelLoadError(str(exc)) from None
 
 
-def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
+def _extended_model(cfg: TrainConfig, init: Path, fresh: tuple[str, ...]) -> CoCMT:
     """A trained model with the ``cfg.model`` settings changed: its weights, and only the
-    parameters those settings add (names starting with ``fresh``: the point refiner in
-    stage 1, the co-heads' prior head in stage 2) start fresh (seeded)."""
+    parameters those settings add (names starting with one of ``fresh``: the point refiner
+    in stage 1, the co-heads' prior head or MLN's age input in stage 2) start fresh."""
     trained = _load_init(init)
     try:
         model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
@@ -427,10 +451,11 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
         first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
         raise ConfigError(f"--init {init}: the model settings change trained weights ({first})") from None
     changed = sorted(set(unexpected) | {k for k in missing if not k.startswith(fresh)})
+    added = {prefix for prefix in fresh for k in missing if k.startswith(prefix)}
     if changed:
         raise ConfigError(f"--init {init}: the model settings change trained weights ({', '.join(changed[:3])})")
-    if missing:  # only names under ``fresh`` can be missing here
-        _START_FRESH[fresh](model)
+    for prefix in sorted(added):  # only names under ``fresh`` can be missing here
+        _START_FRESH[prefix](model)
     return model
 
 
@@ -438,6 +463,7 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: str) -> CoCMT:
 _START_FRESH = {
     "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
+    "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
 }
 
 

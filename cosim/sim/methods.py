@@ -11,6 +11,9 @@ Every method sees the same frames and the same channel realisation.
   arrived messages (no bits added; :mod:`cosim.sim.compensation`).
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
   budget allows), per-fragment layout, so every arrived fragment is fused;
+  ``cocmt_compensated``: the same messages, fused by a fusion fine-tuned on stale
+  messages and pose error, whose MLN takes each message's age (``cocmt.mln``; the
+  weights ``model.compensated_checkpoint``, on the same detector, no bits added);
   ``cocmt_whole``: the same queries in the whole-message layout, which the ego fuses
   only whole: one lost chunk loses the message, unless the chunks are erasure-coded
   (``channel.codec.parity``, 0.5 by default), when any ``data`` of them rebuild it.
@@ -142,11 +145,14 @@ class LateFusion:
 
 
 class CoCMTFusion:
-    """CoCMT with a given packet layout; the ego fuses every query that arrived."""
+    """CoCMT with a given packet layout; the ego fuses every query that arrived, each
+    message with its age (the ego's capture time less the sender's), with ``fuser``'s
+    fusion (``model``'s own by default; it must share ``model``'s detector)."""
 
     def __init__(self, model: CoCMT, codec_cfg: CodecConfig, *, layout: str, k_max: int,
-                 name: str, range_m: float):
+                 name: str, range_m: float, fuser: CoCMT | None = None):
         self.model, self.codec, self.layout, self.name = model, codec_cfg, layout, name
+        self.fuser = model if fuser is None else fuser
         self.k_max = min(k_max, model.config.fusion_queries)
         self.range_m = range_m
 
@@ -210,12 +216,13 @@ class CoCMTFusion:
             codes = boxes_to_codes(boxes) if boxes.shape[1] == 7 else None   # centres only: None
             messages.append(QueryMessage(torch.from_numpy(queries), boxes[:, :3].contiguous(),
                                          torch.from_numpy(scores), p.pose, agent_id=agent_id,
-                                         frame=frame.frame, codes=codes))
+                                         frame=frame.frame, codes=codes,
+                                         age_s=frame.time_s - p.timestamp_s))
             items += len(scores)
         # No message is dropped here: the ego fuses at most the scenario's max_agents - 1
-        # senders (runner.fused_slots), within the model's (runner.check_fits); the
+        # senders (runner.fused_slots), within the model's (weights.check_fits); the
         # fusion refuses more.
-        boxes, scores = self.model.boxes(self.model.fuse(own, messages))
+        boxes, scores = self.fuser.boxes(self.fuser.fuse(own, messages))
         if tails:       # a mixed message's boxes fill what the fusion lacks
             boxes, scores = fill_gaps(boxes, scores, tails, range_m=self.range_m)
             items += sum(len(t.scores) for t in tails)
@@ -270,9 +277,10 @@ def without_own_box(fused: Fused, frame: FramePerception) -> Fused:
 
 
 def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, *, k_max: int,
-                  range_m: float) -> list[Method]:
+                  range_m: float, compensated: CoCMT | None = None) -> list[Method]:
     """The methods of a run, in the order given; ConfigError when the scenario's MTU
-    cannot carry one of the model's queries."""
+    cannot carry one of the model's queries. ``cocmt_compensated`` fuses with
+    ``compensated`` (``runner.load_compensated``), which it needs."""
     wire.check_codec(codec_cfg, width=model.config.width)
     makers = {
         "no_fusion": lambda: NoFusion(range_m),
@@ -285,5 +293,10 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
                                      name="cocmt", range_m=range_m),
         "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,
                                            name="cocmt_whole", range_m=range_m),
+        "cocmt_compensated": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout,
+                                                 k_max=k_max, name="cocmt_compensated",
+                                                 range_m=range_m, fuser=compensated),
     }
+    if "cocmt_compensated" in names and compensated is None:
+        raise ValueError("cocmt_compensated needs the compensated model (runner.load_compensated)")
     return [makers[n]() for n in names]

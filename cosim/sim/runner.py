@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -25,25 +24,22 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 import yaml
 
-from cocmt.checkpoint import CheckpointError
-from cocmt.checkpoint import load_checkpoint
 from cocmt.evaluate import APAccumulator, match_frame
-from cocmt.model import CoCMT, build_model
-from cocmt.config import ModelConfig
+from cocmt.model import CoCMT
 from cosim import wire
 from cosim.link.backlog import Backlog
 from cosim.link.channel import Fate, build_channel
 from cosim.link.sizing import build_sizing
 from cosim.core.config import Scenario, to_dict
-from cosim.core.errors import ConfigError, ModelLoadError, PacketError
+from cosim.core.errors import PacketError
 from cosim.core.files import writable_directory, write_text
 from cosim.sim.methods import Fused, Method, build_methods, without_own_box
+from cosim.sim.weights import check_fits, load_compensated, load_model
 from cosim.scene.capture import oldest_s
 from cosim.scene.localisation import localise
-from cosim.scene.perception import FramePerception, Perception, file_hash
+from cosim.scene.perception import FramePerception, Perception
 from cosim.sim.agent import spawn
 from cosim.sim.exchange import (NO_OFFER, AgentProcesses, Exchange, InProcess, Traffic,
                                 medium_report, vehicle_number)
@@ -66,61 +62,6 @@ class RunResult:
     accumulators: dict        # method name -> APAccumulator at the top budget: runs over
                               # several seeds pool these
     ladder: dict              # budget bits -> method name -> APAccumulator, every budget
-
-
-def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
-    """The scenario's checkpoint with its inference-time switches; (model, weights hash)."""
-    path = Path(scenario.model.checkpoint)
-    if not path.is_absolute():
-        path = Path(scenario.source).resolve().parent / path
-    try:
-        checkpoint = load_checkpoint(path)
-    except CheckpointError as exc:
-        raise ModelLoadError(f"model.checkpoint: {exc}") from None
-    m = scenario.model
-    changes = {"use_validity_mask": m.use_validity_mask, "use_proximity_mask": m.use_proximity_mask,
-               "use_score_mask": m.use_score_mask,
-               "merge_iou": None if m.merge_iou >= 1.0 else m.merge_iou}  # 1: plain NMS
-    if m.proximity_m is not None:
-        changes["proximity_m"] = m.proximity_m
-    if m.score_threshold is not None:
-        changes["score_threshold"] = m.score_threshold
-    if m.detection_threshold is not None:
-        changes["detection_threshold"] = m.detection_threshold
-    check_fits(scenario, checkpoint.config, path)
-    config = dataclasses.replace(checkpoint.config, **changes)
-    model = build_model(config)
-    model.load_state_dict(checkpoint.model.state_dict())  # masks hold no weights
-    model.eval()
-    if m.device == "cuda":
-        if not torch.cuda.is_available():
-            raise ModelLoadError(f"model.device: cuda, but torch {torch.__version__} finds no "
-                                 "CUDA device here")
-        model.to("cuda")
-    digest = file_hash(path)
-    return model, digest
-
-
-def check_fits(scenario: Scenario, config: ModelConfig, checkpoint: Path | None = None) -> None:
-    """Refuse a scenario that asks of the model what it was not built for (a ConfigError
-    naming the scenario key and the model's value, and the ``checkpoint`` it came from).
-
-    The fusion takes at most the model's ``max_agents`` messages (ego included), so a
-    scenario that lets more CAVs send would count bits the ego could not use; fewer is
-    fine (the fusion pads). The model detects within its ``range_xy_m`` of the ego, so
-    AP scored over another square would count boxes it cannot see, or drop ones it
-    reports.
-    """
-    of = f" of {checkpoint}" if checkpoint else ""
-    if scenario.agents.max_agents > config.max_agents:
-        raise ConfigError(f"{scenario.agents.max_agents} exceeds the model's max_agents "
-                          f"{config.max_agents}{of} (the ego included)",
-                          source=scenario.source, path="agents.max_agents")
-    if not math.isclose(scenario.evaluation.range_m, config.range_xy_m):
-        raise ConfigError(f"{scenario.evaluation.range_m:g}m is not the model's range "
-                          f"{config.range_xy_m:g}m (range_xy_m){of}: it detects within "
-                          f"+-{config.range_xy_m:g}m of the ego",
-                          source=scenario.source, path="evaluation.range")
 
 
 def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
@@ -148,8 +89,10 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     else:
         check_fits(scenario, model.config)
     range_m = scenario.evaluation.range_m
+    compensated = (load_compensated(scenario, model) if "cocmt_compensated" in scenario.run.methods
+                   else None)
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
-                            k_max=scenario.model.k_max, range_m=range_m)
+                            k_max=scenario.model.k_max, range_m=range_m, compensated=compensated)
     perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
                             use_cache=use_cache,
                             stage1_slots=None if agents == "inline" else {0})
@@ -160,7 +103,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     # instance per budget, so that each rung's state sees that rung's messages alone
     rungs = {b: methods if not any(_stateful(m) for m in methods) or b == budgets[-1]
              else build_methods(scenario.run.methods, model, scenario.channel.codec,
-                                k_max=scenario.model.k_max, range_m=range_m)
+                                k_max=scenario.model.k_max, range_m=range_m,
+                                compensated=compensated)
              for b in budgets}
     variants = [(b, m) for b in budgets for m in rungs[b]]
     ladder = {b: {m.name: APAccumulator(thresholds) for m in methods} for b in budgets}

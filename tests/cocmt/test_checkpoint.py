@@ -79,3 +79,25 @@ def test_half_storage_halves_the_file_and_loads_as_float32(tmp_path):
         assert loaded[key].dtype == value.dtype
         if value.is_floating_point():
             assert torch.allclose(loaded[key], value, rtol=1e-3, atol=1e-3)
+
+
+def test_a_fusion_checkpoint_loads_onto_its_detector_and_no_other(tmp_path):
+    cfg = ModelConfig.tiny(num_queries=16, classification="focal")
+    base = build_model(cfg, 3).eval()
+    tuned = build_model(cfg.__class__(**{**cfg.to_dict(), "mln_time": True}), 9).eval()
+    tuned.detector.load_state_dict(base.detector.state_dict())
+    path = tmp_path / "fusion.pt"
+    save_checkpoint(path, tuned, {"stage": "tune"}, part="fusion")
+    whole = tmp_path / "whole.pt"
+    save_checkpoint(whole, tuned)
+    assert path.stat().st_size < 0.75 * whole.stat().st_size            # no detector inside
+    ck = load_checkpoint(path, base=base)
+    assert ck.config.mln_time and ck.metadata == {"stage": "tune"}
+    state, want = ck.model.state_dict(), tuned.state_dict()
+    assert state.keys() == want.keys() and all(torch.equal(state[k], want[k]) for k in want)
+    with pytest.raises(CheckpointError, match="loads only onto the model"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="trained on another detector"):
+        load_checkpoint(path, base=build_model(cfg, 4))
+    with pytest.raises(ValueError, match="part must be"):
+        save_checkpoint(tmp_path / "x.pt", tuned, part="detector")

@@ -279,3 +279,19 @@ def test_mln_aligns_the_cavs_queries_and_leaves_the_egos_as_sent():
     fresh = build_fusion(CFG, 0).eval()
     with torch.no_grad():
         torch.testing.assert_close(fresh([frame[:1]]).layer_codes, alone.layer_codes)
+
+
+def test_each_message_age_reaches_its_agents_alignment_and_the_ego_stays_at_zero():
+    from dataclasses import replace
+
+    cfg = ModelConfig.tiny(max_agents=3, fusion_queries=8, mln_time=True)
+    fusion = build_fusion(cfg, 0).eval()
+    torch.nn.init.normal_(fusion.mln.time.weight, std=0.5, generator=torch.Generator().manual_seed(2))
+    torch.nn.init.normal_(fusion.mln.gamma.weight, std=0.5, generator=torch.Generator().manual_seed(3))
+    ego, cav = message(5, pose(0, 0, 0), 1), message(5, pose(6, 1, 0.3), 2, agent=1)
+    batch = fusion.pack([[replace(ego, age_s=9.0), replace(cav, age_s=0.15)]])
+    assert batch.ages.tolist() == [[0.0, pytest.approx(0.15)]]          # the ego's own is 0
+    with torch.no_grad():
+        fresh = fusion([[ego, cav]])
+        stale = fusion([[ego, replace(cav, age_s=0.15)]])
+    assert not torch.allclose(stale.layer_codes, fresh.layer_codes)

@@ -68,3 +68,25 @@ def test_each_query_is_aligned_on_its_own_and_only_its_pose_counts():
     torch.testing.assert_close(reordered, out[:, order])
     torch.testing.assert_close(rescaled, out, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(same_pose, out[1:])    # the agent's index plays no part
+
+
+def test_an_age_input_starts_at_zero_and_then_moves_only_aged_agents():
+    plain, timed = mln(), MotionLayerNorm(width=32, frequencies=6, time=True)
+    initialise(timed, torch.Generator().manual_seed(0))
+    timed.load_state_dict(plain.state_dict(), strict=False)
+    g = torch.Generator().manual_seed(5)
+    torch.nn.init.normal_(plain.gamma.weight, std=0.1, generator=g)
+    timed.gamma.load_state_dict(plain.gamma.state_dict())
+    q = torch.randn(2, 5, 32, generator=g)
+    t = torch.stack([transform(0.3, 10, 0), transform(-1.0, 0, 20)])
+    ages = torch.tensor([0.0, 0.25])
+    with torch.no_grad():
+        torch.testing.assert_close(timed(q, t, age_s=ages), plain(q, t))   # zero at the start
+        torch.nn.init.normal_(timed.time.weight, std=0.5, generator=g)
+        moved = timed(q, t, age_s=ages)
+        fresh = timed(q, t, age_s=torch.zeros(2))
+        unaged = timed(q, t)                                            # None reads as age 0
+    torch.testing.assert_close(unaged, fresh)
+    assert not torch.allclose(moved[1], fresh[1])                       # the aged agent moves
+    # age 0 still feeds the encoding's cosines, so agent 0 keeps its own value either way
+    torch.testing.assert_close(moved[0], fresh[0])

@@ -314,3 +314,88 @@ def test_bf16_runs_the_forward_in_bfloat16_and_keeps_weights_and_losses_fp32(dat
     # The same step in reduced precision: near the fp32 loss, not equal to it.
     reduced, full = float(loss.detach()), float(results["fp32"][0].detach())
     assert reduced == pytest.approx(full, rel=0.05) and reduced != full
+
+
+@pytest.fixture(scope="module")
+def stale_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stale-data")
+    export(load_scenario(SCENARIO, {"lidar.beams": 8, "traffic.warmup": "30s",
+                                    "agents.sync": "random_phase", "agents.age": "100ms"}),
+           out, frames=2, seed=1)
+    return out
+
+
+@pytest.mark.sumo
+def test_stage2_messages_carry_the_age_of_their_senders_capture(stale_data):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _stage2_detections
+
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store = FrameStore([stale_data])
+    capture = store.frame(0)["capture_s"]
+    sample = _stage2_detections(model, store, (0, False), _cfg(stage=2))
+    ages = [m.age_s for m in sample.messages]
+    assert ages[0] == 0.0 and len(ages) >= 2
+    np.testing.assert_allclose(ages, capture[0] - capture[:len(ages)])
+    assert all(0.1 <= a < 0.2 for a in ages[1:])                     # 100 ms + a phase < 100 ms
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_pose_noise_moves_every_reported_pose_at_the_drawn_sigmas_only(data):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.core.errors import ConfigError
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _misplaced, _stage2_detections
+
+    with pytest.raises(ConfigError, match="pose_noise_xy: only stage 2"):
+        TrainConfig(stage=1, pose_noise_xy=0.2)
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    messages = _stage2_detections(model, FrameStore([data]), (0, False), _cfg(stage=2)).messages
+    cfg = _cfg(stage=2, pose_noise_xy=0.5, pose_noise_yaw_deg=2.0)
+    moves, turns = [], []
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        for m, moved in zip(messages, _misplaced(messages, cfg, rng)):
+            before, after = m.pose_matrix(), moved.pose_matrix()
+            moves.append(after[:2, 3] - before[:2, 3])
+            turns.append(np.arctan2(after[1, 0], after[0, 0]) - np.arctan2(before[1, 0], before[0, 0]))
+            assert after[2, 3] == before[2, 3] and moved.queries is m.queries
+    moves, turns = np.array(moves), np.degrees(np.angle(np.exp(1j * np.array(turns))))
+    # sigma = u * 0.5 m with u uniform in [0, 1]: the error's variance is 0.5^2 / 3
+    assert np.std(moves) == pytest.approx(0.5 / np.sqrt(3), rel=0.1)
+    assert np.std(turns) == pytest.approx(2.0 / np.sqrt(3), rel=0.1)
+    assert np.abs(moves).max() < 0.5 * 5
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_stage2_with_an_age_input_extends_a_model_that_starts_unchanged(data, tmp_path):
+    import numpy as np
+
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _stage2_detections
+
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    stage2 = train(_cfg(stage=2, steps=2), [data], tmp_path / "s2", init=stage1)
+    start = train(_cfg(stage=2, steps=1, lr=0.0, model={"mln_time": True}, cohead_init="random"),
+                  [data], tmp_path / "t0", init=stage2)
+    before, after = load_checkpoint(stage2).model, load_checkpoint(start).model
+    assert after.config.mln_time and after.fusion.mln.time.weight.abs().sum() == 0
+    old, new = before.state_dict(), after.state_dict()
+    assert all(torch.equal(old[k], new[k]) for k in old)                 # every trained weight kept
+    assert {k for k in new if k not in old} == {"fusion.mln.time.weight", "fusion.mln.time.bias"}
+    messages = _stage2_detections(before, FrameStore([data]), (0, False), _cfg(stage=2)).messages
+    stale = [messages[0]] + [m.__class__(**{**m.__dict__, "age_s": 0.2}) for m in messages[1:]]
+    with torch.no_grad():
+        torch.testing.assert_close(after.fuse(stale[0], stale[1:]).layer_codes,
+                                   before.fuse(messages[0], messages[1:]).layer_codes)
+    tuned = train(_cfg(stage=2, steps=2, model={"mln_time": True}, cohead_init="random"),
+                  [data], tmp_path / "t", init=stage2)
+    assert np.abs(load_checkpoint(tuned).model.fusion.mln.time.weight.detach().numpy()).sum() > 0

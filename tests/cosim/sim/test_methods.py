@@ -152,7 +152,7 @@ def test_merged_late_fusion_counts_the_ego_and_a_cav_seeing_one_car():
 
 
 def test_the_ego_refuses_more_cavs_than_its_model_fuses_instead_of_dropping_them():
-    # A run checks agents.max_agents against the model at load (runner.check_fits), so
+    # A run checks agents.max_agents against the model at load (weights.check_fits), so
     # more messages than the model's L - 1 is a bug; the ego says so rather than drop
     # (and so stop counting) some of them.
     model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
@@ -226,3 +226,35 @@ def test_with_every_box_a_lost_query_part_still_reports_its_cars():
     (got,), _ = wire.reassemble(small.fragments, sender=1)
     assert isinstance(got.packet, wire.BoxPacket) and got.packet.scores.tolist() == \
         pytest.approx([0.9, 0.8])
+
+
+def test_cocmt_compensated_fuses_with_its_own_fusion_and_each_message_age():
+    model = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0), 0).eval()
+    fuser = build_model(ModelConfig.tiny(cohead_residual=True, detection_threshold=0.0,
+                                         mln_time=True), 0).eval()
+    fuser.detector.load_state_dict(model.detector.state_dict())
+    seen = []
+    fuse = fuser.fuse
+    fuser.fuse = lambda own, messages: seen.append([own.age_s] + [m.age_s for m in messages]) \
+        or fuse(own, messages)
+    with pytest.raises(ValueError, match="needs the compensated model"):
+        build_methods(("cocmt_compensated",), model, CodecConfig(), k_max=8, range_m=51.2)
+    plain, compensated = build_methods(("cocmt", "cocmt_compensated"), model, CodecConfig(),
+                                       k_max=8, range_m=51.2, compensated=fuser)
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
+    sent = np.array([[6.0, 1.0, -1.0, 4.4, 1.9, 1.6, 0.4]])
+    ego = agent(ego_pose, np.zeros((0, 7)), model.config.width, 0)
+    cav = agent(cav_pose, sent, model.config.width, 1)
+    frame = FramePerception(frame=3, time_s=10.3, agents=[ego, cav], agent_vehicles=np.zeros(2, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    # the sender captured 150 ms before the ego: its message's timestamp says so
+    offered = compensated.offer(cav, 1, 3, 10.15, 1e6, 0)
+    assert offered.fragments == plain.offer(cav, 1, 3, 10.15, 1e6, 0).fragments   # same bits
+    (received,), _ = wire.reassemble(offered.fragments, sender=1)
+    compensated.fuse(frame, {1: [received]})
+    assert seen == [[0.0, pytest.approx(0.15)]]
+    compensated.fuse(replace(frame, time_s=10.45), {1: [received]})   # a later fusion
+    assert seen[1] == [0.0, pytest.approx(0.30)]
+    plain.fuse(frame, {1: [received]})
+    assert len(seen) == 2                                  # cocmt fuses with its own model

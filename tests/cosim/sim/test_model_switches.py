@@ -12,7 +12,7 @@ from cocmt.config import ModelConfig
 from cocmt.message import QueryMessage
 from cocmt.model import build_model
 from cosim.core.config import load_scenario
-from cosim.sim.runner import load_model
+from cosim.sim.weights import load_model
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
 

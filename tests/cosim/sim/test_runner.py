@@ -16,7 +16,8 @@ from cocmt.checkpoint import save_checkpoint
 from cocmt.config import ModelConfig
 from cocmt.model import build_model
 from cosim.core.config import load_scenario
-from cosim.sim.runner import load_model, run
+from cosim.sim.runner import run
+from cosim.sim.weights import load_model
 
 SCENARIO = Path(__file__).resolve().parents[3] / "scenarios" / "intersection.yaml"
 # Seed 1, 40 s in: three vehicles inside the tiny model's 12.8 m square in every frame, so

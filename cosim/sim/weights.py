@@ -1,0 +1,103 @@
+"""The models a run fuses with, read from the scenario's ``model:`` section.
+
+``model.checkpoint`` is the CoCMT every agent runs (stage 1 and fusion);
+``model.compensated_checkpoint`` is a fusion of its own, fine-tuned on that detector
+with stale messages and pose error, which ``cocmt_compensated`` fuses with. Both get
+the scenario's inference-time switches (masks, thresholds, merging NMS, device), and
+both are refused where the scenario asks more than the model was built for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import torch
+
+from cocmt.checkpoint import CheckpointError, load_checkpoint
+from cocmt.config import ModelConfig
+from cocmt.model import CoCMT, build_model
+from cosim.core.config import Scenario
+from cosim.core.errors import ConfigError, ModelLoadError
+from cosim.scene.perception import file_hash
+
+
+def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
+    """The scenario's checkpoint with its inference-time switches; (model, weights hash)."""
+    path = _checkpoint_path(scenario, scenario.model.checkpoint)
+    try:
+        checkpoint = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise ModelLoadError(f"model.checkpoint: {exc}") from None
+    check_fits(scenario, checkpoint.config, path)
+    return _switched(scenario, checkpoint.model), file_hash(path)
+
+
+def load_compensated(scenario: Scenario, model: CoCMT) -> CoCMT:
+    """``cocmt_compensated``'s model: ``model``'s detector with the fusion of
+    ``model.compensated_checkpoint`` (fine-tuned on stale messages and pose error), under
+    the same inference-time switches."""
+    path = _checkpoint_path(scenario, scenario.model.compensated_checkpoint)
+    try:
+        checkpoint = load_checkpoint(path, base=model.cpu())
+    except CheckpointError as exc:
+        raise ModelLoadError(f"model.compensated_checkpoint: {exc}") from None
+    finally:
+        if scenario.model.device == "cuda":
+            model.to("cuda")
+    check_fits(scenario, checkpoint.config, path)
+    return _switched(scenario, checkpoint.model)
+
+
+def _checkpoint_path(scenario: Scenario, name: str) -> Path:
+    """A checkpoint setting's file: relative to the scenario file."""
+    path = Path(name)
+    return path if path.is_absolute() else Path(scenario.source).resolve().parent / path
+
+
+def _switched(scenario: Scenario, loaded: CoCMT) -> CoCMT:
+    """``loaded``'s weights in a model with the scenario's inference-time switches, in eval
+    mode on the scenario's device."""
+    m = scenario.model
+    changes = {"use_validity_mask": m.use_validity_mask, "use_proximity_mask": m.use_proximity_mask,
+               "use_score_mask": m.use_score_mask,
+               "merge_iou": None if m.merge_iou >= 1.0 else m.merge_iou}  # 1: plain NMS
+    if m.proximity_m is not None:
+        changes["proximity_m"] = m.proximity_m
+    if m.score_threshold is not None:
+        changes["score_threshold"] = m.score_threshold
+    if m.detection_threshold is not None:
+        changes["detection_threshold"] = m.detection_threshold
+    config = dataclasses.replace(loaded.config, **changes)
+    model = build_model(config)
+    model.load_state_dict(loaded.state_dict())  # masks hold no weights
+    model.eval()
+    if m.device == "cuda":
+        if not torch.cuda.is_available():
+            raise ModelLoadError(f"model.device: cuda, but torch {torch.__version__} finds no "
+                                 "CUDA device here")
+        model.to("cuda")
+    return model
+
+
+def check_fits(scenario: Scenario, config: ModelConfig, checkpoint: Path | None = None) -> None:
+    """Refuse a scenario that asks of the model what it was not built for (a ConfigError
+    naming the scenario key and the model's value, and the ``checkpoint`` it came from).
+
+    The fusion takes at most the model's ``max_agents`` messages (ego included), so a
+    scenario that lets more CAVs send would count bits the ego could not use; fewer is
+    fine (the fusion pads). The model detects within its ``range_xy_m`` of the ego, so
+    AP scored over another square would count boxes it cannot see, or drop ones it
+    reports.
+    """
+    of = f" of {checkpoint}" if checkpoint else ""
+    if scenario.agents.max_agents > config.max_agents:
+        raise ConfigError(f"{scenario.agents.max_agents} exceeds the model's max_agents "
+                          f"{config.max_agents}{of} (the ego included)",
+                          source=scenario.source, path="agents.max_agents")
+    if not math.isclose(scenario.evaluation.range_m, config.range_xy_m):
+        raise ConfigError(f"{scenario.evaluation.range_m:g}m is not the model's range "
+                          f"{config.range_xy_m:g}m (range_xy_m){of}: it detects within "
+                          f"+-{config.range_xy_m:g}m of the ego",
+                          source=scenario.source, path="evaluation.range")
