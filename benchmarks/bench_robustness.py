@@ -2,7 +2,8 @@
 
 Ideal channel (as bench_ap.py), k = 50: what the staleness of a CAV's capture and the
 error of every agent's reported pose cost no fusion, late fusion (plain, merged, and
-compensated for the age) and CoCMT, and the field's standard noisy
+compensated for the age) and CoCMT (the shipped fusion, and the fusion fine-tuned with
+ages and pose error: ``cocmt_compensated``), and the field's standard noisy
 setting (0.2 m / 0.2 deg with 100 ms) beside the perfect one. Age points need their own
 perception (a CAV senses the scene at its capture time); pose points share the aligned
 one. Every finished setting is appended to OUT/robustness.csv, so a rerun resumes.
@@ -23,7 +24,7 @@ from common import IDEAL_CHANNEL, ROOT, SCENARIO, TEST_SEEDS, parse_seeds, run_s
 from cosim.core.config import load_scenario, parse_pose_noise
 from cosim.core.files import write_text
 
-METHODS = ["no_fusion", "late", "late_merged", "late_compensated", "cocmt"]
+METHODS = ["no_fusion", "late", "late_merged", "late_compensated", "cocmt", "cocmt_compensated"]
 
 
 def settings(ages: list[float], poses: list[tuple[float, float]]) -> list[dict]:
@@ -87,7 +88,7 @@ def report(done: pd.DataFrame, out: Path) -> None:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for method in METHODS:     # dashed where it would hide a line it equals
             ax.plot(wide.index, wide[method], marker="o", label=method,
-                    linestyle="--" if method == "late_compensated" else "-")
+                    linestyle="--" if method.endswith("_compensated") else "-")
         ax.set_xlabel(label)
         ax.set_ylabel("AP@0.7")
         ax.set_ylim(0, 1)
@@ -103,7 +104,7 @@ def report(done: pd.DataFrame, out: Path) -> None:
         for method in METHODS:
             p = perfect[perfect.method == method].iloc[0]
             n = noisy[noisy.method == method].iloc[0]
-            print(f"  {method:<12} {p.ap50:.3f} / {p.ap70:.3f}   {n.ap50:.3f} / {n.ap70:.3f}")
+            print(f"  {method:<17} {p.ap50:.3f} / {p.ap70:.3f}   {n.ap50:.3f} / {n.ap70:.3f}")
 
 
 if __name__ == "__main__":

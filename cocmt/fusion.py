@@ -1,7 +1,8 @@
 """Stage 2, cooperative fusion: messages of 1..L agents -> fused boxes in the ego frame.
 
 For every frame: T(agent -> ego) from the poses, centres moved into the ego frame
-(the ego's own stay as predicted), CAV queries aligned by MLN (ego untouched), every
+(the ego's own stay as predicted), CAV queries aligned by MLN (ego untouched; with
+``mln_time`` MLN also reads each message's age, ``QueryMessage.age_s``), every
 query with a validity flag, then the EQFormer and its co-heads over the sequence of
 every agent's slots. Messages may hold any number of queries from 0 to N; padding is
 ordinary data, so no case is special.

@@ -235,7 +235,7 @@ def _ship(args: argparse.Namespace) -> int:
         if not sep:
             raise ConfigError(f"ship: {text!r} is not NAME=MODEL.pt")
         stages.append((name.strip(), Path(path)))
-    print(f"shipped {ship(stages, Path(args.out))}")
+    print(f"shipped {ship(stages, Path(args.out), part=args.part)}")
     return 0
 
 
@@ -347,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("stages", nargs="+", metavar="NAME=MODEL.pt",
                    help="each stage's model.pt in training order; the last one's weights ship")
     p.add_argument("--out", required=True, help="the checkpoint to write")
+    p.add_argument("--part", choices=["fusion"], default=None,
+                   help="ship the fusion's weights only, bound to the detector they were "
+                        "trained on (for model.compensated_checkpoint)")
     p.set_defaults(func=_ship)
     return parser
 

@@ -5,6 +5,9 @@ model card lists them). What ships is the last stage's weights, stored as float1
 the size; loaded as float32), and the metadata of every stage under a name of the
 user's choosing, so a reader of the file sees the whole recipe: steps, options and data,
 the data named by scenario and seed as :func:`cosim.learn.dataset.describe` gives them.
+With ``part="fusion"`` only the fusion's weights ship, with the digest of the detector
+they were trained on (:mod:`cocmt.checkpoint`): a fusion fine-tuned on a frozen detector
+needs no second copy of it.
 """
 
 from __future__ import annotations
@@ -16,9 +19,10 @@ from cosim.core.errors import ConfigError, ModelLoadError
 from cosim.core.files import writable_directory
 
 
-def ship(stages: list[tuple[str, Path]], out: Path) -> Path:
+def ship(stages: list[tuple[str, Path]], out: Path, part: str | None = None) -> Path:
     """Write ``out`` from ``stages``, (name, model.pt) in training order; the last one's
-    weights ship. Names must be unique; every file must be a checkpoint."""
+    weights ship (``part="fusion"``: its fusion's). Names must be unique; every file must
+    be a checkpoint."""
     if not stages:
         raise ConfigError("ship: name at least one stage as NAME=MODEL.pt")
     names = [name for name, _ in stages]
@@ -33,5 +37,5 @@ def ship(stages: list[tuple[str, Path]], out: Path) -> Path:
         except CheckpointError as exc:
             raise ModelLoadError(f"ship: stage {name}: {exc}") from None
         records[name] = checkpoint.metadata
-    save_checkpoint(out, checkpoint.model, metadata=records, half=True)
+    save_checkpoint(out, checkpoint.model, metadata=records, half=True, part=part)
     return out

@@ -24,6 +24,7 @@ STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", 
          "late_merged": ("tab:cyan", "v", "late fusion (merged)"),
          "late_compensated": ("tab:purple", "<", "late fusion (compensated)"),
          "cocmt": ("tab:red", "o", "CoCMT (per-fragment)"),
+         "cocmt_compensated": ("tab:brown", "P", "CoCMT (compensated)"),
          "cocmt_whole": ("tab:orange", "D", "CoCMT (whole message)")}
 
 

@@ -37,6 +37,21 @@ def test_ship_keeps_the_last_stage_in_float16_and_every_stage_record(tmp_path):
             assert torch.equal(a[key], b[key].half().float()), key
     assert out.stat().st_size < second.stat().st_size
 
+    # a fusion fine-tuned on the shipped detector ships alone and loads onto it
+    tuned = train(TrainConfig(stage=2, model={"mln_time": True}, cohead_init="random", **cfg),
+                  [data], tmp_path / "s3", init=out)
+    part = tmp_path / "ship" / "fusion.pt"
+    assert main(["ship", f"tuned={tuned}", "--out", str(part), "--part", "fusion"]) == 0
+    assert part.stat().st_size < out.stat().st_size
+    loaded = load_checkpoint(part, base=shipped.model)
+    assert loaded.config.mln_time and list(loaded.metadata) == ["tuned"]
+    c, d = loaded.model.state_dict(), load_checkpoint(tuned).model.state_dict()
+    assert c.keys() == d.keys()
+    for k in d:                         # its fusion rounded to float16, the base's detector
+        want = d[k].half().float() if k.startswith("fusion.") and d[k].is_floating_point() else \
+            d[k] if k.startswith("fusion.") else a[k]
+        assert torch.equal(c[k], want), k
+
 
 def test_ship_refuses_a_stage_without_a_name_and_a_foreign_file(tmp_path, capsys):
     foreign = tmp_path / "x.pt"
