@@ -65,3 +65,30 @@ def pairs_blocked(overrides: dict) -> dict[str, bool]:
 def test_each_mask_switch_reaches_the_attention_of_the_loaded_model(checkpoint, overrides, allowed):
     got = pairs_blocked({**checkpoint, **overrides})
     assert got == {pair: pair not in allowed for pair in ("unconfident", "far", "padding")}
+
+
+def test_the_compensated_fusion_loads_onto_its_detector_with_the_scenarios_switches(
+        checkpoint, tmp_path):
+    from cocmt.checkpoint import load_checkpoint
+    from cosim.core.errors import ModelLoadError
+    from cosim.sim.weights import load_compensated
+
+    base = load_checkpoint(checkpoint["model.checkpoint"]).model
+    tuned = build_model(ModelConfig.tiny(max_agents=5, cohead_residual=True, mln_time=True), 7)
+    tuned.detector.load_state_dict(base.detector.state_dict())
+    ours, theirs = tmp_path / "fusion.pt", tmp_path / "other.pt"
+    save_checkpoint(ours, tuned, part="fusion")
+    save_checkpoint(theirs, build_model(ModelConfig.tiny(max_agents=5, cohead_residual=True,
+                                                         mln_time=True), 8), part="fusion")
+    scenario = load_scenario(SCENARIO, {**checkpoint, "model.compensated_checkpoint": str(ours),
+                                        "model.use_score_mask": False})
+    model, _ = load_model(scenario)
+    compensated = load_compensated(scenario, model)
+    assert compensated.config.mln_time and not compensated.config.use_score_mask
+    a, b = compensated.state_dict(), tuned.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in b)
+    for path, fragment in ((theirs, "trained on another detector"),
+                           (tmp_path / "none.pt", "no such checkpoint")):
+        bad = load_scenario(SCENARIO, {**checkpoint, "model.compensated_checkpoint": str(path)})
+        with pytest.raises(ModelLoadError, match=f"model.compensated_checkpoint: .*{fragment}"):
+            load_compensated(bad, model)
