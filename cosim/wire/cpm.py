@@ -1,0 +1,207 @@
+"""Collective Perception Messages (ETSI TS 103 324 v2.1.1), UPER, as a sender's boxes.
+
+A CPM holds an ITS PDU header (protocol version 2, message id 14, the station id), a
+management container (reference time and the sender's reference position), and three
+wrapped containers: the originating vehicle container (the sender's heading), the sensor
+information container (one LiDAR: a radial perception region of its range and field of
+view) and the perceived object container (one perceived object per box). The ASN.1 is
+``cpm.asn`` beside this module, the standard's own type assignments; ``asn1tools``
+compiles it once per process.
+
+What a box becomes, and the standard's quantisation that the ego then sees:
+
+* position: the box centre in the sender's sensor frame (x forward, y left, z up),
+  relative to the reference position (the sensor), in 0.01 m;
+* yaw: ``angles.zAngle`` in 0.1 deg in [0, 360) of the same frame;
+* size: ``objectDimensionX/Y/Z`` = length, width, height in 0.1 m (at most 25.5 m);
+* class: a vehicle of unknown subclass (the detector has one class, vehicle), whose
+  classification confidence (percent, 1-100) carries the detector's score;
+* every value is rounded up to its step, as the standard defines each step ("n if the
+  value is at most n steps and more than n - 1"), and clipped to its range.
+
+Reference position: the sensor's world x, y as WGS84 latitude and longitude (0.1
+micro-degree) on a local tangent plane at ``ORIGIN_DEG``, and its height as altitude
+(0.01 m); the heading (0.1 deg, clockwise from north) from its yaw. Reference time:
+TimestampIts of the simulation time, time 0 being ``EPOCH_MS``, so a CPM is stamped as
+the ETSI clock would stamp it.
+
+Anything ``decode_cpm`` cannot read as such a CPM raises :class:`PacketError`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.core.errors import PacketError
+
+ASN1 = Path(__file__).with_name("cpm.asn")
+PROTOCOL_VERSION = 2
+MESSAGE_ID = 14                   # cpm (MessageId of the CDD)
+MAX_OBJECTS = 255                 # numberOfPerceivedObjects: CardinalNumber1B
+MAX_SEGMENTS = 8                  # MessageSegmentationInfo: totalMsgNo 1..8
+EARTH_RADIUS_M = 6_378_137.0      # WGS84 semi-major axis
+ORIGIN_DEG = (48.1374, 11.5755)   # where a scenario's world origin lies (lat, lon)
+# Simulation time 0 as TimestampIts: 2026-01-01 00:00 UTC, in the TAI milliseconds since
+# 2004-01-01 00:00 UTC that TimestampIts counts (the 8,036 days between, and the 5 leap
+# seconds inserted since 2004).
+EPOCH_MS = 8_036 * 86_400_000 + 5_000
+VEHICLE_UNKNOWN = 0               # TrafficParticipantType unknown
+LIDAR = 2                         # SensorType lidar
+
+
+@dataclass(frozen=True)
+class Cpm:
+    """What a decoded CPM tells the ego: who sent it, when, from where, and its boxes
+    (n, 7) in the sender's sensor frame with their scores (n,), as quantised."""
+
+    station_id: int
+    time_s: float
+    pose: np.ndarray        # (4, 4) sender sensor -> world, from the reference position
+    boxes: np.ndarray       # (n, 7) x, y, z, l, w, h, yaw
+    scores: np.ndarray      # (n,)
+    segment: tuple[int, int] | None = None   # (this, total) when segmented
+
+
+@functools.cache
+def _spec():
+    import asn1tools
+
+    return asn1tools.compile_files(str(ASN1), "uper")
+
+
+def _up(value: np.ndarray | float, step: float, lo: int, hi: int) -> np.ndarray:
+    """``value`` in steps of ``step``, rounded up as the standard's steps are, clipped."""
+    return np.clip(np.ceil(np.round(np.asarray(value, float) / step, 9)), lo, hi).astype(int)
+
+
+def _geodetic(x: float, y: float) -> tuple[int, int]:
+    lat0, lon0 = ORIGIN_DEG
+    lat = lat0 + math.degrees(y / EARTH_RADIUS_M)
+    lon = lon0 + math.degrees(x / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+    return round(lat * 1e7), round(lon * 1e7)
+
+
+def _local(lat: int, lon: int) -> tuple[float, float]:
+    lat0, lon0 = ORIGIN_DEG
+    y = math.radians(lat / 1e7 - lat0) * EARTH_RADIUS_M
+    x = math.radians(lon / 1e7 - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    return x, y
+
+
+def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
+               scores: np.ndarray, *, sensor_range_m: float = 120.0,
+               segment: tuple[int, int] | None = None) -> bytes:
+    """One CPM (UPER bytes) of ``boxes`` (n <= 255, sender frame) with ``scores``."""
+    boxes, scores = np.asarray(boxes, float).reshape(-1, 7), np.asarray(scores, float)
+    if len(boxes) > MAX_OBJECTS or len(scores) != len(boxes):
+        raise ValueError(f"a CPM carries at most {MAX_OBJECTS} objects, one score each; got "
+                         f"{len(boxes)} boxes and {len(scores)} scores")
+    pose = np.asarray(pose, float)
+    lat, lon = _geodetic(pose[0, 3], pose[1, 3])
+    yaw_deg = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+    heading = int(_up((90.0 - yaw_deg) % 360.0, 0.1, 0, 3599)) % 3600
+    management = {"referenceTime": EPOCH_MS + round(time_s * 1000),
+                  "referencePosition": {
+                      "latitude": lat, "longitude": lon,
+                      "positionConfidenceEllipse": {"semiMajorConfidence": 4095,
+                                                    "semiMinorConfidence": 4095,
+                                                    "semiMajorOrientation": 3601},
+                      "altitude": {"altitudeValue": int(_up(pose[2, 3], 0.01, -100000, 800000)),
+                                   "altitudeConfidence": "unavailable"}}}
+    if segment is not None:
+        management["segmentationInfo"] = {"thisMsgNo": segment[0], "totalMsgNo": segment[1]}
+    spec = _spec()
+    vehicle = spec.encode("OriginatingVehicleContainer",
+                          {"orientationAngle": {"value": heading, "confidence": 127}})
+    sensor = spec.encode("SensorInformationContainer", [{
+        "sensorId": 0, "sensorType": LIDAR, "shadowingApplies": True,
+        "perceptionRegionShape": ("radial", {
+            "range": int(_up(sensor_range_m, 0.1, 0, 4095)),
+            "horizontalOpeningAngleStart": 0, "horizontalOpeningAngleEnd": 3599})}])
+    xyz = _up(boxes[:, :3], 0.01, -131072, 131071)
+    size = _up(boxes[:, 3:6], 0.1, 1, 255)
+    yaw = _up(np.degrees(boxes[:, 6]) % 360.0, 0.1, 0, 3600) % 3600
+    level = _up(scores, 0.01, 1, 100)
+    objects = [{
+        "objectId": i, "measurementDeltaTime": 0,
+        "position": {axis: {"value": int(xyz[i, j]), "confidence": 4096}
+                     for j, axis in enumerate(("xCoordinate", "yCoordinate", "zCoordinate"))},
+        "angles": {"zAngle": {"value": int(yaw[i]), "confidence": 127}},
+        "objectDimensionX": {"value": int(size[i, 0]), "confidence": 32},
+        "objectDimensionY": {"value": int(size[i, 1]), "confidence": 32},
+        "objectDimensionZ": {"value": int(size[i, 2]), "confidence": 32},
+        "classification": [{"objectClass": ("vehicleSubClass", VEHICLE_UNKNOWN),
+                            "confidence": int(level[i])}],
+    } for i in range(len(boxes))]
+    perceived = spec.encode("PerceivedObjectContainer",
+                            {"numberOfPerceivedObjects": len(objects), "perceivedObjects": objects})
+    return spec.encode("CollectivePerceptionMessage", {
+        "header": {"protocolVersion": PROTOCOL_VERSION, "messageId": MESSAGE_ID,
+                   "stationId": int(station_id)},
+        "payload": {"managementContainer": management,
+                    "cpmContainers": [{"containerId": 1, "containerData": vehicle},
+                                      {"containerId": 3, "containerData": sensor},
+                                      {"containerId": 5, "containerData": perceived}]}})
+
+
+def decode_cpm(data: bytes) -> Cpm:
+    """The CPM of ``data``; PacketError where it is no CPM this module can read."""
+    import asn1tools
+
+    spec = _spec()
+    try:
+        cpm = spec.decode("CollectivePerceptionMessage", bytes(data))
+        header, payload = cpm["header"], cpm["payload"]
+        if header["protocolVersion"] != PROTOCOL_VERSION or header["messageId"] != MESSAGE_ID:
+            raise PacketError(f"not a CPM v{PROTOCOL_VERSION}: protocol version "
+                              f"{header['protocolVersion']}, message id {header['messageId']}")
+        containers = {c["containerId"]: c["containerData"] for c in payload["cpmContainers"]}
+        if 1 not in containers:
+            raise PacketError("CPM without an originating vehicle container")
+        vehicle = spec.decode("OriginatingVehicleContainer", containers[1])
+        perceived = (spec.decode("PerceivedObjectContainer", containers[5]) if 5 in containers
+                     else {"numberOfPerceivedObjects": 0, "perceivedObjects": []})
+    except (asn1tools.Error, KeyError, TypeError, ValueError) as exc:
+        raise PacketError(f"CPM: {type(exc).__name__}: {exc}") from None
+    management = payload["managementContainer"]
+    position = management["referencePosition"]
+    objects = perceived["perceivedObjects"]
+    if perceived["numberOfPerceivedObjects"] != len(objects):
+        raise PacketError(f"CPM: numberOfPerceivedObjects {perceived['numberOfPerceivedObjects']} "
+                          f"but {len(objects)} perceived objects")
+    x, y = _local(position["latitude"], position["longitude"])
+    heading = vehicle["orientationAngle"]["value"]
+    if heading >= 3600:
+        raise PacketError(f"CPM: orientation angle {heading} is no heading")
+    yaw = math.radians(90.0 - heading / 10.0)
+    pose = np.eye(4)
+    pose[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0],
+                    [0.0, 0.0, 1.0]]
+    pose[:3, 3] = [x, y, position["altitude"]["altitudeValue"] / 100.0]
+    boxes, scores = np.zeros((len(objects), 7)), np.zeros(len(objects))
+    for i, o in enumerate(objects):
+        try:
+            p = o["position"]
+            boxes[i, :3] = [p["xCoordinate"]["value"], p["yCoordinate"]["value"],
+                            p.get("zCoordinate", {"value": 0})["value"]]
+            boxes[i, 3:6] = [o["objectDimensionX"]["value"], o["objectDimensionY"]["value"],
+                             o["objectDimensionZ"]["value"]]
+            boxes[i, 6] = o["angles"]["zAngle"]["value"]
+            scores[i] = o["classification"][0]["confidence"]
+        except (KeyError, IndexError) as exc:
+            raise PacketError(f"CPM: perceived object {i} lacks {exc}, which a box needs") from None
+    if (boxes[:, 3:6] > 255).any() or (boxes[:, 6] >= 3600).any() or (scores > 100).any():
+        raise PacketError("CPM: a perceived object's size, angle or confidence is 'unavailable'")
+    boxes[:, :3] /= 100.0
+    boxes[:, 3:6] /= 10.0
+    boxes[:, 6] = np.radians(boxes[:, 6] / 10.0)
+    segment = management.get("segmentationInfo")
+    return Cpm(station_id=header["stationId"],
+               time_s=(management["referenceTime"] - EPOCH_MS) / 1000.0, pose=pose,
+               boxes=boxes, scores=scores / 100.0,
+               segment=None if segment is None else (segment["thisMsgNo"], segment["totalMsgNo"]))

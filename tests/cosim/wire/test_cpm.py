@@ -1,0 +1,104 @@
+"""The CPM codec: the standard's quantisation, its limits, bad bytes, and the standard's ASN.1."""
+
+import glob
+import os
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cosim.core.errors import PacketError
+from cosim.scene.world import pose_matrix
+from cosim.wire.cpm import MAX_OBJECTS, decode_cpm, encode_cpm
+
+POSE = pose_matrix(123.4, -56.7, 1.9, 0.7)
+
+
+def boxes(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    b = np.c_[rng.uniform(-50, 50, (n, 2)), rng.uniform(-1.5, -0.5, n), rng.uniform(3.5, 12, n),
+              rng.uniform(1.6, 2.5, n), rng.uniform(1.4, 3.5, n), rng.uniform(-np.pi, np.pi, n)]
+    return b, rng.uniform(0.05, 1.0, n)
+
+
+def test_a_cpm_round_trips_with_the_standards_steps_rounded_up():
+    sent, scores = boxes(20)
+    cpm = decode_cpm(encode_cpm(17, 41.3, POSE, sent, scores))
+    assert cpm.station_id == 17 and cpm.time_s == pytest.approx(41.3) and cpm.segment is None
+    error = cpm.boxes - sent
+    error[:, 6] = np.angle(np.exp(1j * error[:, 6]))
+    # each value is the next step up: centimetres, decimetres, 0.1 deg, percent
+    steps = np.array([0.01, 0.01, 0.01, 0.1, 0.1, 0.1, np.radians(0.1)])
+    assert (error >= -1e-9).all() and (error < steps + 1e-9).all()
+    assert ((cpm.scores - scores >= -1e-9) & (cpm.scores - scores < 0.01 + 1e-9)).all()
+    # the reference position: 0.1 micro-degree and 0.1 deg of heading
+    np.testing.assert_allclose(cpm.pose[:3, 3], POSE[:3, 3], atol=0.02)
+    turn = np.arctan2(cpm.pose[1, 0], cpm.pose[0, 0]) - 0.7
+    assert abs(np.angle(np.exp(1j * turn))) <= np.radians(0.1)
+
+
+def test_sizes_and_scores_outside_the_standards_ranges_are_clipped_to_them():
+    sent = np.array([[0.0, 0.0, 0.0, 40.0, 0.01, 2.0, 0.0]])
+    cpm = decode_cpm(encode_cpm(1, 0.0, POSE, sent, np.array([0.0])))
+    assert cpm.boxes[0, 3] == pytest.approx(25.5) and cpm.boxes[0, 4] == pytest.approx(0.1)
+    assert cpm.scores[0] == pytest.approx(0.01)          # ConfidenceLevel starts at 1 %
+
+
+def test_at_most_255_objects_and_each_object_costs_bytes():
+    sent, scores = boxes(MAX_OBJECTS + 1)
+    with pytest.raises(ValueError, match="at most 255"):
+        encode_cpm(1, 0.0, POSE, sent, scores)
+    full = decode_cpm(encode_cpm(1, 0.0, POSE, sent[:MAX_OBJECTS], scores[:MAX_OBJECTS]))
+    assert len(full.boxes) == MAX_OBJECTS
+    sizes = [len(encode_cpm(1, 0.0, POSE, sent[:n], scores[:n])) for n in (0, 1, 2, 20)]
+    assert sizes[0] < sizes[1] < sizes[2] < sizes[3]
+    assert 20 <= sizes[2] - sizes[1] <= 30                # ~25 B a box with these fields
+
+
+def test_a_segment_says_which_of_how_many_it_is():
+    sent, scores = boxes(3)
+    assert decode_cpm(encode_cpm(1, 0.0, POSE, sent, scores, segment=(2, 3))).segment == (2, 3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_malformed_bytes_are_a_packet_error_never_a_crash(data):
+    good = encode_cpm(5, 1.0, POSE, *boxes(4))
+    kind = data.draw(st.sampled_from(["truncate", "flip", "random"]))
+    if kind == "truncate":
+        bad = good[:data.draw(st.integers(0, len(good) - 1))]
+    elif kind == "flip":
+        i = data.draw(st.integers(0, len(good) - 1))
+        bad = good[:i] + bytes([good[i] ^ data.draw(st.integers(1, 255))]) + good[i + 1:]
+    else:
+        bad = data.draw(st.binary(min_size=0, max_size=200))
+    try:
+        cpm = decode_cpm(bad)
+    except PacketError:
+        return
+    assert np.isfinite(cpm.boxes).all() and ((cpm.scores > 0) & (cpm.scores <= 1)).all()
+
+
+STANDARD = os.environ.get("COSIM_ETSI_ASN1")   # a directory of the standard's .asn modules
+
+
+@pytest.mark.skipif(not STANDARD, reason="COSIM_ETSI_ASN1 names no directory of the "
+                    "standard's ASN.1 modules (TS 103 324 v2.1.1 with the CDD it imports)")
+def test_the_same_cpm_encodes_to_the_same_bytes_with_the_standards_own_modules():
+    import asn1tools
+
+    from cosim.wire import cpm as module
+
+    standard = asn1tools.compile_files(sorted(glob.glob(os.path.join(STANDARD, "*.asn"))), "uper")
+    ours = module._spec()
+    sent, scores = boxes(30, seed=3)
+    message = encode_cpm(9, 12.5, POSE, sent, scores, segment=(1, 2))
+    value = ours.decode("CollectivePerceptionMessage", message)
+    assert standard.encode("CollectivePerceptionMessage", value) == message
+    for container in value["payload"]["cpmContainers"]:
+        name = {1: "OriginatingVehicleContainer", 3: "SensorInformationContainer",
+                5: "PerceivedObjectContainer"}[container["containerId"]]
+        inner = ours.decode(name, container["containerData"])
+        assert standard.encode(name, inner) == container["containerData"]
+        assert standard.decode(name, container["containerData"]) == inner
