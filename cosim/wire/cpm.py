@@ -25,6 +25,11 @@ micro-degree) on a local tangent plane at ``ORIGIN_DEG``, and its height as alti
 TimestampIts of the simulation time, time 0 being ``EPOCH_MS``, so a CPM is stamped as
 the ETSI clock would stamp it.
 
+Segmentation (the management container's ``segmentationInfo``): where one CPM of all the
+boxes would not fit ``max_bytes``, :func:`segment_cpm` splits the boxes, best scores
+first, over at most 8 CPMs, each a whole CPM with its share of the objects, so each
+segment is read alone; what 8 segments cannot carry is left out, lowest scores first.
+
 Anything ``decode_cpm`` cannot read as such a CPM raises :class:`PacketError`.
 """
 
@@ -147,6 +152,37 @@ def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarr
                     "cpmContainers": [{"containerId": 1, "containerData": vehicle},
                                       {"containerId": 3, "containerData": sensor},
                                       {"containerId": 5, "containerData": perceived}]}})
+
+
+def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
+                scores: np.ndarray, *, max_bytes: int, sensor_range_m: float = 120.0
+                ) -> list[bytes]:
+    """The CPM of ``boxes`` as segments of at most ``max_bytes`` each (one CPM when all
+    fit): the boxes in score order, each segment as full as it can be, at most 8."""
+    boxes, scores = np.asarray(boxes, float).reshape(-1, 7), np.asarray(scores, float)
+    order = np.argsort(-scores, kind="stable")
+    boxes, scores = boxes[order], scores[order]
+
+    def cpm(lo: int, hi: int, segment=None) -> bytes:
+        return encode_cpm(station_id, time_s, pose, boxes[lo:hi], scores[lo:hi],
+                          sensor_range_m=sensor_range_m, segment=segment)
+
+    if len(boxes) <= MAX_OBJECTS and len(cpm(0, len(boxes))) <= max_bytes:
+        return [cpm(0, len(boxes))]
+    if len(cpm(0, 0, (1, 1))) > max_bytes:
+        raise ValueError(f"max_bytes {max_bytes} holds no CPM, not even one without objects")
+    cuts, start = [0], 0
+    while start < len(boxes) and len(cuts) <= MAX_SEGMENTS:
+        lo, hi = start, min(len(boxes), start + MAX_OBJECTS)   # the most that fit, bisected
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            lo, hi = (mid, hi) if len(cpm(start, mid, (1, 1))) <= max_bytes else (lo, mid - 1)
+        if lo == start:
+            break
+        start = lo
+        cuts.append(start)
+    total = len(cuts) - 1
+    return [cpm(a, b, (i + 1, total)) for i, (a, b) in enumerate(zip(cuts, cuts[1:]))]
 
 
 def decode_cpm(data: bytes) -> Cpm:

@@ -102,3 +102,29 @@ def test_the_same_cpm_encodes_to_the_same_bytes_with_the_standards_own_modules()
         inner = ours.decode(name, container["containerData"])
         assert standard.encode(name, inner) == container["containerData"]
         assert standard.decode(name, container["containerData"]) == inner
+
+
+def test_a_cpm_too_large_for_a_packet_is_segmented_and_each_segment_reads_alone():
+    from cosim.wire.cpm import MAX_SEGMENTS, segment_cpm
+
+    sent, scores = boxes(120, seed=5)
+    one = segment_cpm(3, 2.0, POSE, sent[:10], scores[:10], max_bytes=1398)
+    assert len(one) == 1 and decode_cpm(one[0]).segment is None
+    parts = segment_cpm(3, 2.0, POSE, sent, scores, max_bytes=1398)
+    assert len(parts) == 3 and all(len(p) <= 1398 for p in parts)
+    read = [decode_cpm(p) for p in parts]
+    assert [c.segment for c in read] == [(1, 3), (2, 3), (3, 3)]
+    got = np.concatenate([c.scores for c in read])
+    assert len(got) == 120 and (np.diff(got) <= 0).all()          # best scores first
+    # a segment holds as many objects as fit: one more would not
+    first = len(read[0].scores)
+    more = encode_cpm(3, 2.0, POSE, sent[:first + 1], scores[:first + 1], segment=(1, 3))
+    assert len(more) > 1398
+    # at most 8 segments: the lowest scores are what is left out
+    many, many_scores = boxes(600, seed=6)
+    capped = segment_cpm(3, 2.0, POSE, many, many_scores, max_bytes=1398)
+    kept = np.concatenate([decode_cpm(p).scores for p in capped])
+    assert len(capped) == MAX_SEGMENTS and len(kept) < 600
+    assert kept.min() >= np.sort(many_scores)[::-1][len(kept) - 1] - 0.01
+    with pytest.raises(ValueError, match="holds no CPM"):
+        segment_cpm(3, 2.0, POSE, sent, scores, max_bytes=40)
