@@ -473,9 +473,10 @@ class ModelSettings:
 # late_merged: late fusion whose ego merges duplicates as CoCMT's NMS does (a stronger
 # baseline than the paper's); late_compensated: late fusion whose ego moves stale boxes to
 # its capture time; cocmt_compensated: CoCMT fused by the fusion fine-tuned for stale
-# messages and pose error; these run only when named.
-METHODS = ("no_fusion", "late", "late_merged", "late_compensated", "cocmt", "cocmt_compensated",
-           "cocmt_whole")
+# messages and pose error; cpm: late fusion whose message is an ETSI CPM; these run only
+# when named.
+METHODS = ("no_fusion", "late", "late_merged", "late_compensated", "cpm", "cocmt",
+           "cocmt_compensated", "cocmt_whole")
 DEFAULT_METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
 
 

@@ -8,7 +8,10 @@ Every method sees the same frames and the same channel realisation.
 * ``late``: each CAV's post-processed boxes (highest scores first, as many as fit),
   merged in the ego frame with rotated NMS; ``late_compensated``: the same boxes, each
   moved to the ego's capture time at the velocity of its track over the sender's
-  arrived messages (no bits added; :mod:`cosim.sim.compensation`).
+  arrived messages (no bits added; :mod:`cosim.sim.compensation`); ``cpm``: the same
+  boxes as the ETSI Collective Perception Message a deployed stack sends
+  (:mod:`cosim.wire.cpm`: UPER, the standard's quantisation, segmented at the MTU), fused
+  as late fusion fuses.
 * ``cocmt``: each CAV's top-k queries with their boxes and scores (k as large as the
   budget allows), per-fragment layout, so every arrived fragment is fused;
   ``cocmt_compensated``: the same messages, fused by a fusion fine-tuned on stale
@@ -40,6 +43,7 @@ from cosim import wire
 from cosim.core.config import CodecConfig
 from cosim.scene.perception import AgentPerception, FramePerception
 from cosim.sim.compensation import Tracks, compensated
+from cosim.wire.cpm import cpm_packets, fit_cpm
 
 
 @dataclass(frozen=True)
@@ -142,6 +146,26 @@ class LateFusion:
         boxes, scores = late_fusion(ego.boxes, ego.box_scores, messages, range_m=self.range_m,
                                     merge_iou=self.merge_iou)
         return Fused(boxes, scores, items)
+
+
+class CpmFusion(LateFusion):
+    """Late fusion whose message is an ETSI CPM: as many boxes, best first, as the
+    budget's CPM packets hold (at most 255 a segment, 8 segments); the ego fuses the
+    boxes of every segment that arrived, as the standard quantised them."""
+
+    def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256):
+        super().__init__(codec_cfg, range_m, max_boxes, name="cpm")
+
+    def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
+              budget_bits: float, message_id: int) -> Offered:
+        n_max = min(len(agent.box_scores), self.max_boxes)
+        n, bits = fit_cpm(budget_bits, n_max, self.codec.mtu_bytes)
+        if bits == 0:
+            return NOTHING
+        fragments = cpm_packets(agent_id, frame, time_s, agent.pose_as_reported,
+                                agent.boxes[:n], agent.box_scores[:n], message_id=message_id,
+                                mtu_bytes=self.codec.mtu_bytes)
+        return Offered(fragments, 8 * sum(map(len, fragments)), n, "fp32")
 
 
 class CoCMTFusion:
@@ -289,6 +313,7 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
                                           merge_iou=model.config.merge_iou or DEFAULT_MERGE_IOU),
         "late_compensated": lambda: LateFusion(codec_cfg, range_m, name="late_compensated",
                                                compensate=True),
+        "cpm": lambda: CpmFusion(codec_cfg, range_m),
         "cocmt": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout, k_max=k_max,
                                      name="cocmt", range_m=range_m),
         "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,

@@ -23,6 +23,7 @@ from cosim.core.files import replacing  # noqa: E402
 STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", "late fusion"),
          "late_merged": ("tab:cyan", "v", "late fusion (merged)"),
          "late_compensated": ("tab:purple", "<", "late fusion (compensated)"),
+         "cpm": ("tab:olive", ">", "late fusion (ETSI CPM)"),
          "cocmt": ("tab:red", "o", "CoCMT (per-fragment)"),
          "cocmt_compensated": ("tab:brown", "P", "CoCMT (compensated)"),
          "cocmt_whole": ("tab:orange", "D", "CoCMT (whole message)")}

@@ -43,6 +43,9 @@ from pathlib import Path
 import numpy as np
 
 from cosim.core.errors import PacketError
+from cosim.wire.checks import check_value
+from cosim.wire.format import (CHECK, CHECK_BYTES, CPM_HEADER, CPM_HEADER_BYTES,
+                               CPM_OVERHEAD_BYTES, MAGIC, T_CPM, VERSION)
 
 ASN1 = Path(__file__).with_name("cpm.asn")
 PROTOCOL_VERSION = 2
@@ -69,6 +72,7 @@ class Cpm:
     pose: np.ndarray        # (4, 4) sender sensor -> world, from the reference position
     boxes: np.ndarray       # (n, 7) x, y, z, l, w, h, yaw
     scores: np.ndarray      # (n,)
+    object_ids: np.ndarray  # (n,) each box's rank in the sender's message
     segment: tuple[int, int] | None = None   # (this, total) when segmented
 
 
@@ -100,8 +104,9 @@ def _local(lat: int, lon: int) -> tuple[float, float]:
 
 def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
                scores: np.ndarray, *, sensor_range_m: float = 120.0,
-               segment: tuple[int, int] | None = None) -> bytes:
-    """One CPM (UPER bytes) of ``boxes`` (n <= 255, sender frame) with ``scores``."""
+               segment: tuple[int, int] | None = None, first_id: int = 0) -> bytes:
+    """One CPM (UPER bytes) of ``boxes`` (n <= 255, sender frame) with ``scores``; the
+    objects' ids count from ``first_id`` (a segment's first box's rank in the message)."""
     boxes, scores = np.asarray(boxes, float).reshape(-1, 7), np.asarray(scores, float)
     if len(boxes) > MAX_OBJECTS or len(scores) != len(boxes):
         raise ValueError(f"a CPM carries at most {MAX_OBJECTS} objects, one score each; got "
@@ -133,7 +138,7 @@ def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarr
     yaw = _up(np.degrees(boxes[:, 6]) % 360.0, 0.1, 0, 3600) % 3600
     level = _up(scores, 0.01, 1, 100)
     objects = [{
-        "objectId": i, "measurementDeltaTime": 0,
+        "objectId": first_id + i, "measurementDeltaTime": 0,
         "position": {axis: {"value": int(xyz[i, j]), "confidence": 4096}
                      for j, axis in enumerate(("xCoordinate", "yCoordinate", "zCoordinate"))},
         "angles": {"zAngle": {"value": int(yaw[i]), "confidence": 127}},
@@ -165,7 +170,7 @@ def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndar
 
     def cpm(lo: int, hi: int, segment=None) -> bytes:
         return encode_cpm(station_id, time_s, pose, boxes[lo:hi], scores[lo:hi],
-                          sensor_range_m=sensor_range_m, segment=segment)
+                          sensor_range_m=sensor_range_m, segment=segment, first_id=lo)
 
     if len(boxes) <= MAX_OBJECTS and len(cpm(0, len(boxes))) <= max_bytes:
         return [cpm(0, len(boxes))]
@@ -183,6 +188,71 @@ def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndar
         cuts.append(start)
     total = len(cuts) - 1
     return [cpm(a, b, (i + 1, total)) for i, (a, b) in enumerate(zip(cuts, cuts[1:]))]
+
+
+def cpm_packets(agent_id: int, frame: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
+                scores: np.ndarray, *, message_id: int, mtu_bytes: int,
+                sensor_range_m: float = 120.0) -> list[bytes]:
+    """The CPM of ``boxes`` as packets of at most ``mtu_bytes``: each segment framed as a
+    type-5 record (:mod:`cosim.wire.format`), the station id the agent id."""
+    segments = segment_cpm(agent_id, time_s, pose, boxes, scores,
+                           max_bytes=mtu_bytes - CPM_OVERHEAD_BYTES, sensor_range_m=sensor_range_m)
+    out = []
+    for segment in segments:
+        head = CPM_HEADER.pack(MAGIC, VERSION << 4 | T_CPM, message_id & 0xFFFFFFFF,
+                               agent_id & 0xFFFFFFFF, frame & 0xFFFFFFFF, len(segment))
+        body = head + segment
+        out.append(body + CHECK.pack(check_value(body)))
+    return out
+
+
+@functools.cache
+def cpm_bytes(n: int, mtu_bytes: int) -> int:
+    """Bytes of the packets of a CPM of ``n`` boxes (what :func:`cpm_packets` makes: UPER
+    writes every field of these at a fixed width, so the values do not count)."""
+    boxes = np.tile([1.0, 1.0, -1.0, 4.5, 1.8, 1.5, 0.0], (n, 1))
+    return sum(map(len, cpm_packets(0, 0, 0.0, np.eye(4), boxes, np.linspace(1.0, 0.5, n),
+                                    message_id=0, mtu_bytes=mtu_bytes)))
+
+
+def fit_cpm(budget_bits: float, n_max: int, mtu_bytes: int) -> tuple[int, int]:
+    """The most boxes (<= ``n_max``) whose CPM packets fit ``budget_bits``, and their bits
+    ((0, 0) where not even an empty CPM fits)."""
+    lo, hi = -1, n_max
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        lo, hi = (mid, hi) if 8 * cpm_bytes(mid, mtu_bytes) <= budget_bits else (lo, mid - 1)
+    return (0, 0) if lo < 0 else (lo, 8 * cpm_bytes(lo, mtu_bytes))
+
+
+@dataclass(frozen=True)
+class CpmRecord:
+    """One arrived CPM segment: its frame fields and the boxes it carries."""
+
+    message_id: int
+    agent_id: int
+    frame: int
+    cpm: Cpm
+
+
+def read_cpm_packet(data: bytes | memoryview) -> CpmRecord:
+    """A type-5 record's header, check value and CPM; PacketError where any is wrong."""
+    view = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+    size = len(view)
+    if size < CPM_OVERHEAD_BYTES:
+        raise PacketError(f"truncated: {size} B is shorter than a CPM segment's "
+                          f"{CPM_OVERHEAD_BYTES} B of framing")
+    magic, vt, mid, agent, frame, length = CPM_HEADER.unpack_from(view, 0)
+    if magic != MAGIC or vt != (VERSION << 4 | T_CPM):
+        raise PacketError(f"not a CPM segment (magic 0x{magic:02X}, version/type 0x{vt:02X})")
+    if size != CPM_OVERHEAD_BYTES + length:
+        raise PacketError(f"length {size} B does not match a CPM of {length} B")
+    if check_value(bytes(view[:size - CHECK_BYTES])) != CHECK.unpack_from(view, size - CHECK_BYTES)[0]:
+        raise PacketError("checksum mismatch")
+    cpm = decode_cpm(bytes(view[CPM_HEADER_BYTES:size - CHECK_BYTES]))
+    if cpm.station_id != agent:
+        raise PacketError(f"CPM of station {cpm.station_id} framed as agent {agent}")
+    return CpmRecord(mid, agent, frame, cpm)
 
 
 def decode_cpm(data: bytes) -> Cpm:
@@ -220,6 +290,7 @@ def decode_cpm(data: bytes) -> Cpm:
                     [0.0, 0.0, 1.0]]
     pose[:3, 3] = [x, y, position["altitude"]["altitudeValue"] / 100.0]
     boxes, scores = np.zeros((len(objects), 7)), np.zeros(len(objects))
+    ids = np.array([o.get("objectId", -1) for o in objects], dtype=np.int64)
     for i, o in enumerate(objects):
         try:
             p = o["position"]
@@ -239,5 +310,5 @@ def decode_cpm(data: bytes) -> Cpm:
     segment = management.get("segmentationInfo")
     return Cpm(station_id=header["stationId"],
                time_s=(management["referenceTime"] - EPOCH_MS) / 1000.0, pose=pose,
-               boxes=boxes, scores=scores / 100.0,
+               boxes=boxes, scores=scores / 100.0, object_ids=ids,
                segment=None if segment is None else (segment["thisMsgNo"], segment["totalMsgNo"]))

@@ -109,6 +109,18 @@ check value of its own either (the record's XXH3-64 checks what the code rebuilt
                   a Reed-Solomon combination of the data chunks zero-padded to L
                   (:mod:`cosim.wire.erasure`)
 
+CPM segment (type 5, the ``cpm`` method), 24 bytes around an ETSI Collective
+Perception Message (:mod:`cosim.wire.cpm`), one segment per packet, each read alone::
+
+      0    1 u8   magic 0xC7
+      1    1 u8   version << 4 | 5
+      2    4 u32  message id (every segment of one CPM shares it)
+      6    4 u32  agent id
+     10    4 u32  frame
+     14    2 u16  length L of the CPM
+     16    L      the CPM, UPER (its own header says which segment of how many it is)
+    -8     8 u64  XXH3-64 (seed 0) of every preceding byte
+
 What the compact fragment rounds, and why it may
 ------------------------------------------------
 Position to the millimetre (error <= 0.5 mm per axis; float32 itself steps by 1 mm at
@@ -205,6 +217,8 @@ FRAGMENT_CHECK_BYTES = 2
 FRAGMENT_OVERHEAD_BYTES = FRAGMENT_HEADER_BYTES + FRAGMENT_CHECK_BYTES
 CHUNK_HEADER_BYTES = 10
 CODED_HEADER_BYTES = 16
+CPM_HEADER_BYTES = 16
+CPM_OVERHEAD_BYTES = CPM_HEADER_BYTES + CHECK_BYTES
 MAX_CODED_CHUNKS = 255         # data + parity: distinct elements of GF(2^8) (erasure.py)
 MAX_PARITY = 4.0               # parity chunks per data chunk
 MAX_FRAGMENT_ITEMS = 0xFF      # n is 8 bits
@@ -315,15 +329,16 @@ class BoxPacket:
 
 Packet = Union[QueryPacket, BoxPacket]
 
-# record types: 1 to 4 travel in a full record's or chunk's header; compact fragments
-# carry theirs in the tag, and 6, 7 name them in a decoded Header only
-T_QUERY, T_BOX, T_CHUNK, T_CODED = 1, 2, 3, 4
+# record types: 1 to 5 travel in a full record's, chunk's or CPM segment's header;
+# compact fragments carry theirs in the tag, and 6, 7 name them in a decoded Header only
+T_QUERY, T_BOX, T_CHUNK, T_CODED, T_CPM = 1, 2, 3, 4, 5
 T_QUERY_FRAG, T_BOX_FRAG = 6, 7
 PRECISIONS: tuple[Precision, ...] = ("fp32", "fp16", "int8")
 HEADER = struct.Struct("<BBBBIIIHHHHd")    # a full record up to and including timestamp_s (32 B)
 FRAG = struct.Struct("<BHBHII")             # a fragment up to and including k | first | n (14 B)
 CHUNK = struct.Struct("<BBIHH")
 CODED = struct.Struct("<BBIHHHI")
+CPM_HEADER = struct.Struct("<BBIIIH")
 CHECK = struct.Struct("<Q")
 FEATURE_DTYPE = {"fp32": np.dtype("<f4"), "fp16": np.dtype("<f2"), "int8": np.dtype("i1")}
 F4 = np.dtype("<f4")

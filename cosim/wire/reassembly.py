@@ -22,8 +22,9 @@ import numpy as np
 from cosim.core.errors import PacketError
 from cosim.wire.decoding import (CodedChunk, Header, as_view, body_arrays, body_of, decode_record,
                                packet_of, packet_type, read_chunk, read_coded, read_header)
+from cosim.wire.cpm import CpmRecord, read_cpm_packet
 from cosim.wire.erasure import recover
-from cosim.wire.format import DEFAULT_MTU_BYTES, Expected, Packet
+from cosim.wire.format import DEFAULT_MTU_BYTES, BoxPacket, Expected, Packet
 
 # What the objects that keep one packet cost beyond its bytes (its header tuple, the
 # context bytes, a memoryview, a dict slot): measured near 450 B in CPython 3.11, so
@@ -53,7 +54,7 @@ class Received:
 
     sender: int
     message_id: int
-    layout: Literal["per_fragment", "whole_message", "message"]
+    layout: Literal["per_fragment", "whole_message", "message", "cpm"]
     packet: Packet | None
     indices: np.ndarray
     k: int | None
@@ -88,6 +89,15 @@ class _Pieces:
         self.header = header
         self.held = bytearray(header.k)                  # 1 at item positions received
         self.records: dict[int, tuple[Header, memoryview]] = {}
+        self.duplicates = 0
+
+
+class _Segments:
+    """What came of one CPM: its segments by number."""
+
+    def __init__(self, total: int):
+        self.total = total
+        self.parts: dict[int, tuple[CpmRecord, bytes]] = {}
         self.duplicates = 0
 
 
@@ -129,6 +139,8 @@ class Reassembler:
             self._add_chunk(view, sender)
         elif kind == "coded":
             self._add_coded(read_coded(view), sender)
+        elif kind == "cpm":
+            self._add_cpm(read_cpm_packet(bytes(view)), bytes(view), sender)
         else:
             view = as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
             self._add_record(read_header(view, max_items=self.max_items,
@@ -184,6 +196,37 @@ class Reassembler:
         state.parts[index] = part
         self._open[key] = state
 
+    def _add_cpm(self, record: CpmRecord, data: bytes, sender: int) -> None:
+        cpm = record.cpm
+        if self.expect is not None:
+            problem = self.expect.problem(record.frame, cpm.time_s, False)
+            if problem:
+                raise PacketError(problem)
+        number, total = cpm.segment or (1, 1)
+        if not 1 <= number <= total:
+            raise PacketError(f"CPM segment {number} of {total}")
+        key = (sender, record.message_id)
+        self._slot(key)
+        known = self._open.get(key)
+        state = _Segments(total) if known is None else known
+        if not isinstance(state, _Segments) or state.total != total:
+            raise PacketError(f"CPM segment {number}/{total} contradicts message "
+                              f"{record.message_id} of sender {sender}")
+        if state.parts:
+            first = next(iter(state.parts.values()))[0]
+            if (first.agent_id, first.frame, first.cpm.time_s) != (record.agent_id, record.frame,
+                                                                  cpm.time_s):
+                raise PacketError(f"CPM segment {number}/{total} contradicts its other segments")
+        if number in state.parts:
+            if state.parts[number][1] != data:
+                raise PacketError(f"CPM segment {number} of message {record.message_id} arrived "
+                                  "twice, different")
+            state.duplicates += 1
+            return
+        self._charge(len(data))
+        state.parts[number] = (record, data)
+        self._open[key] = state
+
     def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
         key = (sender, header.message_id)
         self._slot(key)
@@ -234,6 +277,8 @@ class Reassembler:
             return Received(sender, mid, "message", packet, np.arange(header.k), header.k, 1, 1, 0)
         if isinstance(state, _Chunks):
             return self._whole(sender, mid, state)
+        if isinstance(state, _Segments):
+            return _segments(sender, mid, state)
         return self._pieces(sender, mid, state)
 
     def _whole(self, sender: int, mid: int, state: _Chunks) -> Received:
@@ -284,6 +329,21 @@ class Reassembler:
         indices = np.concatenate([np.arange(h.first, h.first + h.n) for h, _ in kept])
         return Received(sender, mid, "per_fragment", packet_of(state.header, arrays), indices,
                         state.header.k, len(records), None, state.duplicates, rejected)
+
+
+def _segments(sender: int, mid: int, state: _Segments) -> Received:
+    """The boxes of every CPM segment that came, in segment order, as one box packet
+    (pose and time from the first: every segment carries the same)."""
+    records = [state.parts[n][0] for n in sorted(state.parts)]
+    first = records[0]
+    cpms = [r.cpm for r in records]
+    packet = BoxPacket(first.agent_id, first.frame, first.cpm.time_s, first.cpm.pose,
+                       np.concatenate([c.boxes for c in cpms]).astype(np.float32),
+                       np.concatenate([c.scores for c in cpms]).astype(np.float32))
+    indices = np.concatenate([c.object_ids for c in cpms])
+    k = len(indices) if len(records) == state.total else None
+    return Received(sender, mid, "cpm", packet, indices, k, len(records), state.total,
+                    state.duplicates)
 
 
 def _record_of(state: _Chunks) -> bytes:

@@ -258,3 +258,35 @@ def test_cocmt_compensated_fuses_with_its_own_fusion_and_each_message_age():
     assert seen[1] == [0.0, pytest.approx(0.30)]
     plain.fuse(frame, {1: [received]})
     assert len(seen) == 2                                  # cocmt fuses with its own model
+
+
+def test_cpm_sends_a_cpm_within_the_budget_and_the_ego_fuses_its_quantised_boxes():
+    from cosim.sim.methods import CpmFusion
+    from cosim.wire.cpm import CPM_HEADER_BYTES, decode_cpm
+
+    method = CpmFusion(CodecConfig(), 51.2)
+    ego_pose, cav_pose = pose_matrix(100.0, 50.0, 1.9, 0.3), pose_matrix(104.0, 47.0, 1.9, 1.9)
+    rng = np.random.default_rng(4)
+    sent = np.c_[rng.uniform(-30, 30, (60, 2)), np.full(60, -1.0), np.full(60, 4.4),
+                 np.full(60, 1.9), np.full(60, 1.6), rng.uniform(-3, 3, 60)]
+    cav = replace(agent(cav_pose, np.zeros((0, 7)), 8, 1), boxes=sent,
+                  box_scores=np.linspace(0.95, 0.3, 60))
+    small = method.offer(cav, 1, 0, 10.0, 8 * 800, 0)                # 800 B: one short CPM
+    assert 0 < small.items < 60 and small.bits <= 8 * 800 and len(small.fragments) == 1
+    full = method.offer(cav, 1, 0, 10.0, 1e6, 0)
+    assert full.items == 60 and len(full.fragments) == 2             # 60 boxes: two segments
+    cpm = decode_cpm(full.fragments[0][CPM_HEADER_BYTES:-8])
+    assert cpm.segment == (1, 2) and cpm.time_s == pytest.approx(10.0)
+    (received,), rejected = wire.reassemble(full.fragments[1:], sender=1)   # one segment lost
+    assert rejected == 0 and received.k is None and len(received.indices) == 60 - len(cpm.scores)
+    ego = agent(ego_pose, np.zeros((0, 7)), 8, 0)
+    frame = FramePerception(frame=0, time_s=10.0, agents=[ego, cav], agent_vehicles=np.zeros(2, int),
+                            gt_boxes=np.zeros((0, 7)), gt_only_cav=np.zeros(0, bool),
+                            vehicle_boxes=np.zeros((0, 7)), building_boxes=np.zeros((0, 7)))
+    fused = method.fuse(frame, {1: [received]})
+    assert fused.items_fused == len(received.indices)
+    # what arrived lands where the sender saw it, to the CPM's centimetres and 0.1 deg
+    want = transform_boxes(sent[received.indices], relative_pose(cav_pose, ego_pose))
+    near = np.linalg.norm(want[:, None, :2] - fused.boxes[None, :, :2], axis=2).min(axis=1)
+    inside = (np.abs(want[:, :2]) <= 51.2).all(axis=1)
+    assert inside.any() and (near[inside] < 0.1).all()
