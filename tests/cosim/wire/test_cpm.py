@@ -128,3 +128,34 @@ def test_a_cpm_too_large_for_a_packet_is_segmented_and_each_segment_reads_alone(
     assert kept.min() >= np.sort(many_scores)[::-1][len(kept) - 1] - 0.01
     with pytest.raises(ValueError, match="holds no CPM"):
         segment_cpm(3, 2.0, POSE, sent, scores, max_bytes=40)
+
+
+def test_cpm_segments_on_the_wire_are_checked_and_kept_segment_by_segment():
+    from cosim import wire
+    from cosim.wire.cpm import cpm_bytes, cpm_packets, fit_cpm
+
+    sent, scores = boxes(120, seed=7)
+    packets = cpm_packets(4, 9, 3.5, POSE, sent, scores, message_id=77, mtu_bytes=1398)
+    assert len(packets) == 3 and all(len(p) <= 1398 for p in packets)
+    assert sum(map(len, packets)) == cpm_bytes(120, 1398)          # sizes ignore the values
+    n, bits = fit_cpm(8 * cpm_bytes(50, 1398), 120, 1398)
+    assert n == 50 and bits == 8 * cpm_bytes(50, 1398)
+    assert fit_cpm(8 * 30, 120, 1398) == (0, 0)                   # not even an empty CPM
+    (whole,), rejected = wire.reassemble(packets + packets[:1], sender=4)
+    assert rejected == 0 and whole.k == 120 and whole.duplicates == 1
+    order = np.argsort(-scores, kind="stable")
+    np.testing.assert_array_equal(whole.indices, np.arange(120))
+    np.testing.assert_allclose(whole.packet.boxes[:, :2], sent[order, :2], atol=0.011)
+    expect = wire.Expected(frame=9, time_s=3.5)
+    bad = [p[:-1] + bytes([p[-1] ^ 1]) for p in packets[:1]]                      # check value
+    other = cpm_packets(4, 9, 3.6, POSE, sent, scores, message_id=77, mtu_bytes=1398)[1:2]
+    late = cpm_packets(4, 10, 3.5, POSE, sent, scores, message_id=78, mtu_bytes=1398)[:1]
+    for packet, fragment in ((bad[0], "checksum"), (packets[0][:20], "truncated"),
+                             (late[0], "frame 10")):
+        r = wire.Reassembler(expect=expect)
+        with pytest.raises(PacketError, match=fragment):
+            r.add(packet, sender=4)
+    r = wire.Reassembler()
+    r.add(packets[0], sender=4)
+    with pytest.raises(PacketError, match="contradicts its other segments"):
+        r.add(other[0], sender=4)                          # another time, same message id
