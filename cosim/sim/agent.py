@@ -24,7 +24,7 @@ from cosim.scene.localisation import localise
 from cosim.scene.perception import Perception
 from cosim.sim.exchange import (AGENT_WAIT_S, message_id, offer_note, read_medium_report,
                                 vehicle_number)
-from cosim.sim.methods import build_methods
+from cosim.sim.methods import build_methods, lidar_sensor
 from cosim.sim.weights import load_compensated
 
 log = logging.getLogger(__name__)
@@ -44,7 +44,7 @@ def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: i
                    else None)
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
                             k_max=scenario.model.k_max, range_m=scenario.evaluation.range_m,
-                            compensated=compensated)
+                            compensated=compensated, sensor=lidar_sensor(scenario.lidar))
     perception = Perception(scenario, model, seed=seed, checkpoint_hash="-", use_cache=False,
                             stage1_slots={slot})
     variants = [(b, m) for b in scenario.run.ladder_bits(budget_bits) for m in methods]

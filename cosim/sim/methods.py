@@ -27,6 +27,7 @@ Every method sees the same frames and the same channel realisation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -153,8 +154,10 @@ class CpmFusion(LateFusion):
     budget's CPM packets hold (at most 255 a segment, 8 segments); the ego fuses the
     boxes of every segment that arrived, as the standard quantised them."""
 
-    def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256):
+    def __init__(self, codec_cfg: CodecConfig, range_m: float, max_boxes: int = 256, *,
+                 sensor: tuple[float, float, float] = (120.0, -25.0, 15.0)):
         super().__init__(codec_cfg, range_m, max_boxes, name="cpm")
+        self.sensor = sensor    # LiDAR range (m), lowest and highest elevation (deg)
 
     def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
               budget_bits: float, message_id: int) -> Offered:
@@ -164,7 +167,8 @@ class CpmFusion(LateFusion):
             return NOTHING
         fragments = cpm_packets(agent_id, frame, time_s, agent.pose_as_reported,
                                 agent.boxes[:n], agent.box_scores[:n], message_id=message_id,
-                                mtu_bytes=self.codec.mtu_bytes)
+                                mtu_bytes=self.codec.mtu_bytes, sensor_range_m=self.sensor[0],
+                                vertical_fov_deg=self.sensor[1:])
         return Offered(fragments, 8 * sum(map(len, fragments)), n, "fp32")
 
 
@@ -300,11 +304,18 @@ def without_own_box(fused: Fused, frame: FramePerception) -> Fused:
     return Fused(boxes, scores, fused.items_fused)
 
 
+def lidar_sensor(lidar) -> tuple[float, float, float]:
+    """A scenario's ``lidar`` section as ``build_methods``' ``sensor``."""
+    return (lidar.range_m, math.degrees(lidar.fov_down_rad), math.degrees(lidar.fov_up_rad))
+
+
 def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, *, k_max: int,
-                  range_m: float, compensated: CoCMT | None = None) -> list[Method]:
+                  range_m: float, compensated: CoCMT | None = None,
+                  sensor: tuple[float, float, float] = (120.0, -25.0, 15.0)) -> list[Method]:
     """The methods of a run, in the order given; ConfigError when the scenario's MTU
     cannot carry one of the model's queries. ``cocmt_compensated`` fuses with
-    ``compensated`` (``runner.load_compensated``), which it needs."""
+    ``compensated`` (``weights.load_compensated``), which it needs; ``cpm`` describes
+    ``sensor`` (LiDAR range in m, lowest and highest elevation in deg) in its CPMs."""
     wire.check_codec(codec_cfg, width=model.config.width)
     makers = {
         "no_fusion": lambda: NoFusion(range_m),
@@ -313,7 +324,7 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
                                           merge_iou=model.config.merge_iou or DEFAULT_MERGE_IOU),
         "late_compensated": lambda: LateFusion(codec_cfg, range_m, name="late_compensated",
                                                compensate=True),
-        "cpm": lambda: CpmFusion(codec_cfg, range_m),
+        "cpm": lambda: CpmFusion(codec_cfg, range_m, sensor=sensor),
         "cocmt": lambda: CoCMTFusion(model, codec_cfg, layout=codec_cfg.layout, k_max=k_max,
                                      name="cocmt", range_m=range_m),
         "cocmt_whole": lambda: CoCMTFusion(model, codec_cfg, layout="whole_message", k_max=k_max,

@@ -4,7 +4,7 @@ A CPM holds an ITS PDU header (protocol version 2, message id 14, the station id
 management container (reference time and the sender's reference position), and three
 wrapped containers: the originating vehicle container (the sender's heading), the sensor
 information container (one LiDAR: a radial perception region of its range and field of
-view) and the perceived object container (one perceived object per box). The ASN.1 is
+view and elevations) and the perceived object container (one perceived object per box). The ASN.1 is
 ``cpm.asn`` beside this module, the standard's own type assignments; ``asn1tools``
 compiles it once per process.
 
@@ -14,6 +14,8 @@ What a box becomes, and the standard's quantisation that the ego then sees:
   relative to the reference position (the sensor), in 0.01 m;
 * yaw: ``angles.zAngle`` in 0.1 deg in [0, 360) of the same frame;
 * size: ``objectDimensionX/Y/Z`` = length, width, height in 0.1 m (at most 25.5 m);
+* the sensor: a radial perception region of the LiDAR's range, all round, between its
+  lowest and highest beam elevations;
 * class: a vehicle of unknown subclass (the detector has one class, vehicle), whose
   classification confidence (percent, 1-100) carries the detector's score;
 * every value is rounded up to its step, as the standard defines each step ("n if the
@@ -104,9 +106,12 @@ def _local(lat: int, lon: int) -> tuple[float, float]:
 
 def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
                scores: np.ndarray, *, sensor_range_m: float = 120.0,
+               vertical_fov_deg: tuple[float, float] = (-25.0, 15.0),
                segment: tuple[int, int] | None = None, first_id: int = 0) -> bytes:
     """One CPM (UPER bytes) of ``boxes`` (n <= 255, sender frame) with ``scores``; the
-    objects' ids count from ``first_id`` (a segment's first box's rank in the message)."""
+    objects' ids count from ``first_id`` (a segment's first box's rank in the message).
+    The sensor's region: ``sensor_range_m`` all round, between the elevations
+    ``vertical_fov_deg`` (lowest, highest)."""
     boxes, scores = np.asarray(boxes, float).reshape(-1, 7), np.asarray(scores, float)
     if len(boxes) > MAX_OBJECTS or len(scores) != len(boxes):
         raise ValueError(f"a CPM carries at most {MAX_OBJECTS} objects, one score each; got "
@@ -132,7 +137,9 @@ def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarr
         "sensorId": 0, "sensorType": LIDAR, "shadowingApplies": True,
         "perceptionRegionShape": ("radial", {
             "range": int(_up(sensor_range_m, 0.1, 0, 4095)),
-            "horizontalOpeningAngleStart": 0, "horizontalOpeningAngleEnd": 3599})}])
+            "horizontalOpeningAngleStart": 0, "horizontalOpeningAngleEnd": 3599,
+            "verticalOpeningAngleStart": int(_up(vertical_fov_deg[0] % 360.0, 0.1, 0, 3600)) % 3600,
+            "verticalOpeningAngleEnd": int(_up(vertical_fov_deg[1] % 360.0, 0.1, 0, 3600)) % 3600})}])
     xyz = _up(boxes[:, :3], 0.01, -131072, 131071)
     size = _up(boxes[:, 3:6], 0.1, 1, 255)
     yaw = _up(np.degrees(boxes[:, 6]) % 360.0, 0.1, 0, 3600) % 3600
@@ -160,8 +167,8 @@ def encode_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarr
 
 
 def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
-                scores: np.ndarray, *, max_bytes: int, sensor_range_m: float = 120.0
-                ) -> list[bytes]:
+                scores: np.ndarray, *, max_bytes: int, sensor_range_m: float = 120.0,
+                vertical_fov_deg: tuple[float, float] = (-25.0, 15.0)) -> list[bytes]:
     """The CPM of ``boxes`` as segments of at most ``max_bytes`` each (one CPM when all
     fit): the boxes in score order, each segment as full as it can be, at most 8."""
     boxes, scores = np.asarray(boxes, float).reshape(-1, 7), np.asarray(scores, float)
@@ -170,7 +177,8 @@ def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndar
 
     def cpm(lo: int, hi: int, segment=None) -> bytes:
         return encode_cpm(station_id, time_s, pose, boxes[lo:hi], scores[lo:hi],
-                          sensor_range_m=sensor_range_m, segment=segment, first_id=lo)
+                          sensor_range_m=sensor_range_m, vertical_fov_deg=vertical_fov_deg,
+                          segment=segment, first_id=lo)
 
     if len(boxes) <= MAX_OBJECTS and len(cpm(0, len(boxes))) <= max_bytes:
         return [cpm(0, len(boxes))]
@@ -192,11 +200,13 @@ def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndar
 
 def cpm_packets(agent_id: int, frame: int, time_s: float, pose: np.ndarray, boxes: np.ndarray,
                 scores: np.ndarray, *, message_id: int, mtu_bytes: int,
-                sensor_range_m: float = 120.0) -> list[bytes]:
+                sensor_range_m: float = 120.0,
+                vertical_fov_deg: tuple[float, float] = (-25.0, 15.0)) -> list[bytes]:
     """The CPM of ``boxes`` as packets of at most ``mtu_bytes``: each segment framed as a
     type-5 record (:mod:`cosim.wire.format`), the station id the agent id."""
     segments = segment_cpm(agent_id, time_s, pose, boxes, scores,
-                           max_bytes=mtu_bytes - CPM_OVERHEAD_BYTES, sensor_range_m=sensor_range_m)
+                           max_bytes=mtu_bytes - CPM_OVERHEAD_BYTES, sensor_range_m=sensor_range_m,
+                           vertical_fov_deg=vertical_fov_deg)
     out = []
     for segment in segments:
         head = CPM_HEADER.pack(MAGIC, VERSION << 4 | T_CPM, message_id & 0xFFFFFFFF,

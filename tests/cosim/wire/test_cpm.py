@@ -159,3 +159,19 @@ def test_cpm_segments_on_the_wire_are_checked_and_kept_segment_by_segment():
     r.add(packets[0], sender=4)
     with pytest.raises(PacketError, match="contradicts its other segments"):
         r.add(other[0], sender=4)                          # another time, same message id
+
+
+def test_the_sensor_container_states_the_lidars_range_and_field_of_view():
+    from cosim.wire import cpm as module
+
+    message = encode_cpm(2, 0.0, POSE, *boxes(1), sensor_range_m=80.0,
+                         vertical_fov_deg=(-25.0, 15.0))
+    value = module._spec().decode("CollectivePerceptionMessage", message)
+    data = {c["containerId"]: c["containerData"] for c in value["payload"]["cpmContainers"]}
+    (sensor,) = module._spec().decode("SensorInformationContainer", data[3])
+    kind, region = sensor["perceptionRegionShape"]
+    assert sensor["sensorType"] == 2 and kind == "radial"              # lidar
+    assert region["range"] == 800                                     # 0.1 m steps
+    assert (region["horizontalOpeningAngleStart"], region["horizontalOpeningAngleEnd"]) == (0, 3599)
+    # elevations as angles in [0, 360): -25 deg is 335.0 deg
+    assert (region["verticalOpeningAngleStart"], region["verticalOpeningAngleEnd"]) == (3350, 150)
