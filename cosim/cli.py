@@ -108,12 +108,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def format_summary(summary: dict) -> str:
+    w = max([13] + [len(name) + 1 for name in summary["methods"]])   # the longest name
     lines = [f"{summary['scenario']}: {summary['frames']} frames, seed {summary['seed']}, "
              f"budget {summary['budget_bits'] / 1e6:g} Mb per CAV message",
-             f"{'method':<13}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb sent':>9}{'Mb dlvd':>9}"
+             f"{'method':<{w}}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb sent':>9}{'Mb dlvd':>9}"
              f"{'items':>7}{'loss':>7}{'coll.':>7}{'late':>7}"]
     for name, m in summary["methods"].items():
-        lines.append(f"{name:<13}{m['ap30']:>8.3f}{m['ap50']:>8.3f}{m['ap70']:>8.3f}"
+        lines.append(f"{name:<{w}}{m['ap30']:>8.3f}{m['ap50']:>8.3f}{m['ap70']:>8.3f}"
                      f"{m['mb_sent_per_message']:>9.3f}{m['mb_delivered_per_message']:>9.3f}"
                      f"{m['items_per_message']:>7.1f}{m['loss_share']:>7.1%}"
                      f"{m['collision_share']:>7.1%}{m['late_share']:>7.1%}")

@@ -40,12 +40,9 @@ def load_compensated(scenario: Scenario, model: CoCMT) -> CoCMT:
     the same inference-time switches."""
     path = _checkpoint_path(scenario, scenario.model.compensated_checkpoint)
     try:
-        checkpoint = load_checkpoint(path, base=model.cpu())
+        checkpoint = load_checkpoint(path, base=model)   # the digest reads any device
     except CheckpointError as exc:
         raise ModelLoadError(f"model.compensated_checkpoint: {exc}") from None
-    finally:
-        if scenario.model.device == "cuda":
-            model.to("cuda")
     check_fits(scenario, checkpoint.config, path)
     return _switched(scenario, checkpoint.model)
 
