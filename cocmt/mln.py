@@ -70,6 +70,8 @@ class MotionLayerNorm(nn.Module):
         With it: queries (B, S, D) from the agents ``agent`` (B, S) of transforms (B, L, 4, 4).
         ``age_s`` (the transforms' shape less (4, 4)) is each agent's message age; a module
         built without ``time`` ignores it, one built with it takes None as age 0."""
+        # encode[0] then the ReLU by hand, so the age's term joins before it (the
+        # Sequential keeps the weights' names of checkpoints stored before the age input)
         h = self.encode[0](pose_encoding(transform, self.frequencies))  # (..., D)
         if self.time is not None:
             if age_s is None:

@@ -180,8 +180,10 @@ def segment_cpm(station_id: int, time_s: float, pose: np.ndarray, boxes: np.ndar
                           sensor_range_m=sensor_range_m, vertical_fov_deg=vertical_fov_deg,
                           segment=segment, first_id=lo)
 
-    if len(boxes) <= MAX_OBJECTS and len(cpm(0, len(boxes))) <= max_bytes:
-        return [cpm(0, len(boxes))]
+    if len(boxes) <= MAX_OBJECTS:
+        whole = cpm(0, len(boxes))
+        if len(whole) <= max_bytes:
+            return [whole]
     if len(cpm(0, 0, (1, 1))) > max_bytes:
         raise ValueError(f"max_bytes {max_bytes} holds no CPM, not even one without objects")
     cuts, start = [0], 0
@@ -245,9 +247,9 @@ class CpmRecord:
     cpm: Cpm
 
 
-def read_cpm_packet(data: bytes | memoryview) -> CpmRecord:
+def read_cpm_packet(data: bytes) -> CpmRecord:
     """A type-5 record's header, check value and CPM; PacketError where any is wrong."""
-    view = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+    view = memoryview(data)
     size = len(view)
     if size < CPM_OVERHEAD_BYTES:
         raise PacketError(f"truncated: {size} B is shorter than a CPM segment's "
@@ -257,7 +259,7 @@ def read_cpm_packet(data: bytes | memoryview) -> CpmRecord:
         raise PacketError(f"not a CPM segment (magic 0x{magic:02X}, version/type 0x{vt:02X})")
     if size != CPM_OVERHEAD_BYTES + length:
         raise PacketError(f"length {size} B does not match a CPM of {length} B")
-    if check_value(bytes(view[:size - CHECK_BYTES])) != CHECK.unpack_from(view, size - CHECK_BYTES)[0]:
+    if check_value(view[:size - CHECK_BYTES]) != CHECK.unpack_from(view, size - CHECK_BYTES)[0]:
         raise PacketError("checksum mismatch")
     cpm = decode_cpm(bytes(view[CPM_HEADER_BYTES:size - CHECK_BYTES]))
     if cpm.station_id != agent:

@@ -140,7 +140,8 @@ class Reassembler:
         elif kind == "coded":
             self._add_coded(read_coded(view), sender)
         elif kind == "cpm":
-            self._add_cpm(read_cpm_packet(bytes(view)), bytes(view), sender)
+            data = bytes(view)                               # kept: its own copy
+            self._add_cpm(read_cpm_packet(data), data, sender)
         else:
             view = as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
             self._add_record(read_header(view, max_items=self.max_items,
