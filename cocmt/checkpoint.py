@@ -8,7 +8,10 @@ of another format version or inconsistent with its own config raises
 A fusion checkpoint (``part="fusion"``) holds only stage 2's weights, fine-tuned on a
 frozen detector, with a digest of that detector's weights: it loads onto the checkpoint
 whose detector it was trained with (``base``), and onto no other. The two models then
-share stage 1, so their queries (and a run's perception cache) are the same.
+share stage 1, so their queries (and a run's perception cache) are the same. A maps
+checkpoint (``part="maps"``, the feature-map baselines' detection layers and
+compressors, :mod:`cocmt.mapfusion`) is the same kind of file: it takes the base's
+detector and fusion, and its maps come from that detector's BEV stage.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ class Checkpoint:
     metadata: dict[str, Any]
 
 
-PARTS = ("fusion",)
+PARTS = ("fusion", "maps")
 
 
 def detector_digest(model: CoCMT) -> str:
@@ -59,8 +62,9 @@ def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, A
     """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
 
     ``half`` stores floating-point weights as float16 (half the size, for shipping);
-    loading always gives float32 weights. ``part="fusion"`` writes the fusion's weights
-    only, with the digest of the detector they were trained on.
+    loading always gives float32 weights. ``part="fusion"`` (``"maps"``) writes the
+    fusion's (the map detection's) weights only, with the digest of the detector they
+    were trained on.
     """
     path = Path(path)
     if part is not None and part not in PARTS:
@@ -94,8 +98,9 @@ def _unreadable(path: Path, exc: Exception) -> str:
 def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Checkpoint:
     """Rebuild the model from the stored config and load its weights (eval mode).
 
-    A fusion checkpoint needs ``base``, the model whose detector it was trained on: the
-    result is that detector with the file's fusion. A whole checkpoint ignores ``base``.
+    A fusion or maps checkpoint needs ``base``, the model whose detector it was trained
+    on: the result is ``base`` with the file's part in place of (or beside) its own. A
+    whole checkpoint ignores ``base``.
     """
     path = Path(path)
     if not path.is_file():
@@ -123,7 +128,9 @@ def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Check
         model = build_model(config)
         state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         if part is not None:
-            state = {**base.detector.state_dict(prefix="detector."), **state}
+            kept = {k: v for k, v in base.state_dict().items()
+                    if not k.startswith(part + ".") and (part == "maps" or k.startswith("detector."))}
+            state = {**kept, **state}
         model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

@@ -119,7 +119,17 @@ class ModelConfig:
     # it. Off by default, so configs stored before it existed load as they were.
     mln_time: bool = False
 
+    # ---- feature-map fusion (cocmt/mapfusion.py, the baselines that send BEV maps) ----
+    # Detection layers fine-tuned on fused maps beside CoCMT's (``CoCMT.maps``), and one
+    # learned channel compressor per ratio in ``map_ratios``. Off by default, so configs
+    # stored before it existed load as they were.
+    map_fusion: bool = False
+    map_ratios: tuple[int, ...] = ()
+
     def __post_init__(self) -> None:
+        for name in ("backbone_layers", "backbone_channels", "map_ratios"):   # YAML gives lists
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         problems = []
         cells = 2 * self.range_xy_m / self.pillar_m
         if abs(cells - round(cells)) > 1e-6 or round(cells) % 8:
@@ -148,6 +158,11 @@ class ModelConfig:
             problems.append("backbone_layers and backbone_channels hold three blocks")
         if not (0.0 <= self.dropout < 1.0 and 0.0 <= self.attention_dropout < 1.0):
             problems.append("dropout and attention_dropout must be in [0, 1)")
+        for ratio in self.map_ratios:
+            if ratio < 1 or self.width % ratio:
+                problems.append(f"map_ratios: {ratio} does not divide width {self.width}")
+        if self.map_ratios and not self.map_fusion:
+            problems.append("map_ratios needs map_fusion")
         if problems:
             raise ValueError("invalid ModelConfig: " + "; ".join(problems))
 

@@ -44,6 +44,7 @@ class DetectorOutput:
     scores: Tensor
     heatmap: Tensor | None = None   # (B, h, w) token-cell centre logits (heatmap query init)
     dense_codes: Tensor | None = None  # (B, h, w, 8) each token's own box code (heatmap query init)
+    tokens: Tensor | None = None    # (B, D, h, w) the BEV map the decoder attended to
 
     @property
     def batch_size(self) -> int:
@@ -112,7 +113,21 @@ class CMTDetector(nn.Module):
 
     def forward_packed(self, points: Tensor, batch_index: Tensor, batch_size: int) -> DetectorOutput:
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_base):
-            out = self._forward_base(points, batch_index, batch_size)
+            tokens = self.bev_tokens(points, batch_index, batch_size)
+            out = self._forward_base(tokens)
+        return self._refined(out, points, batch_index)
+
+    def bev_tokens(self, points: Tensor, batch_index: Tensor, batch_size: int) -> Tensor:
+        """The BEV stage: packed points -> (B, D, H/4, W/4) tokens, each cell's feature map."""
+        return self.backbone(self.pillars(points, batch_index, batch_size))
+
+    def decode(self, tokens: Tensor, points: Tensor, batch_index: Tensor) -> DetectorOutput:
+        """Everything after the BEV stage, on given tokens (B, D, h, w): an agent's own, or
+        a map fused from several agents' (:mod:`cocmt.mapfusion`); the point refinement
+        reads ``points`` (packed, each cloud's in the tokens' frame)."""
+        return self._refined(self._forward_base(tokens), points, batch_index)
+
+    def _refined(self, out: DetectorOutput, points: Tensor, batch_index: Tensor) -> DetectorOutput:
         if self.refiner is None:
             return out
         queries, message_codes, message_logits, codes, logits = self.refiner(
@@ -122,11 +137,10 @@ class CMTDetector(nn.Module):
         layer_logits = torch.cat([out.layer_logits, message_logits[None], logits[None]])  # (layers + 2, B, Q, C)
         return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=queries,
                               centres=codes[..., :3], scores=foreground_scores(logits, self.classification),
-                              heatmap=out.heatmap, dense_codes=out.dense_codes)
+                              heatmap=out.heatmap, dense_codes=out.dense_codes, tokens=out.tokens)
 
-    def _forward_base(self, points: Tensor, batch_index: Tensor, batch_size: int) -> DetectorOutput:
-        bev = self.pillars(points, batch_index, batch_size)  # (B, C, H, W)
-        tokens = self.backbone(bev)  # (B, D, H/4, W/4)
+    def _forward_base(self, tokens: Tensor) -> DetectorOutput:
+        """Centre head, decoder and its heads on (B, D, H/4, W/4) tokens."""
         b, d, _, _ = tokens.shape
         memory = tokens.flatten(2).transpose(1, 2)  # (B, T, D), row-major (y, x)
         memory_pos = self.position(self.token_xy).expand(b, -1, -1)  # (B, T, D)
@@ -154,7 +168,7 @@ class CMTDetector(nn.Module):
         return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
                               centres=layer_codes[-1, ..., :3],
                               scores=foreground_scores(layer_logits[-1], self.classification),
-                              heatmap=heat, dense_codes=dense)
+                              heatmap=heat, dense_codes=dense, tokens=tokens)
 
 
 def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTDetector:

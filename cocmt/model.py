@@ -20,16 +20,20 @@ from cocmt.config import ModelConfig
 from cocmt.detector import CMTDetector, DetectorOutput, build_detector
 from cocmt.fusion import CooperativeFusion, FusionOutput, build_fusion
 from cocmt.heads import codes_to_boxes
+from cocmt.init import seeded_build
+from cocmt.mapfusion import MapFusion
 from cocmt.message import QueryMessage, select_top_k
 from cocmt.postprocess import postprocess
 
 
 class CoCMT(nn.Module):
-    def __init__(self, config: ModelConfig, detector: CMTDetector, fusion: CooperativeFusion):
+    def __init__(self, config: ModelConfig, detector: CMTDetector, fusion: CooperativeFusion,
+                 maps: MapFusion | None = None):
         super().__init__()
         self.config = config
         self.detector = detector
         self.fusion = fusion
+        self.maps = maps    # the feature-map baselines' detection (config.map_fusion), or None
 
     def detect(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
         """Stage 1 on B clouds ((P_i, 4) each, own sensor frame) in one batched forward."""
@@ -80,4 +84,11 @@ def build_model(config: ModelConfig | None = None, generator: torch.Generator | 
     config = ModelConfig() if config is None else config
     if not isinstance(generator, torch.Generator):
         generator = torch.Generator().manual_seed(0 if generator is None else int(generator))
-    return CoCMT(config, build_detector(config, generator), build_fusion(config, generator))
+    detector = build_detector(config, generator)
+    fusion = build_fusion(config, generator)
+    maps = None
+    if config.map_fusion:   # drawn last: a model without it draws the same weights
+        maps = seeded_build(lambda: MapFusion(detector, config.range_xy_m, config.map_ratios),
+                            generator)
+        maps.start_from(detector)
+    return CoCMT(config, detector, fusion, maps)

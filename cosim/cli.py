@@ -328,7 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train CoCMT on datasets written by `cosim dataset`")
     p.add_argument("--data", nargs="+", required=True, help="training dataset directories")
     p.add_argument("--val", nargs="*", help="validation dataset directories")
-    p.add_argument("--stage", type=int, choices=(1, 2), required=True)
+    p.add_argument("--stage", type=int, choices=(1, 2, 3), required=True,
+                   help="1 the detector, 2 the fusion, 3 the feature-map baselines "
+                   "(--model map_fusion=true; --option map_part=compressors with map_ratios)")
     p.add_argument("--out", required=True, help="training directory (last.pt, log.csv, model.pt)")
     p.add_argument("--init", help="stage 2: the stage-1 model.pt; stage 1: a model to extend "
                    "(with --model refine_points=N; in stage 2 --model cohead_residual=true)")
@@ -348,9 +350,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("stages", nargs="+", metavar="NAME=MODEL.pt",
                    help="each stage's model.pt in training order; the last one's weights ship")
     p.add_argument("--out", required=True, help="the checkpoint to write")
-    p.add_argument("--part", choices=["fusion"], default=None,
-                   help="ship the fusion's weights only, bound to the detector they were "
-                        "trained on (for model.compensated_checkpoint)")
+    p.add_argument("--part", choices=["fusion", "maps"], default=None,
+                   help="ship one part's weights only, bound to the detector they were "
+                        "trained on: the fusion (model.compensated_checkpoint) or the "
+                        "feature-map baselines' (model.maps_checkpoint)")
     p.set_defaults(func=_ship)
     return parser
 

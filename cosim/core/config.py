@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import re
 import types
 
 from dataclasses import dataclass, field
@@ -454,6 +455,9 @@ class ModelSettings:
     # The fusion cocmt_compensated runs (a fusion-only checkpoint fine-tuned on
     # ``checkpoint``'s detector with stale messages and pose error; read only when named).
     compensated_checkpoint: str = "../checkpoints/cocmt-cpu-compensated.pt"
+    # The feature-map baselines' detection layers and compressors (a maps checkpoint on
+    # ``checkpoint``'s detector; read only when a map method is named).
+    maps_checkpoint: str = "../checkpoints/cocmt-cpu-maps.pt"
     k_max: int = bounded(64, lo=0, hi=1024)          # at most this many queries per message
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
@@ -478,6 +482,24 @@ class ModelSettings:
 METHODS = ("no_fusion", "late", "late_merged", "late_compensated", "cpm", "cocmt",
            "cocmt_compensated", "cocmt_whole")
 DEFAULT_METHODS = ("no_fusion", "late", "cocmt", "cocmt_whole")
+# The feature-map baselines (cosim.sim.methods): attfuse sends the whole BEV map,
+# where2comm its sender's likeliest cells within the budget; _xR compresses each cell
+# R times (a learned compressor of model.maps_checkpoint), _fp16 / _int8 set the
+# precision (fp32 otherwise): attfuse, attfuse_fp16, attfuse_x16, where2comm_x4_int8, ...
+MAP_METHOD = re.compile(r"(attfuse|where2comm)(?:_x([1-9][0-9]*))?(?:_(fp16|int8))?")
+
+
+def map_method(name: str) -> tuple[str, int | None, str] | None:
+    """(kind, compression ratio or None, precision) of a feature-map method's name, or None."""
+    match = MAP_METHOD.fullmatch(name)
+    if match is None:
+        return None
+    kind, ratio, precision = match.groups()
+    return kind, None if ratio is None else int(ratio), precision or "fp32"
+
+
+def is_method(name: str) -> bool:
+    return name in METHODS or map_method(name) is not None
 
 
 @dataclass(frozen=True)
@@ -502,8 +524,9 @@ class RunConfig:
         if 1 not in self.ladder:
             return "ladder", "must hold 1, the budget itself"
         for i, name in enumerate(self.methods):
-            if name not in METHODS:
-                return f"methods[{i}]", f"{name!r} is not a method (accepted: {', '.join(METHODS)})"
+            if not isinstance(name, str) or not is_method(name):
+                return f"methods[{i}]", (f"{name!r} is not a method (accepted: {', '.join(METHODS)}, "
+                                         "and attfuse / where2comm[_xR][_fp16|_int8])")
         if not self.methods:
             return "methods", "name at least one method"
         return None

@@ -18,6 +18,9 @@ state), rewritten atomically every ``checkpoint_every_s`` seconds and at the end
 ``log.csv`` (loss, samples/s, validation AP) and ``model.pt``, the plain cocmt
 checkpoint (weights + model config + data summary). ``resume=True`` continues
 exactly where ``last.pt`` stopped.
+
+Stage 3 trains the feature-map baselines' detection layers or compressors on frozen
+stage-1 weights (:mod:`cosim.learn.mapstage`).
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from cosim.core.errors import ConfigError, ModelLoadError
 from cosim.core.files import replacing, writable_directory
 from cosim.learn.dataset import describe
 from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
+from cosim.learn.mapstage import map_step, validate_maps
 from cosim.scene.localisation import with_error
 
 log = logging.getLogger(__name__)
@@ -60,7 +64,7 @@ class TrainConfig:
     :func:`load_train_config` with the scenario loader's checks (types, bounds, unknown
     keys named)."""
 
-    stage: Literal[1, 2] = 1
+    stage: Literal[1, 2, 3] = 1
     steps: int = bounded(2000, lo=0, hi=10**8)
     batch: int = bounded(4, lo=1, hi=4096)  # clouds (stage 1) or frames (stage 2) per step
     lr: float = bounded(2e-4, lo=0.0, hi=1.0, lo_open=True)  # reference: AdamW 2e-4, weight decay 1e-2
@@ -122,6 +126,8 @@ class TrainConfig:
     # fp32). Faster only where the CPU has bf16 matrix units (AMX, AVX-512 BF16):
     # ``benchmarks/bench_train.py`` measures samples/s of both on the machine at hand.
     precision: Literal["fp32", "bf16"] = "fp32"
+    # Stage 3: what trains, the map fusion's detection layers or its compressors.
+    map_part: Literal["detection", "compressors"] = "detection"
     model: dict = field(default_factory=dict)  # ModelConfig overrides (on --init: additions)
 
     def __post_init__(self) -> None:
@@ -133,6 +139,8 @@ class TrainConfig:
                      "pose_noise_yaw_deg"):
             if getattr(self, name) and self.stage != 2:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
+        if self.map_part not in ("detection", "compressors"):
+            raise ConfigError(f"--option map_part={self.map_part!r}: accepted detection, compressors")
         if self.bag_assign and self.quality_assign:
             raise ConfigError("--option bag_assign and quality_assign exclude each other")
 
@@ -209,6 +217,9 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         if cfg.stage == 1 and cfg.refine_only:
             model.detector.eval()  # frozen up to the refiner: batch norms keep their statistics
             model.detector.refiner.train()
+        if cfg.stage == 3:
+            model.eval()           # the shared detector makes the maps as a sender's does
+            (model.maps.detection if cfg.map_part == "detection" else model.maps.compressors).train()
         loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache, coop_loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -222,7 +233,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         row = {"step": step, "loss": float(loss.detach()), **parts, "samples_per_s": samples / dt,
                "lr": sched.get_last_lr()[0]}
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
-            aps = validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes)
+            aps = (validate_maps(model, val_store, cfg.val_frames) if cfg.stage == 3 else
+                   validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes))
             row.update({val_names[t]: v for t, v in aps.items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
@@ -267,6 +279,8 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     # resumed run repeats the uninterrupted one exactly.
     torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
     range_m = model.config.range_xy_m
+    if cfg.stage == 3:
+        return map_step(model, loss_fn, store, order, cfg.map_part, cfg.augment, rng)
     if cfg.stage == 1:
         clouds, targets = [], []
         for index in order:
@@ -420,7 +434,15 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
             raise ConfigError(f"model settings: {exc}") from None
         return build_model(model_cfg, generator=cfg.seed)
     if init is None:
-        raise ConfigError("stage 2 needs --init, the stage-1 model.pt")
+        raise ConfigError(f"stage {cfg.stage} needs --init, the stage-1 model.pt")
+    if cfg.stage == 3:
+        model = _extended_model(cfg, init, ("maps.", "maps.compressors.")) if cfg.model \
+            else _load_init(init).model
+        if model.maps is None:
+            raise ConfigError("stage 3 needs a model with map fusion (--model map_fusion=true)")
+        if cfg.map_part == "compressors" and not model.maps.compressors:
+            raise ConfigError("--option map_part=compressors needs --model map_ratios=[R, ...]")
+        return model
     model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.")) if cfg.model
              else _load_init(init).model)
     if cfg.cohead_init == "detector":
@@ -451,7 +473,8 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: tuple[str, ...]) -> CoC
         first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
         raise ConfigError(f"--init {init}: the model settings change trained weights ({first})") from None
     changed = sorted(set(unexpected) | {k for k in missing if not k.startswith(fresh)})
-    added = {prefix for prefix in fresh for k in missing if k.startswith(prefix)}
+    # each added name starts as its longest prefix says (maps.compressors. before maps.)
+    added = {max((p for p in fresh if k.startswith(p)), key=len) for k in missing if k.startswith(fresh)}
     if changed:
         raise ConfigError(f"--init {init}: the model settings change trained weights ({', '.join(changed[:3])})")
     for prefix in sorted(added):  # only names under ``fresh`` can be missing here
@@ -464,6 +487,8 @@ _START_FRESH = {
     "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
     "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
+    "maps.": lambda m: m.maps.start_from(m.detector),   # the trained detection layers
+    "maps.compressors.": lambda m: None,  # the seeded initialisation
 }
 
 
@@ -494,6 +519,9 @@ def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
     model.detector.frozen_base = refine_only
     for p in model.fusion.parameters():
         p.requires_grad_(cfg.stage == 2)
+    if model.maps is not None:
+        for name, p in model.maps.named_parameters():
+            p.requires_grad_(cfg.stage == 3 and name.startswith(cfg.map_part + "."))
     if model.fusion.prior is not None:  # the sender's reading of its queries stays fixed
         for p in model.fusion.prior.parameters():
             p.requires_grad_(False)
@@ -505,6 +533,8 @@ def _optimiser(model: CoCMT, cfg: TrainConfig):
             raise ConfigError("--option refine_only needs a model with a point refiner "
                               "(--model refine_points=N with --init)")
         params = model.detector.refiner.parameters()
+    elif cfg.stage == 3:
+        params = getattr(model.maps, cfg.map_part).parameters()
     elif cfg.stage == 2 and cfg.freeze_detector:
         params = model.fusion.parameters()
     else:

@@ -8,6 +8,12 @@ The cache lives outside the repository (``$COSIM_CACHE`` or ``~/.cache/cosim``).
 Each entry carries its own key (the perception key and the frame) and a check value
 over its arrays, so a file that is unreadable, truncated, another frame's or altered
 is noticed: it is recomputed, with one warning, and replaced.
+
+Runs of the feature-map methods (``Perception(maps=True)``) also need every agent's BEV
+map and centre heatmap and the ego's own points (its map detection refines boxes on
+them): 5 MB a frame of five agents, so they sit beside the entry in a file of their own
+(``NNNNNN.maps.arrays``, keyed and checked the same way), written only by such runs. A
+frame whose maps are missing is recomputed whole; the entry itself stays what it was.
 """
 
 from __future__ import annotations
@@ -69,6 +75,9 @@ class AgentPerception:
     # When its LiDAR captured (sim time, s): None at the frame's time. ``pose`` is its
     # pose then (cosim.scene.capture).
     capture_s: float | None = None
+    # With maps (the feature-map methods): its BEV map (D, S, S) and centre logits (S, S).
+    bev: np.ndarray | None = None
+    heat: np.ndarray | None = None
 
     def captured(self, frame_time_s: float) -> float:
         return frame_time_s if self.capture_s is None else self.capture_s
@@ -93,6 +102,7 @@ class FramePerception:
     vehicle_ids: tuple[str, ...] = ()                                   # (V,) SUMO ids
     vehicle_connected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (V,)
     timings_s: dict = field(default_factory=dict, compare=False)
+    ego_points: np.ndarray | None = None   # (P, 4) the ego's cloud, with maps only
 
     @property
     def own_box(self) -> np.ndarray:
@@ -139,8 +149,10 @@ class Perception:
     """Yields FramePerception per frame, from the cache where it can."""
 
     def __init__(self, scenario: Scenario, model: CoCMT, *, seed: int, checkpoint_hash: str,
-                 use_cache: bool = True, stage1_slots: set[int] | None = None):
+                 use_cache: bool = True, stage1_slots: set[int] | None = None,
+                 maps: bool = False):
         self.scenario, self.model, self.seed = scenario, model, seed
+        self.maps = maps    # keep every agent's BEV map, heatmap and the ego's points
         # Agent slots (0 = ego) whose stage 1 runs here; None: all. A process that hosts
         # one agent scans every agent (ground truth needs their hits; a scan costs ms)
         # but runs the detector only for its own.
@@ -192,13 +204,15 @@ class Perception:
                 t2 = time.perf_counter()
                 agents = [a if not lag else dataclasses.replace(a, capture_s=world.time_s - lag)
                           for a, lag in zip(self._stage1(views), offsets)]
+                ego_points = views[0].points if self.maps else None
                 timings["stage1_s"] = time.perf_counter() - t2
                 frame = FramePerception(
                     frame=world.frame, time_s=world.time_s, agents=agents,
                     agent_vehicles=np.array(world.agents), gt_boxes=truth.boxes,
                     gt_only_cav=truth.only_cav_sees, vehicle_boxes=world.vehicle_boxes,
                     building_boxes=world.building_boxes, vehicle_ids=tuple(world.vehicle_ids),
-                    vehicle_connected=np.asarray(world.is_cav, bool), timings_s=timings)
+                    vehicle_connected=np.asarray(world.is_cav, bool), timings_s=timings,
+                    ego_points=ego_points)
                 if self.use_cache:
                     self._store(frame)
                 yield frame
@@ -220,18 +234,24 @@ class Perception:
             row = slots.index(i)
             order = torch.argsort(det.scores[row], descending=True)
             boxes, scores = model.single_boxes(det, row)
+            maps = {}
+            if self.maps:
+                maps = dict(bev=det.tokens[row].numpy(), heat=det.heatmap[row].numpy())
             agents.append(AgentPerception(
                 vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
                 queries=det.queries[row, order].numpy(), centres=det.centres[row, order].numpy(),
                 scores=det.scores[row, order].numpy(), codes=det.layer_codes[-1, row, order].numpy(),
                 boxes=boxes, box_scores=scores,
-                points=len(view.points)))
+                points=len(view.points), **maps))
         return agents
 
     # ------------------------------------------------------------ cache files
 
     def _path(self, i: int) -> Path:
         return self.directory / f"{i:06d}.arrays"
+
+    def _maps_path(self, i: int) -> Path:
+        return self.directory / f"{i:06d}.maps.arrays"
 
     def _entry_key(self, i: int) -> str:
         return f"{self.key}/{i:06d}"
@@ -245,7 +265,10 @@ class Perception:
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 log.warning("perception cache %s unreadable (%s): recomputing", end, exc)
                 return None
-        return count if all(self._path(i).exists() for i in range(count)) else None
+        def held(i: int) -> bool:
+            return self._path(i).exists() and (not self.maps or self._maps_path(i).exists())
+
+        return count if all(held(i) for i in range(count)) else None
 
     def _store(self, frame: FramePerception) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -265,6 +288,13 @@ class Perception:
         arrays["entry_key"] = np.array(self._entry_key(frame.frame))
         arrays["check"] = np.array(check_value(arrays))
         write_arrays(self._path(frame.frame), arrays)
+        if self.maps:
+            maps = {"ego_points": frame.ego_points,
+                    "entry_key": np.array(self._entry_key(frame.frame) + "/maps")}
+            for i, a in enumerate(frame.agents):
+                maps[f"bev_{i}"], maps[f"heat_{i}"] = a.bev, a.heat
+            maps["check"] = np.array(check_value(maps))
+            write_arrays(self._maps_path(frame.frame), maps)
 
     def _load(self, i: int) -> FramePerception | None:
         """Entry ``i``, or None (after one warning) when it is not what ``_store`` wrote
@@ -274,6 +304,11 @@ class Perception:
             arrays = read_arrays(path)
             problem = _entry_problem(arrays, self._entry_key(i))
             frame = None if problem else _frame(arrays)
+            if frame is not None and self.maps:
+                path = self._maps_path(i)
+                maps = read_arrays(path)
+                problem = _entry_problem(maps, self._entry_key(i) + "/maps")
+                frame = None if problem else _with_maps(frame, maps)
         except Exception as exc:  # noqa: BLE001 - whatever a damaged file raises, it is a miss
             problem = f"unreadable ({type(exc).__name__}: {' '.join(str(exc).split())})"
         if problem:
@@ -302,6 +337,13 @@ def _entry_problem(arrays: dict[str, np.ndarray], key: str) -> str | None:
     if str(arrays["check"]) != check_value(arrays):
         return "check value does not match its content"
     return None
+
+
+def _with_maps(frame: FramePerception, d: dict[str, np.ndarray]) -> FramePerception:
+    """``frame`` with the maps of a verified maps entry (see ``Perception._store``)."""
+    agents = [dataclasses.replace(a, bev=d[f"bev_{i}"], heat=d[f"heat_{i}"])
+              for i, a in enumerate(frame.agents)]
+    return dataclasses.replace(frame, agents=agents, ego_points=d["ego_points"])
 
 
 def _frame(d: dict[str, np.ndarray]) -> FramePerception:

@@ -25,7 +25,7 @@ from cosim.scene.perception import Perception
 from cosim.sim.exchange import (AGENT_WAIT_S, message_id, offer_note, read_medium_report,
                                 vehicle_number)
 from cosim.sim.methods import build_methods, lidar_sensor
-from cosim.sim.weights import load_compensated
+from cosim.sim.weights import method_models, uses_maps
 
 log = logging.getLogger(__name__)
 
@@ -40,13 +40,11 @@ def serve(scenario: Scenario, slot: int, spec: LinkSpec, *, seed: int, frames: i
     station sensed), also in frames where no CAV holds the slot, so its state follows
     the ego's frame by frame.
     """
-    compensated = (load_compensated(scenario, model) if "cocmt_compensated" in scenario.run.methods
-                   else None)
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
                             k_max=scenario.model.k_max, range_m=scenario.evaluation.range_m,
-                            compensated=compensated, sensor=lidar_sensor(scenario.lidar))
+                            **method_models(scenario, model), sensor=lidar_sensor(scenario.lidar))
     perception = Perception(scenario, model, seed=seed, checkpoint_hash="-", use_cache=False,
-                            stage1_slots={slot})
+                            stage1_slots={slot}, maps=uses_maps(scenario.run.methods))
     variants = [(b, m) for b in scenario.run.ladder_bits(budget_bits) for m in methods]
     medium = build_medium(scenario.channel)
     sizings = [build_sizing(scenario.channel, medium, scenario.dt_s) for _ in variants]

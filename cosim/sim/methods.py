@@ -23,10 +23,19 @@ Every method sees the same frames and the same channel realisation.
   With ``channel.codec.box_tail`` a CoCMT message also carries boxes (a box message
   of its own beside the queries): for the detections its queries leave out, or for
   all of them; they fill what the fusion lacks.
+* ``attfuse`` (and ``_fp16``, ``_int8``, ``_xR`` compressed): each CAV's whole BEV map
+  (stage 1's tokens, D x 32 x 32) as map fragments (:mod:`cosim.wire.maps`), cells in
+  the order its centre heatmap rates them, so a deadline cuts the least likely first;
+  the ego warps every map into its frame and fuses them by OPV2V's attentive fusion
+  (:mod:`cocmt.mapfusion`, weights ``model.maps_checkpoint``). The message does not
+  follow the budget: a map is what it is. ``where2comm`` (same suffixes): only the
+  cells its sender rates likeliest, as many as the budget holds, the others absent at
+  the ego. A lost fragment is missing cells, never a lost map.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -44,7 +53,9 @@ from cosim import wire
 from cosim.core.config import CodecConfig
 from cosim.scene.perception import AgentPerception, FramePerception
 from cosim.sim.compensation import Tracks, compensated
+from cosim.core.config import map_method
 from cosim.wire.cpm import cpm_packets, fit_cpm
+from cosim.wire.maps import MapPacket, fit_cells, map_bits, map_packets
 
 
 @dataclass(frozen=True)
@@ -257,6 +268,86 @@ class CoCMTFusion:
         return Fused(boxes, scores, items)
 
 
+class MapFusionMethod:
+    """A feature-map baseline: ``sparse`` False sends the whole map (attfuse), True the
+    sender's likeliest cells within the budget (where2comm); ``ratio`` compresses each
+    cell by ``maps``' learned compressor; ``precision`` is how the cells travel."""
+
+    def __init__(self, maps: CoCMT, codec_cfg: CodecConfig, *, name: str, sparse: bool,
+                 ratio: int | None, precision: str):
+        self.model, self.codec, self.name = maps, codec_cfg, name
+        self.sparse, self.precision = sparse, precision
+        self.compressor = None if ratio is None else maps.maps.compressor(ratio)
+        self.range_m = maps.config.range_xy_m
+
+    def _device(self):
+        return self.model.detector.token_xy.device
+
+    @torch.inference_mode()
+    def cells(self, agent: AgentPerception) -> tuple[np.ndarray, np.ndarray, int]:
+        """(S*S, C) the agent's map as sent (compressed where the method does), cell rows
+        row-major; (S*S,) the cells best first by its centre heatmap; S."""
+        if agent.bev is None or agent.heat is None:
+            raise ValueError(f"{self.name} needs every agent's BEV map: Perception(maps=True)")
+        bev = torch.from_numpy(agent.bev)
+        if self.compressor is not None:
+            bev = self.compressor.encode(bev[None].to(self._device()))[0].cpu()
+        side = bev.shape[-1]
+        order = np.argsort(-agent.heat.reshape(-1), kind="stable")
+        return bev.reshape(bev.shape[0], -1).T.contiguous().numpy(), order, side
+
+    def offer(self, agent: AgentPerception, agent_id: int, frame: int, time_s: float,
+              budget_bits: float, message_id: int) -> Offered:
+        cells, order, side = self.cells(agent)
+        n, mtu = len(order), self.codec.mtu_bytes
+        if self.sparse:
+            n, _ = fit_cells(budget_bits, n, cells.shape[1], self.precision, mtu)
+        if n == 0:
+            return NOTHING
+        fragments = map_packets(agent_id, frame, time_s, agent.pose_as_reported, cells[order[:n]],
+                                order[:n], side=side, cell_m=2 * self.range_m / side,
+                                precision=self.precision, message_id=message_id, mtu_bytes=mtu)
+        bits = 8 * sum(map(len, fragments))
+        assert bits == map_bits(n, cells.shape[1], self.precision, mtu)
+        return Offered(fragments, bits, n, self.precision)
+
+    @torch.inference_mode()
+    def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:
+        ego = frame.agents[0]
+        if ego.bev is None or frame.ego_points is None:
+            raise ValueError(f"{self.name} needs the ego's BEV map and points: Perception(maps=True)")
+        device = self._device()
+        own = torch.from_numpy(ego.bev).to(device)
+        channels, side = own.shape[0], own.shape[-1]
+        sent = channels if self.compressor is None else channels // self.compressor.ratio
+        maps, held, transforms, items = [own], [torch.ones(side, side, dtype=torch.bool)], [np.eye(4)], 0
+        for slot in sorted(received):
+            for r in received[slot]:
+                p = r.packet
+                if not isinstance(p, MapPacket) or p.side != side or p.channels != sent:
+                    continue
+                grid = torch.zeros(side * side, sent)
+                grid[torch.from_numpy(p.indices)] = torch.from_numpy(p.features)
+                m = grid.T.reshape(sent, side, side).to(device)
+                if self.compressor is not None:
+                    m = self.compressor.decode(m[None])[0]
+                mask = torch.zeros(side * side, dtype=torch.bool)
+                mask[torch.from_numpy(p.indices)] = True
+                maps.append(m)
+                held.append(mask.view(side, side))
+                transforms.append(relative_pose(p.pose, ego.pose_as_reported))
+                items += p.k
+        points = torch.from_numpy(frame.ego_points).to(device)
+        out = self.model.maps(torch.stack(maps)[None], torch.stack(held)[None].to(device),
+                              torch.as_tensor(np.stack(transforms), dtype=torch.float32,
+                                              device=device)[None],
+                              points, torch.zeros(len(points), dtype=torch.long, device=device))
+        out = dataclasses.replace(out, **{k: v.cpu() for k, v in vars(out).items()
+                                          if torch.is_tensor(v)})
+        boxes, scores = self.model.single_boxes(out, 0)
+        return Fused(boxes, scores, items)
+
+
 def parity_of(codec: CodecConfig, layout: str) -> float:
     """The erasure code's parity for a message in ``layout``: whole messages only."""
     return codec.parity if layout == "whole_message" else 0.0
@@ -310,12 +401,13 @@ def lidar_sensor(lidar) -> tuple[float, float, float]:
 
 
 def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, *, k_max: int,
-                  range_m: float, compensated: CoCMT | None = None,
+                  range_m: float, compensated: CoCMT | None = None, maps: CoCMT | None = None,
                   sensor: tuple[float, float, float] = (120.0, -25.0, 15.0)) -> list[Method]:
     """The methods of a run, in the order given; ConfigError when the scenario's MTU
     cannot carry one of the model's queries. ``cocmt_compensated`` fuses with
-    ``compensated`` (``weights.load_compensated``), which it needs; ``cpm`` describes
-    ``sensor`` (LiDAR range in m, lowest and highest elevation in deg) in its CPMs."""
+    ``compensated`` (``weights.load_compensated``), the map methods with ``maps``
+    (``weights.load_maps``), which they need; ``cpm`` describes ``sensor`` (LiDAR
+    range in m, lowest and highest elevation in deg) in its CPMs."""
     wire.check_codec(codec_cfg, width=model.config.width)
     makers = {
         "no_fusion": lambda: NoFusion(range_m),
@@ -334,5 +426,15 @@ def build_methods(names: tuple[str, ...], model: CoCMT, codec_cfg: CodecConfig, 
                                                  range_m=range_m, fuser=compensated),
     }
     if "cocmt_compensated" in names and compensated is None:
-        raise ValueError("cocmt_compensated needs the compensated model (runner.load_compensated)")
+        raise ValueError("cocmt_compensated needs the compensated model (weights.load_compensated)")
+    for name in names:
+        parsed = map_method(name)
+        if parsed is None:
+            continue
+        if maps is None:
+            raise ValueError(f"{name} needs the map fusion model (weights.load_maps)")
+        kind, ratio, precision = parsed
+        makers[name] = (lambda name=name, kind=kind, ratio=ratio, precision=precision:
+                        MapFusionMethod(maps, codec_cfg, name=name, sparse=kind == "where2comm",
+                                        ratio=ratio, precision=precision))
     return [makers[n]() for n in names]

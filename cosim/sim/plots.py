@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cocmt.boxes import corners_bev, transform_boxes  # noqa: E402
+from cosim.core.config import map_method  # noqa: E402
 from cosim.core.files import replacing  # noqa: E402
 
 STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", "late fusion"),
@@ -29,8 +30,23 @@ STYLE = {"no_fusion": ("tab:gray", "s", "no fusion"), "late": ("tab:blue", "^", 
          "cocmt_whole": ("tab:orange", "D", "CoCMT (whole message)")}
 
 
+# The feature-map baselines: a colour per kind, a marker per variant.
+MAP_STYLE = {"attfuse": ("tab:green", "AttFuse"), "where2comm": ("tab:pink", "Where2comm")}
+MAP_MARKERS = {None: "*", 4: "h", 16: "p", 64: "X"}
+
+
 def _style(name: str) -> tuple[str, str, str]:
-    return STYLE.get(name, ("black", "x", name))
+    if name in STYLE:
+        return STYLE[name]
+    parsed = map_method(name)
+    if parsed is None:
+        return "black", "x", name
+    kind, ratio, precision = parsed
+    colour, label = MAP_STYLE[kind]
+    extras = [f"x{ratio}"] if ratio else []
+    extras += [precision] if precision != "fp32" else []
+    return (colour, MAP_MARKERS.get(ratio, "d"),
+            f"{label} ({', '.join(extras)})" if extras else label)
 
 
 def _save(fig, path: Path) -> None:

@@ -36,7 +36,7 @@ from cosim.core.config import Scenario, to_dict
 from cosim.core.errors import PacketError
 from cosim.core.files import writable_directory, write_text
 from cosim.sim.methods import Fused, Method, build_methods, lidar_sensor, without_own_box
-from cosim.sim.weights import check_fits, load_compensated, load_model
+from cosim.sim.weights import check_fits, load_model, method_models, uses_maps
 from cosim.scene.capture import oldest_s
 from cosim.scene.localisation import localise
 from cosim.scene.perception import FramePerception, Perception
@@ -89,14 +89,14 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     else:
         check_fits(scenario, model.config)
     range_m = scenario.evaluation.range_m
-    compensated = (load_compensated(scenario, model) if "cocmt_compensated" in scenario.run.methods
-                   else None)
+    others = method_models(scenario, model)
     methods = build_methods(scenario.run.methods, model, scenario.channel.codec,
-                            k_max=scenario.model.k_max, range_m=range_m, compensated=compensated,
+                            k_max=scenario.model.k_max, range_m=range_m, **others,
                             sensor=lidar_sensor(scenario.lidar))
     perception = Perception(scenario, model, seed=seed, checkpoint_hash=checkpoint_hash or "none",
                             use_cache=use_cache,
-                            stage1_slots=None if agents == "inline" else {0})
+                            stage1_slots=None if agents == "inline" else {0},
+                            maps=uses_maps(scenario.run.methods))
     channel = build_channel(scenario.channel, seed, scenario.channel_environment, scenario.dt_s)
     thresholds = scenario.evaluation.iou_thresholds
     budgets = scenario.run.ladder_bits(budget)
@@ -104,8 +104,8 @@ def run(scenario: Scenario, *, out: Path, budget_bits: float | None = None,
     # instance per budget, so that each rung's state sees that rung's messages alone
     rungs = {b: methods if not any(_stateful(m) for m in methods) or b == budgets[-1]
              else build_methods(scenario.run.methods, model, scenario.channel.codec,
-                                k_max=scenario.model.k_max, range_m=range_m,
-                                compensated=compensated, sensor=lidar_sensor(scenario.lidar))
+                                k_max=scenario.model.k_max, range_m=range_m, **others,
+                                sensor=lidar_sensor(scenario.lidar))
              for b in budgets}
     variants = [(b, m) for b in budgets for m in rungs[b]]
     ladder = {b: {m.name: APAccumulator(thresholds) for m in methods} for b in budgets}

@@ -2,9 +2,11 @@
 
 ``model.checkpoint`` is the CoCMT every agent runs (stage 1 and fusion);
 ``model.compensated_checkpoint`` is a fusion of its own, fine-tuned on that detector
-with stale messages and pose error, which ``cocmt_compensated`` fuses with. Both get
-the scenario's inference-time switches (masks, thresholds, merging NMS, device), and
-both are refused where the scenario asks more than the model was built for.
+with stale messages and pose error, which ``cocmt_compensated`` fuses with;
+``model.maps_checkpoint`` holds the feature-map baselines' detection layers and
+compressors on that detector. Each gets the scenario's inference-time switches (masks,
+thresholds, merging NMS, device), and each is refused where the scenario asks more
+than the model was built for. :func:`method_models` reads those the run's methods name.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import torch
 from cocmt.checkpoint import CheckpointError, load_checkpoint
 from cocmt.config import ModelConfig
 from cocmt.model import CoCMT, build_model
-from cosim.core.config import Scenario
+from cosim.core.config import Scenario, map_method
 from cosim.core.errors import ConfigError, ModelLoadError
 from cosim.scene.perception import file_hash
 
@@ -45,6 +47,40 @@ def load_compensated(scenario: Scenario, model: CoCMT) -> CoCMT:
         raise ModelLoadError(f"model.compensated_checkpoint: {exc}") from None
     check_fits(scenario, checkpoint.config, path)
     return _switched(scenario, checkpoint.model)
+
+
+def load_maps(scenario: Scenario, model: CoCMT) -> CoCMT:
+    """The feature-map methods' model: ``model`` with the map detection and compressors of
+    ``model.maps_checkpoint``; a ConfigError where a method names a ratio it lacks."""
+    path = _checkpoint_path(scenario, scenario.model.maps_checkpoint)
+    try:
+        checkpoint = load_checkpoint(path, base=model)
+    except CheckpointError as exc:
+        raise ModelLoadError(f"model.maps_checkpoint: {exc}") from None
+    if checkpoint.model.maps is None:
+        raise ModelLoadError(f"model.maps_checkpoint: {path} holds no map fusion")
+    check_fits(scenario, checkpoint.config, path)
+    ratios = checkpoint.model.maps.ratios
+    for i, name in enumerate(scenario.run.methods):
+        parsed = map_method(name)
+        if parsed and parsed[1] is not None and parsed[1] not in ratios:
+            raise ConfigError(f"{name!r}: {path} has no x{parsed[1]} compressor (it has "
+                              f"{', '.join(f'x{r}' for r in ratios) or 'none'})",
+                              source=scenario.source, path=f"run.methods[{i}]")
+    return _switched(scenario, checkpoint.model)
+
+
+def uses_maps(methods: tuple[str, ...]) -> bool:
+    """Whether a run's methods send BEV maps (its perception then keeps them)."""
+    return any(map_method(name) for name in methods)
+
+
+def method_models(scenario: Scenario, model: CoCMT) -> dict[str, CoCMT | None]:
+    """The models besides ``model`` that the run's methods fuse with, as
+    ``build_methods``' keywords: read only where a method names them."""
+    methods = scenario.run.methods
+    return {"compensated": load_compensated(scenario, model) if "cocmt_compensated" in methods else None,
+            "maps": load_maps(scenario, model) if uses_maps(methods) else None}
 
 
 def _checkpoint_path(scenario: Scenario, name: str) -> Path:

@@ -21,8 +21,8 @@ from cosim.wire.format import (BOX_DIM, CHECK, CHECK_BYTES, CHUNK, CHUNK_HEADER_
                                FRAGMENT_CHECK_BYTES, FRAGMENT_HEADER_BYTES,
                                FRAGMENT_OVERHEAD_BYTES, FRAGMENT_TAG, HEADER, HEADER_BYTES, MAGIC,
                                MAX_CODED_CHUNKS, MAX_TIMESTAMP_S, PRECISIONS,
-                               RECORD_OVERHEAD_BYTES, T_BOX, T_BOX_FRAG, T_CHUNK, T_CODED, T_CPM, T_QUERY,
-                               T_QUERY_FRAG, U4, VERSION, BoxPacket, Expected, Packet,
+                               RECORD_OVERHEAD_BYTES, T_BOX, T_BOX_FRAG, T_CHUNK, T_CODED, T_CPM,
+                               T_MAP, T_QUERY, T_QUERY_FRAG, U4, VERSION, BoxPacket, Expected, Packet,
                                Precision, QueryPacket, box_dim, record_kind)
 from cosim.wire.pose import pose_of_compact, pose_of_full
 from cosim.wire.sizes import item_bytes
@@ -299,7 +299,7 @@ def read_coded(data: bytes | bytearray | memoryview) -> CodedChunk:
 
 
 def packet_type(data: bytes | bytearray | memoryview) -> str:
-    """``"chunk"``, ``"coded"``, ``"cpm"`` or ``"record"`` from the first bytes;
+    """``"chunk"``, ``"coded"``, ``"cpm"``, ``"map"`` or ``"record"`` from the first bytes;
     PacketError for anything else."""
     view = as_view(data)
     if len(view) < 2:
@@ -311,4 +311,4 @@ def packet_type(data: bytes | bytearray | memoryview) -> str:
         raise PacketError(f"bad magic 0x{magic:02X}")
     if vt >> 4 != VERSION:
         raise PacketError(f"version {vt >> 4} is not the supported {VERSION}")
-    return {T_CHUNK: "chunk", T_CODED: "coded", T_CPM: "cpm"}.get(vt & 0x0F, "record")
+    return {T_CHUNK: "chunk", T_CODED: "coded", T_CPM: "cpm", T_MAP: "map"}.get(vt & 0x0F, "record")

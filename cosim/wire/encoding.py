@@ -68,11 +68,18 @@ def _blocks(msg: Packet, precision: Precision) -> tuple[int, int, list[np.ndarra
         return T_QUERY, queries.shape[1], [boxes, scores, queries]
     if precision == "fp16":     # the features' bound lies well inside fp16's 65,504
         return T_QUERY, queries.shape[1], [boxes, scores, queries.astype("<f2")]
-    peak = np.abs(queries).max(axis=1) if queries.shape[1] else np.zeros(len(queries), F4)
+    scales, ints = quantised_int8(queries)
+    return T_QUERY, queries.shape[1], [scales, boxes, scores, ints]
+
+
+def quantised_int8(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, D) float32 -> per-row scales (n,) f32 and (n, D) int8, value = int8 x scale: the
+    scale maps the row's largest magnitude to 127 (a row of zeros keeps scale 0)."""
+    peak = np.abs(rows).max(axis=1) if rows.shape[1] else np.zeros(len(rows), F4)
     scales = (peak / 127.0).astype(F4)
     safe = np.where(scales > 0, scales, 1.0).astype(F4)
-    ints = np.clip(np.rint(queries / safe[:, None]), -127, 127).astype("i1")
-    return T_QUERY, queries.shape[1], [scales, boxes, scores, ints]
+    ints = np.clip(np.rint(rows / safe[:, None]), -127, 127).astype("i1")
+    return scales, ints
 
 
 

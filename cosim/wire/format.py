@@ -121,6 +121,9 @@ Perception Message (:mod:`cosim.wire.cpm`), one segment per packet, each read al
      16    L      the CPM, UPER (its own header says which segment of how many it is)
     -8     8 u64  XXH3-64 (seed 0) of every preceding byte
 
+Map fragment (type 8, the feature-map methods): whole BEV cells with their indices,
+each fragment read alone; its layout is in :mod:`cosim.wire.maps`.
+
 What the compact fragment rounds, and why it may
 ------------------------------------------------
 Position to the millimetre (error <= 0.5 mm per axis; float32 itself steps by 1 mm at
@@ -329,10 +332,12 @@ class BoxPacket:
 
 Packet = Union[QueryPacket, BoxPacket]
 
-# record types: 1 to 5 travel in a full record's, chunk's or CPM segment's header;
-# compact fragments carry theirs in the tag, and 6, 7 name them in a decoded Header only
+# record types: 1 to 5 and 8 travel in a full record's, chunk's, CPM segment's or map
+# fragment's header; compact fragments carry theirs in the tag, and 6, 7 name them in a
+# decoded Header only
 T_QUERY, T_BOX, T_CHUNK, T_CODED, T_CPM = 1, 2, 3, 4, 5
 T_QUERY_FRAG, T_BOX_FRAG = 6, 7
+T_MAP = 8
 PRECISIONS: tuple[Precision, ...] = ("fp32", "fp16", "int8")
 HEADER = struct.Struct("<BBBBIIIHHHHd")    # a full record up to and including timestamp_s (32 B)
 FRAG = struct.Struct("<BHBHII")             # a fragment up to and including k | first | n (14 B)

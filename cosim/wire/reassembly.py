@@ -4,7 +4,8 @@ The byte layouts live in :mod:`cosim.wire.format`; this module only keeps what
 arrived of each message and, in ``finish``, hands over what the ego can fuse: every
 compact fragment that passed its checks (``per_fragment``), or a whole message when
 every chunk came (``whole_message``; when coded, when any ``data`` of its chunks came,
-rebuilt by :mod:`cosim.wire.erasure`), or an unfragmented record (``message``).
+rebuilt by :mod:`cosim.wire.erasure`), or an unfragmented record (``message``), the
+segments of a CPM (``cpm``), or the cells of a map's fragments (``map``).
 
 Memory is bounded by the limits, never by a length field in the input: no packet
 longer than the MTU is kept, and every packet held is charged its length plus
@@ -25,6 +26,7 @@ from cosim.wire.decoding import (CodedChunk, Header, as_view, body_arrays, body_
 from cosim.wire.cpm import CpmRecord, read_cpm_packet
 from cosim.wire.erasure import recover
 from cosim.wire.format import DEFAULT_MTU_BYTES, BoxPacket, Expected, Packet
+from cosim.wire.maps import MapFragment, joined, read_map_packet
 
 # What the objects that keep one packet cost beyond its bytes (its header tuple, the
 # context bytes, a memoryview, a dict slot): measured near 450 B in CPython 3.11, so
@@ -54,7 +56,7 @@ class Received:
 
     sender: int
     message_id: int
-    layout: Literal["per_fragment", "whole_message", "message", "cpm"]
+    layout: Literal["per_fragment", "whole_message", "message", "cpm", "map"]
     packet: Packet | None
     indices: np.ndarray
     k: int | None
@@ -101,6 +103,16 @@ class _Segments:
         self.duplicates = 0
 
 
+class _Cells:
+    """What came of one map: its fragments, and which of the sender's cells they hold."""
+
+    def __init__(self, first: MapFragment):
+        self.context = first.context
+        self.held = bytearray(first.side * first.side)
+        self.parts: list[tuple[MapFragment, bytes]] = []
+        self.duplicates = 0
+
+
 _NO_ITEMS = np.zeros(0, dtype=np.int64)
 
 
@@ -142,6 +154,9 @@ class Reassembler:
         elif kind == "cpm":
             data = bytes(view)                               # kept: its own copy
             self._add_cpm(read_cpm_packet(data), data, sender)
+        elif kind == "map":
+            data = bytes(view)
+            self._add_map(read_map_packet(data, self.expect), data, sender)
         else:
             view = as_view(bytes(view)) if not isinstance(data, bytes) else view  # own it
             self._add_record(read_header(view, max_items=self.max_items,
@@ -228,6 +243,30 @@ class Reassembler:
         state.parts[number] = (record, data)
         self._open[key] = state
 
+    def _add_map(self, fragment: MapFragment, data: bytes, sender: int) -> None:
+        key = (sender, fragment.message_id)
+        self._slot(key)
+        known = self._open.get(key)
+        state = _Cells(fragment) if known is None else known
+        if not isinstance(state, _Cells) or state.context != fragment.context:
+            raise PacketError(f"map fragment contradicts message {fragment.message_id} of "
+                              f"sender {sender}")
+        cells = fragment.indices
+        if any(state.held[i] for i in cells.tolist()):
+            if any(data == held for _, held in state.parts):
+                state.duplicates += 1
+                return
+            raise PacketError(f"map fragment's cells overlap cells of message "
+                              f"{fragment.message_id} already held")
+        if len(state.parts) >= self.max_fragments:
+            raise PacketError(f"message {fragment.message_id} has more than {self.max_fragments} "
+                              f"fragments")
+        self._charge(len(data) + (len(state.held) if known is None else 0))
+        for i in cells.tolist():
+            state.held[i] = 1
+        state.parts.append((fragment, data))
+        self._open[key] = state
+
     def _add_record(self, header: Header, view: memoryview, sender: int) -> None:
         key = (sender, header.message_id)
         self._slot(key)
@@ -280,6 +319,10 @@ class Reassembler:
             return self._whole(sender, mid, state)
         if isinstance(state, _Segments):
             return _segments(sender, mid, state)
+        if isinstance(state, _Cells):
+            packet = joined([f for f, _ in state.parts])
+            return Received(sender, mid, "map", packet, packet.indices, packet.sent,
+                            len(state.parts), None, state.duplicates)
         return self._pieces(sender, mid, state)
 
     def _whole(self, sender: int, mid: int, state: _Chunks) -> Received:

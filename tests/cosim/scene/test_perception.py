@@ -109,3 +109,35 @@ def test_a_damaged_entry_is_recomputed_with_one_warning(damage, fresh, scenario,
     third = _perception(scenario, model)     # the recomputed entry replaced the bad one
     assert all(_same(a, b) for a, b in zip(third.frames(FRAMES), frames))
     assert third.cache_hits == FRAMES and not caplog.records
+
+
+def test_maps_sit_beside_the_entries_and_come_back_as_computed(fresh, scenario, model, tmp_path,
+                                                               monkeypatch):
+    frames, directory = fresh
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("COSIM_CACHE", str(cache))
+    shutil.copytree(directory, cache / "perception" / directory.name)
+    entries = {p.name: p.read_bytes() for p in (cache / "perception" / directory.name).glob("*.arrays")}
+    with_maps = Perception(scenario, model, seed=0, checkpoint_hash="tiny", maps=True)
+    computed = list(with_maps.frames(FRAMES))
+    assert with_maps.cache_hits == 0            # no maps yet: the frames are computed again
+    assert all(_same(a, b) for a, b in zip(computed, frames))
+    side = model.config.token_grid_size
+    for f in computed:
+        assert f.ego_points.shape[1] == 4 and len(f.ego_points) == f.agents[0].points
+        for a in f.agents:
+            assert a.bev.shape == (model.config.width, side, side) and a.heat.shape == (side, side)
+    # the entries themselves are what they were; the maps lie beside them
+    assert {p.name: p.read_bytes() for p in (cache / "perception" / directory.name).glob(
+        "[0-9][0-9][0-9][0-9][0-9][0-9].arrays")} == entries
+    again = Perception(scenario, model, seed=0, checkpoint_hash="tiny", maps=True)
+    loaded = list(again.frames(FRAMES))
+    assert again.cache_hits == FRAMES
+    for a, b in zip(loaded, computed):
+        assert np.array_equal(a.ego_points, b.ego_points)
+        assert all(np.array_equal(x.bev, y.bev) and np.array_equal(x.heat, y.heat)
+                   for x, y in zip(a.agents, b.agents))
+    # a run without maps reads the same entries and carries none
+    plain = Perception(scenario, model, seed=0, checkpoint_hash="tiny")
+    assert all(f.ego_points is None and f.agents[0].bev is None for f in plain.frames(FRAMES))
+    assert plain.cache_hits == FRAMES
