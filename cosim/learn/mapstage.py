@@ -1,7 +1,7 @@
 """Stage 3 of ``cosim train``: the feature-map baselines (:mod:`cocmt.mapfusion`).
 
-The detector stays frozen: its BEV stage makes every agent's map and its centre head
-rates the cells, as a sender's does in a run. Two parts train, one per run:
+The detector stays frozen: its BEV stage makes every agent's map (turned to the ego's
+heading) and its centre head rates the cells, as a sender's does in a run. Two parts train, one per run:
 
 * ``detection``: the detection layers on fused maps (warped, AttFuse), against the
   union of every agent's objects in the ego frame, with the losses of stage 1 (set
@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from cocmt.boxes import relative_pose
 from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, dense_box_loss, heatmap_loss
-from cocmt.mapfusion import confident_cells
+from cocmt.mapfusion import confident_cells, map_transform, turned_to
 from cocmt.model import CoCMT
 from cocmt.pillars import collate_points
 from cocmt.postprocess import drop_own_box
@@ -35,30 +34,31 @@ DAMAGED_SHARE = 0.2         # of the maps: each cell lost with a probability in 
 
 @dataclass(frozen=True)
 class MapSample:
-    maps: torch.Tensor          # (L, C, S, S) every agent's BEV map, own frame
+    maps: torch.Tensor          # (L, C, S, S) every agent's BEV map, turned to the ego's heading
     heat: torch.Tensor          # (L, S, S) each agent's centre logits
-    transforms: torch.Tensor    # (L, 4, 4) agent -> ego
+    transforms: torch.Tensor    # (L, 4, 4) agent's map frame -> the ego's
     ego_points: torch.Tensor    # (P, 4) the ego's own cloud
     targets: torch.Tensor       # (G, 7) ego frame
     own_box: np.ndarray         # (7,)
 
 
 @torch.no_grad()
-def agent_maps(model: CoCMT, clouds: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+def agent_maps(model: CoCMT, clouds: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """Every cloud's BEV map (A, C, S, S) and centre logits (A, S, S): what its agent
     computes before its decoder, batched over the frame's agents."""
-    points, batch_index, batch_size = collate_points([torch.from_numpy(c) for c in clouds])
+    points, batch_index, batch_size = collate_points(clouds)
     tokens = model.detector.bev_tokens(points, batch_index, batch_size)
     heat, _ = model.detector.centre(tokens.flatten(2).transpose(1, 2))
     return tokens, heat
 
 
 def map_sample(model: CoCMT, sample: FrameSample) -> MapSample:
-    maps, heat = agent_maps(model, sample.clouds)
     ego = sample.poses[0]
-    transforms = torch.from_numpy(np.stack([relative_pose(p, ego) for p in sample.poses])).float()
-    return MapSample(maps, heat, transforms, torch.from_numpy(sample.clouds[0]),
-                     torch.from_numpy(sample.targets).float(), sample.own_box)
+    clouds = [turned_to(torch.from_numpy(c), p, ego) for c, p in zip(sample.clouds, sample.poses)]
+    maps, heat = agent_maps(model, clouds)
+    transforms = torch.from_numpy(np.stack([map_transform(p, ego) for p in sample.poses])).float()
+    return MapSample(maps, heat, transforms, clouds[0], torch.from_numpy(sample.targets).float(),
+                     sample.own_box)
 
 
 def held_cells(sample: MapSample, rng: np.random.Generator | None) -> torch.Tensor:
@@ -141,6 +141,6 @@ def validate_maps(model: CoCMT, store: FrameStore, frames: int) -> dict[float, f
             maps = torch.cat([s.maps[:1], compressor.decode(compressor.encode(s.maps[1:]))])
             s = MapSample(maps, s.heat, s.transforms, s.ego_points, s.targets, s.own_box)
         out = model.maps(*batch_inputs([s], [held_cells(s, None)]))
-        boxes, scores = model.single_boxes(out, 0)    # ego frame: the fused map's
+        boxes, scores = model.single_boxes(out, 0)    # the ego's frame: the fused map's
         acc.add(*drop_own_box(boxes, scores, sample.own_box), sample.targets)
     return acc.ap()

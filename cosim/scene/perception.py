@@ -31,7 +31,9 @@ import numpy as np
 import torch
 import xxhash
 
+from cocmt.mapfusion import turned_to
 from cocmt.model import CoCMT
+from cocmt.pillars import collate_points
 from cosim.core.config import Scenario, to_dict
 from cosim.core.arrayfile import read_arrays, write_arrays
 from cosim.scene.capture import capture_offsets
@@ -75,7 +77,8 @@ class AgentPerception:
     # When its LiDAR captured (sim time, s): None at the frame's time. ``pose`` is its
     # pose then (cosim.scene.capture).
     capture_s: float | None = None
-    # With maps (the feature-map methods): its BEV map (D, S, S) and centre logits (S, S).
+    # With maps (the feature-map methods): the BEV map (D, S, S) and centre logits (S, S)
+    # it sends, made from its cloud turned to the ego's heading (the ego's: its own).
     bev: np.ndarray | None = None
     heat: np.ndarray | None = None
 
@@ -226,6 +229,8 @@ class Perception:
         slots = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
         det = model.detect([torch.from_numpy(views[i].points) for i in slots])  # one batched forward
         det = dataclasses.replace(det, **{k: v.cpu() for k, v in vars(det).items() if torch.is_tensor(v)})
+        if self.maps:
+            bev, heat = self._maps(views, slots, det)
         agents = []
         for i, view in enumerate(views):
             if i not in slots:
@@ -236,7 +241,7 @@ class Perception:
             boxes, scores = model.single_boxes(det, row)
             maps = {}
             if self.maps:
-                maps = dict(bev=det.tokens[row].numpy(), heat=det.heatmap[row].numpy())
+                maps = dict(bev=bev[row].numpy(), heat=heat[row].numpy())
             agents.append(AgentPerception(
                 vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
                 queries=det.queries[row, order].numpy(), centres=det.centres[row, order].numpy(),
@@ -244,6 +249,23 @@ class Perception:
                 boxes=boxes, box_scores=scores,
                 points=len(view.points), **maps))
         return agents
+
+    def _maps(self, views, slots: list[int], det) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each computed agent's BEV map and centre logits as the feature-map methods send
+        them (:mod:`cocmt.mapfusion`): the ego's are its stage 1's; a CAV's are made from
+        its cloud turned to the ego's heading, one more BEV pass for the CAVs together."""
+        bev, heat = det.tokens.clone(), det.heatmap.clone()
+        cavs = [row for row, i in enumerate(slots) if i != 0]
+        if cavs:
+            detector = self.model.detector
+            clouds = [turned_to(torch.from_numpy(views[slots[row]].points), views[slots[row]].pose,
+                                views[0].pose) for row in cavs]
+            points, batch_index, count = collate_points(clouds)
+            device = detector.token_xy.device
+            tokens = detector.bev_tokens(points.to(device), batch_index.to(device), count)
+            logits, _ = detector.centre(tokens.flatten(2).transpose(1, 2))
+            bev[cavs], heat[cavs] = tokens.cpu(), logits.cpu()
+        return bev, heat
 
     # ------------------------------------------------------------ cache files
 

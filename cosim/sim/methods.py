@@ -24,10 +24,11 @@ Every method sees the same frames and the same channel realisation.
   of its own beside the queries): for the detections its queries leave out, or for
   all of them; they fill what the fusion lacks.
 * ``attfuse`` (and ``_fp16``, ``_int8``, ``_xR`` compressed): each CAV's whole BEV map
-  (stage 1's tokens, D x 32 x 32) as map fragments (:mod:`cosim.wire.maps`), cells in
-  the order its centre heatmap rates them, so a deadline cuts the least likely first;
-  the ego warps every map into its frame and fuses them by OPV2V's attentive fusion
-  (:mod:`cocmt.mapfusion`, weights ``model.maps_checkpoint``). The message does not
+  (stage 1's BEV tokens, D x 32 x 32, of its cloud turned to the ego's heading) as map
+  fragments (:mod:`cosim.wire.maps`), cells in the order its centre heatmap rates them,
+  so a deadline cuts the least likely first; the ego warps every map into its frame
+  and fuses them by OPV2V's attentive fusion (:mod:`cocmt.mapfusion`, weights
+  ``model.maps_checkpoint``). The message does not
   follow the budget: a map is what it is. ``where2comm`` (same suffixes): only the
   cells its sender rates likeliest, as many as the budget holds, the others absent at
   the ego. A lost fragment is missing cells, never a lost map.
@@ -46,6 +47,7 @@ import torch
 from cocmt.boxes import relative_pose, transform_boxes
 from cocmt.heads import boxes_to_codes, codes_to_boxes
 from cocmt.late import AgentDetections, fill_gaps, late_fusion
+from cocmt.mapfusion import map_transform
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT
 from cocmt.postprocess import drop_own_box
@@ -335,7 +337,7 @@ class MapFusionMethod:
                 mask[torch.from_numpy(p.indices)] = True
                 maps.append(m)
                 held.append(mask.view(side, side))
-                transforms.append(relative_pose(p.pose, ego.pose_as_reported))
+                transforms.append(map_transform(p.pose, ego.pose_as_reported))
                 items += p.k
         points = torch.from_numpy(frame.ego_points).to(device)
         out = self.model.maps(torch.stack(maps)[None], torch.stack(held)[None].to(device),

@@ -49,6 +49,22 @@ def _style(name: str) -> tuple[str, str, str]:
             f"{label} ({', '.join(extras)})" if extras else label)
 
 
+def budget_free(name: str) -> bool:
+    """A method whose message ignores the budget (AttFuse sends its whole map): drawn on a
+    bandwidth axis once, at the bits it sent, not along the budgets."""
+    parsed = map_method(name)
+    return parsed is not None and parsed[0] == "attfuse"
+
+
+def _on_bandwidth(method: str, rows: pd.DataFrame, x: str) -> pd.DataFrame:
+    """``rows`` of one method as a bandwidth axis shows them: a budget-free method's top
+    budget alone, placed at the Mb it sent (``x`` = budget_bits)."""
+    if x != "budget_bits" or not budget_free(method) or "mb_sent_per_message" not in rows:
+        return rows
+    top = rows[rows.budget_bits == rows.budget_bits.max()]
+    return top.assign(budget_bits=top.mb_sent_per_message * 1e6)
+
+
 def _save(fig, path: Path) -> None:
     with replacing(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
@@ -102,7 +118,8 @@ def ap_vs_bandwidth(points: pd.DataFrame, path: Path, *, title: str) -> None:
 
 
 def ap_vs_bandwidth_figure(points: pd.DataFrame, *, title: str) -> Figure:
-    """AP@0.5 and AP@0.7 of each method against the budget per CAV message."""
+    """AP@0.5 and AP@0.7 of each method against the budget per CAV message (a method that
+    ignores the budget at the Mb it sent)."""
     return _ap_against(points, "budget_bits", "budget per CAV message [Mb] (log)", title)
 
 
@@ -125,7 +142,7 @@ def _ap_against(points: pd.DataFrame, x_key: str, x_label: str, title: str, *,
     for ax, key in zip(axes, ("ap50", "ap70")):
         for method, rows in points.groupby("method", sort=False):
             colour, marker, label = _style(method)
-            rows = rows.sort_values([x_key, "budget_bits"])
+            rows = _on_bandwidth(method, rows, x_key).sort_values([x_key, "budget_bits"])
             x = rows[x_key].to_numpy() / scale
             x = np.maximum(x, 1e-4) if log else x
             ax.plot(x, rows[key], marker=marker, color=colour, label=label, lw=1.5, ms=6)
@@ -133,7 +150,7 @@ def _ap_against(points: pd.DataFrame, x_key: str, x_label: str, title: str, *,
             ax.set_xscale("log")
             ax.xaxis.set_minor_formatter(NullFormatter())    # the labels would overlap
             if x_key == "budget_bits":                        # label the rungs themselves
-                rungs = np.unique(points[x_key].to_numpy() / scale)
+                rungs = np.unique(points[~points.method.map(budget_free)][x_key].to_numpy() / scale)
                 ax.set_xticks(rungs, [f"{r:.3g}" for r in rungs])
         else:
             ax.set_xlim(0, 1)
@@ -245,7 +262,7 @@ def _families(ax, points: pd.DataFrame, *, x: str, shade: str, key: str, x_scale
     for method, rows in points.groupby("method", sort=False):
         colour, marker, name = _style(method)
         for j, value in enumerate(values):
-            r = rows[rows[shade] == value].sort_values(x)
+            r = _on_bandwidth(method, rows[rows[shade] == value], x).sort_values(x)
             ax.plot(r[x] / x_scale, r[key], color=colour, marker=marker,
                     alpha=lo + (hi - lo) * j / max(1, len(values) - 1), label=label(name, value))
 

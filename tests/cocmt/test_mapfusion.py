@@ -102,3 +102,24 @@ def test_one_agent_alone_is_its_own_map_through_the_same_layers():
     code = model.maps.compressor(4).encode(own.tokens)
     assert code.shape == (1, cfg.width // 4, side, side)
     assert model.maps.compressor(4).decode(code).shape == own.tokens.shape
+
+
+def test_a_cavs_cloud_turned_to_the_egos_heading_and_shifted_lands_where_the_poses_put_it():
+    from cocmt.boxes import relative_pose
+    from cocmt.mapfusion import map_transform, turned_to
+
+    def pose(x, y, yaw):
+        p = np.eye(4)
+        p[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        p[:2, 3] = x, y
+        return p
+
+    ego, cav = pose(100.0, 50.0, 0.3), pose(104.0, 47.0, 1.9)
+    points = torch.tensor([[5.0, 2.0, -1.0, 0.5], [-3.0, 7.0, 0.2, 0.1]])
+    turned = turned_to(points, cav, ego)
+    moved = turned.numpy()[:, :2] + map_transform(cav, ego)[:2, 3]
+    exact = (relative_pose(cav, ego) @ np.c_[points[:, :3].numpy(), np.ones(2)].T).T[:, :2]
+    np.testing.assert_allclose(moved, exact, atol=1e-5)
+    torch.testing.assert_close(turned[:, 2:], points[:, 2:])       # height and intensity kept
+    assert turned_to(points, ego, ego) is points
+

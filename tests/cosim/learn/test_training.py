@@ -23,8 +23,8 @@ def data(tmp_path_factory):
 
 def _cfg(**kw):
     base = dict(stage=1, steps=4, batch=2, warmup_steps=1, val_every=0, model=TINY, seed=3)
-    if kw.get("stage") == 2:
-        base["model"] = {}  # stage 2 takes its sizes from --init; settings here add weights
+    if kw.get("stage") in (2, 3):
+        base["model"] = {}  # stages 2, 3 take their sizes from --init; settings here add weights
     base.update(kw)
     return TrainConfig(**base)
 
@@ -399,3 +399,28 @@ def test_stage2_with_an_age_input_extends_a_model_that_starts_unchanged(data, tm
     tuned = train(_cfg(stage=2, steps=2, model={"mln_time": True}, cohead_init="random"),
                   [data], tmp_path / "t", init=stage2)
     assert np.abs(load_checkpoint(tuned).model.fusion.mln.time.weight.detach().numpy()).sum() > 0
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_stage3_trains_the_map_layers_then_the_compressors_and_nothing_else(data, tmp_path):
+    stage1 = train(_cfg(), [data], tmp_path / "s1")
+    maps = train(_cfg(stage=3, steps=2, model={"map_fusion": True}), [data], tmp_path / "m",
+                 init=stage1)
+    base, tuned = load_checkpoint(stage1).model.state_dict(), load_checkpoint(maps).model
+    new = tuned.state_dict()
+    assert all(torch.equal(base[k], new[k]) for k in base)        # detector and fusion frozen
+    moved = [k for k in new if k.startswith("maps.detection.")
+             and not torch.equal(new[k], base[k.replace("maps.detection.", "detector.")])]
+    assert moved                                                   # started as the detector's
+    packed = train(_cfg(stage=3, steps=3, lr=1e-2, map_part="compressors",
+                        model={"map_ratios": [4, 16]}), [data], tmp_path / "c", init=maps)
+    after = load_checkpoint(packed).model
+    assert after.maps.ratios == (4, 16)
+    kept = after.state_dict()
+    # the map layers are the ones stage 3 tuned (not the detector's again); only the
+    # compressors trained
+    assert all(torch.equal(new[k], kept[k]) for k in new)
+    log = pd.read_csv(tmp_path / "c" / "log.csv")
+    assert log.mse_x4.iloc[-1] < log.mse_x4.iloc[0] and log.mse_x16.iloc[-1] < log.mse_x16.iloc[0]
+    with pytest.raises(Exception, match="map_fusion"):
+        train(_cfg(stage=3, steps=1), [data], tmp_path / "x", init=stage1)

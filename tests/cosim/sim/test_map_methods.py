@@ -10,11 +10,12 @@ import torch
 
 from cocmt.checkpoint import save_checkpoint
 from cocmt.config import ModelConfig
+from cocmt.mapfusion import map_transform
 from cocmt.model import build_model
 from cosim import wire
 from cosim.core.config import CodecConfig, is_method, load_scenario, map_method
 from cosim.scene.perception import AgentPerception, FramePerception
-from cosim.scene.world import pose_matrix, relative_pose
+from cosim.scene.world import pose_matrix
 from cosim.sim.methods import build_methods
 from cosim.sim.runner import run
 from cosim.wire.maps import map_bits
@@ -103,7 +104,7 @@ def test_the_ego_fuses_the_cells_that_arrived_and_a_lost_map_is_no_fusion(maps_m
         out = maps_model.maps(torch.stack([torch.from_numpy(ego.bev), cav_map])[None],
                               torch.stack([torch.ones(side, side, dtype=torch.bool),
                                            held.view(side, side)])[None],
-                              torch.from_numpy(np.stack([np.eye(4), relative_pose(received.packet.pose, ego.pose)])
+                              torch.from_numpy(np.stack([np.eye(4), map_transform(received.packet.pose, ego.pose)])
                                                ).float()[None],
                               torch.from_numpy(frame.ego_points),
                               torch.zeros(len(frame.ego_points), dtype=torch.long))

@@ -152,6 +152,22 @@ def test_ap_vs_bandwidth_joins_a_methods_points_in_order_of_budget():
     np.testing.assert_array_equal(curves(ax70)[LABELS["cocmt"]][1], [0.25, 0.3, 0.35])
 
 
+def test_a_whole_map_is_drawn_once_at_the_bits_it_sent_and_where2comm_along_the_budgets():
+    from cosim.sim.plots import ap_vs_bandwidth_figure
+
+    points = pd.DataFrame(
+        [{"method": "attfuse_x16", "budget_bits": mb * 1e6, "ap50": 0.8, "ap70": 0.6,
+          "mb_sent_per_message": 0.56} for mb in (0.1, 0.2)]
+        + [{"method": "where2comm", "budget_bits": mb * 1e6, "ap50": a, "ap70": a / 2,
+            "mb_sent_per_message": mb * 0.9} for mb, a in ((0.1, 0.5), (0.2, 0.6))])
+    (ax50, _) = ap_vs_bandwidth_figure(points, title="t").get_axes()
+    drawn = curves(ax50)
+    x, y = drawn["AttFuse (x16)"]
+    np.testing.assert_allclose(x, [0.56])
+    np.testing.assert_array_equal(y, [0.8])
+    np.testing.assert_allclose(drawn["Where2comm"][0], [0.1, 0.2])
+
+
 def test_pdr_vs_distance_draws_the_share_not_dropped_and_in_time_per_condition():
     fig = run_figures(run_result(None), SCENARIO)["pdr_vs_distance.png"]
     (ax,) = fig.get_axes()
