@@ -12,7 +12,8 @@ bandwidth CoCMT saves against the feature-map method whose AP@0.7 lies nearest.
 a collision-free 27 Mbps schedule, a 10 s deadline. ``--channel main`` runs the main
 job's channel as the scenario sets it (6 Mbps EDCA shared by every CAV in range,
 physical loss, 100 ms deadline, fair-share sizing) and adds the share of each map's
-cells that arrived in time.
+cells that arrived in time (``delivered_share``: items held over items sent, per
+message), the shares of fragments late and lost, and the channel busy ratio.
 
     .venv/bin/python benchmarks/bench_maps.py [--frames 60] [--seeds 200-204] [--channel ideal]
 """
@@ -59,9 +60,13 @@ def row(name: str, budget: float, acc: APAccumulator, links: pd.DataFrame) -> di
     mine = links[(links.method == name) & (links.budget_bits.round() == budget)]
     messages = mine[mine.fragments > 0]
     delivered = (messages.items_held / messages["items"]).mean() if len(messages) else float("nan")
+    fragments = messages.fragments.sum()
     return {"method": name, "budget_mb": budget / 1e6, "ap50": ap[0.5], "ap70": ap[0.7],
             "mb_per_message": messages.bits_sent.mean() / 1e6 if len(messages) else 0.0,
-            "delivered_share": delivered}
+            "delivered_share": delivered,
+            "late_share": messages.late.sum() / fragments if fragments else float("nan"),
+            "lost_share": messages.lost.sum() / fragments if fragments else float("nan"),
+            "cbr": mine.cbr.mean() if len(mine) else float("nan")}
 
 
 def main() -> None:

@@ -9,13 +9,14 @@ agent's BEV tokens (D channels on the 32 x 32 grid of stage 1, 3.2 m cells). Per
   frame before the backbone (``proj_first``). On 3.2 m cells a car is one or two cells,
   so its heading and its offset from the cell centre live in the channels: a map made
   in the sender's own frame and turned at the ego keeps saying them in the sender's
-  frame. Measured on validation seed 100 (20 frames): stage 1's layers on a CAV's
-  sensor-frame map warped into the ego frame placed boxes 0.5 m from their cars where
-  the two frames share a heading and 2.0-3.3 m where they differ by 90-180 deg (AP@0.3
-  0.01, against 0.61 for the same CAV's boxes moved by the pose). Maps turned to the
-  world's axes instead (the same for every receiver) cost the ego's own map: its AP@0.3
-  alone fell from 0.586 to 0.431 (the detector never saw its scenes turned beyond
-  +-45 deg). The ego's own map is its stage-1 map;
+  frame. Measured on validation seed 100 (``benchmarks/bench_map_frames.py``, 20
+  frames): stage 1's layers on a CAV's sensor-frame map warped into the ego frame placed
+  boxes a median 0.75 m from their cars where the two frames share a heading and
+  2.2-2.9 m where they differ by 90-180 deg (AP@0.3 0.010, against 0.657 for the same
+  CAV's boxes moved by the pose). Maps turned to the world's axes instead (the same for
+  every receiver) cost the ego's own map: its AP@0.3 alone fell from 0.586 to 0.431 (the
+  detector never saw its scenes turned beyond +-45 deg). The ego's own map is its
+  stage-1 map;
 * each received map is warped into the ego's grid by the shift between the two sensors
   (an affine resampling, bilinear, as OpenCOOD warps; :func:`map_transform`, then
   :func:`warp_maps`); a cell a map does not hold (outside the sender's grid, or never
