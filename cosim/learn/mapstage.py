@@ -14,6 +14,7 @@ heading) and its centre head rates the cells, as a sender's does in a run. Two p
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,7 +140,7 @@ def validate_maps(model: CoCMT, store: FrameStore, frames: int) -> dict[float, f
         s = map_sample(model, sample)
         if compressor is not None and len(s.maps) > 1:
             maps = torch.cat([s.maps[:1], compressor.decode(compressor.encode(s.maps[1:]))])
-            s = MapSample(maps, s.heat, s.transforms, s.ego_points, s.targets, s.own_box)
+            s = dataclasses.replace(s, maps=maps)
         out = model.maps(*batch_inputs([s], [held_cells(s, None)]))
         boxes, scores = model.single_boxes(out, 0)    # the ego's frame: the fused map's
         acc.add(*drop_own_box(boxes, scores, sample.own_box), sample.targets)

@@ -57,7 +57,7 @@ from cosim.scene.perception import AgentPerception, FramePerception
 from cosim.sim.compensation import Tracks, compensated
 from cosim.core.config import map_method
 from cosim.wire.cpm import cpm_packets, fit_cpm
-from cosim.wire.maps import MapPacket, fit_cells, map_bits, map_packets
+from cosim.wire.maps import MapPacket, fit_cells, map_packets
 
 
 @dataclass(frozen=True)
@@ -309,9 +309,7 @@ class MapFusionMethod:
         fragments = map_packets(agent_id, frame, time_s, agent.pose_as_reported, cells[order[:n]],
                                 order[:n], side=side, cell_m=2 * self.range_m / side,
                                 precision=self.precision, message_id=message_id, mtu_bytes=mtu)
-        bits = 8 * sum(map(len, fragments))
-        assert bits == map_bits(n, cells.shape[1], self.precision, mtu)
-        return Offered(fragments, bits, n, self.precision)
+        return Offered(fragments, 8 * sum(map(len, fragments)), n, self.precision)
 
     @torch.inference_mode()
     def fuse(self, frame: FramePerception, received: dict[int, list[wire.Received]]) -> Fused:

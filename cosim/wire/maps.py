@@ -39,6 +39,7 @@ passed and refuses one whose cells overlap cells already held.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import struct
@@ -66,7 +67,8 @@ assert MAP_HEADER_BYTES == 36
 class MapPacket:
     """Cells of one sender's BEV map: ``features`` (n, C) float32 at ``indices`` (n,)
     (row-major in the sender's S x S grid of ``cell_m`` cells, centred on its sensor),
-    ``pose`` (4, 4) sender sensor -> world; ``k`` cells were sent in all."""
+    ``pose`` (4, 4) sender sensor -> world; ``k`` is the cells held here, ``sent`` the
+    cells of the whole message."""
 
     agent_id: int
     frame: int
@@ -164,21 +166,12 @@ def map_packets(agent_id: int, frame: int, time_s: float, pose: np.ndarray, feat
 
 @dataclass(frozen=True)
 class MapFragment:
-    """One map fragment as read: its context (what every fragment of its message
-    repeats), its cells' indices and features."""
+    """One map fragment as read: its message id, its context (the header bytes every
+    fragment of its message repeats) and its cells."""
 
     message_id: int
-    agent_id: int
-    frame: int
-    timestamp_s: float
-    pose: np.ndarray
-    side: int
-    cell_m: float
-    precision: Precision
-    sent: int
-    indices: np.ndarray
-    features: np.ndarray
     context: bytes
+    cells: MapPacket
 
 
 def read_map_packet(data: bytes, expect: Expected | None = None) -> MapFragment:
@@ -226,13 +219,12 @@ def read_map_packet(data: bytes, expect: Expected | None = None) -> MapFragment:
     if indices.max() >= side * side or len(np.unique(indices)) != n:
         raise PacketError("cell indices must be distinct and on the grid")
     context = bytes(view[2:34])         # precision .. k: what every fragment of a message repeats
-    return MapFragment(mid, agent, frame, timestamp_s, pose_of_compact(compact), side,
-                       cell_mm / 1000.0, name, sent, indices, features, context)
+    return MapFragment(mid, context, MapPacket(agent, frame, timestamp_s, pose_of_compact(compact),
+                                               side, cell_mm / 1000.0, indices, features, name, sent))
 
 
 def joined(fragments: list[MapFragment]) -> MapPacket:
     """The cells of one message's arrived fragments, as one packet (context from the first)."""
-    first = fragments[0]
-    return MapPacket(first.agent_id, first.frame, first.timestamp_s, first.pose, first.side,
-                     first.cell_m, np.concatenate([f.indices for f in fragments]),
-                     np.concatenate([f.features for f in fragments]), first.precision, first.sent)
+    first = fragments[0].cells
+    return dataclasses.replace(first, indices=np.concatenate([f.cells.indices for f in fragments]),
+                               features=np.concatenate([f.cells.features for f in fragments]))

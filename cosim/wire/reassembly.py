@@ -108,7 +108,7 @@ class _Cells:
 
     def __init__(self, first: MapFragment):
         self.context = first.context
-        self.held = bytearray(first.side * first.side)
+        self.held = bytearray(first.cells.side ** 2)
         self.parts: list[tuple[MapFragment, bytes]] = []
         self.duplicates = 0
 
@@ -251,7 +251,7 @@ class Reassembler:
         if not isinstance(state, _Cells) or state.context != fragment.context:
             raise PacketError(f"map fragment contradicts message {fragment.message_id} of "
                               f"sender {sender}")
-        cells = fragment.indices
+        cells = fragment.cells.indices
         if any(state.held[i] for i in cells.tolist()):
             if any(data == held for _, held in state.parts):
                 state.duplicates += 1

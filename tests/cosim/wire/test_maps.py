@@ -69,9 +69,9 @@ def test_each_fragment_decodes_alone():
     features = a_map(64, seed=3)
     order = np.random.default_rng(4).permutation(SIDE * SIDE)[:40]
     for p in packets(features[order], order):
-        fragment = read_map_packet(p)
-        np.testing.assert_array_equal(features[fragment.indices], fragment.features)
-        assert fragment.agent_id == 3 and fragment.frame == 41 and fragment.sent == 40
+        cells = read_map_packet(p).cells
+        np.testing.assert_array_equal(features[cells.indices], cells.features)
+        assert cells.agent_id == 3 and cells.frame == 41 and cells.sent == 40
 
 
 def test_the_budget_is_never_exceeded_and_one_cell_more_would():
@@ -114,7 +114,7 @@ def test_damaged_or_contradicting_fragments_are_refused():
         r.add(other[0], sender=3)
     r.add(good[0], sender=3)                      # the same fragment again: a duplicate
     (got,) = r.finish()
-    assert got.duplicates == 1 and len(got.indices) == len(read_map_packet(good[0]).indices)
+    assert got.duplicates == 1 and len(got.indices) == len(read_map_packet(good[0]).cells.indices)
 
 
 def _reassembled(sent):
