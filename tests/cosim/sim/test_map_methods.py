@@ -168,3 +168,21 @@ def test_maps_cross_the_channel_as_cells_and_agent_processes_agree(model, cache,
     pd.testing.assert_frame_equal(inline.links[columns], spawned.links[columns])
     pd.testing.assert_frame_equal(inline.frames[["frame", "method", "budget_bits", "tp50"]],
                                   spawned.frames[["frame", "method", "budget_bits", "tp50"]])
+
+
+def test_the_shipped_map_weights_load_on_the_shipped_detector_and_name_a_missing_ratio():
+    from cosim.core.errors import ConfigError, ModelLoadError
+    from cosim.sim.weights import load_maps, load_model
+
+    scenario = load_scenario(SCENARIO, {"run.methods": ["attfuse", "where2comm_x64_int8"]})
+    model, _ = load_model(scenario)
+    maps = load_maps(scenario, model)
+    assert maps.maps.ratios == (4, 16, 64)
+    shared = maps.state_dict()
+    assert all(torch.equal(v, shared[k]) for k, v in model.detector.state_dict(prefix="detector.").items())
+    wrong = load_scenario(SCENARIO, {"run.methods": ["late", "attfuse_x8"]})
+    with pytest.raises(ConfigError, match=r"run.methods\[1\].*no x8 compressor"):
+        load_maps(wrong, model)
+    other = build_model(model.config, 1)               # another detector: refused
+    with pytest.raises(ModelLoadError, match="another detector"):
+        load_maps(scenario, other)
