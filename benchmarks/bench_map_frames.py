@@ -35,11 +35,11 @@ from common import ROOT
 from cocmt.boxes import relative_pose, transform_boxes
 from cocmt.checkpoint import load_checkpoint
 from cocmt.evaluate import APAccumulator
-from cocmt.mapfusion import turn, turned_to, warp_maps, yaw_of
+from cocmt.mapfusion import bev_maps, turn, turned_to, warp_maps, yaw_of
 from cocmt.model import build_model
 from cocmt.postprocess import drop_own_box
 from cosim.learn.frames import FrameStore, stage2_sample
-from cosim.learn.mapstage import agent_maps, batch_inputs, held_cells, map_sample
+from cosim.learn.mapstage import batch_inputs, held_cells, map_sample
 
 
 def main() -> None:
@@ -78,12 +78,12 @@ def main() -> None:
                 accs[name].add(*drop_own_box(boxes, scores, own), targets)
                 return boxes, scores
 
-            own_maps, _ = agent_maps(model, [ego_cloud])
+            own_maps, _ = bev_maps(model.detector, [ego_cloud])
             scored("ego alone, own frame", model.maps.detection.decode(own_maps, *ego_points))
             yaw = yaw_of(sample.poses[0])
             aligned = ego_cloud.clone()
             aligned[:, :2] = aligned[:, :2] @ torch.as_tensor(turn(yaw)[:2, :2], dtype=torch.float32).T
-            world, _ = agent_maps(model, [aligned])
+            world, _ = bev_maps(model.detector, [aligned])
             scored("ego alone, world axes",
                    model.maps.detection.decode(world, aligned, ego_points[1]), turn(-yaw))
             scored("attfuse, untrained",
@@ -94,11 +94,11 @@ def main() -> None:
             to_ego = relative_pose(sample.poses[1], sample.poses[0])
             det = model.detect([cav_cloud])
             scored("cav boxes moved", det, to_ego)
-            cav_map, _ = agent_maps(model, [cav_cloud])
+            cav_map, _ = bev_maps(model.detector, [cav_cloud])
             warped, _ = warp_maps(cav_map, everything, torch.from_numpy(to_ego).float()[None], range_m)
             boxes, scores = scored("cav map, own frame, warped",
                                    model.maps.detection.decode(warped, *no_points))
-            turned_map, _ = agent_maps(model, [turned_to(cav_cloud, sample.poses[1], sample.poses[0])])
+            turned_map, _ = bev_maps(model.detector, [turned_to(cav_cloud, sample.poses[1], sample.poses[0])])
             shift = s.transforms[1:2]
             warped, _ = warp_maps(turned_map, everything, shift, range_m)
             scored("cav map, turned to the ego", model.maps.detection.decode(warped, *no_points))

@@ -48,6 +48,7 @@ import torch
 from torch import Tensor, nn
 
 from cocmt.detector import CMTDetector, DetectorOutput
+from cocmt.pillars import collate_points
 
 
 def yaw_of(pose: np.ndarray) -> float:
@@ -81,6 +82,17 @@ def map_transform(sender_pose: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
     shift = np.asarray(sender_pose)[:2, 3] - np.asarray(ego_pose)[:2, 3]
     out[:2, 3] = turn(-yaw_of(ego_pose))[:2, :2] @ shift
     return out
+
+
+@torch.no_grad()
+def bev_maps(detector: CMTDetector, clouds: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """Every cloud's BEV map (A, C, S, S) and centre logits (A, S, S), what a sender
+    computes before its decoder, in one batched pass on the detector's device."""
+    points, batch_index, count = collate_points(clouds)
+    device = detector.token_xy.device
+    tokens = detector.bev_tokens(points.to(device), batch_index.to(device), count)
+    heat, _ = detector.centre(tokens.flatten(2).transpose(1, 2))
+    return tokens, heat
 
 
 def cell_centres(side: int, range_m: float) -> Tensor:

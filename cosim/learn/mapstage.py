@@ -22,7 +22,7 @@ import torch
 
 from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, dense_box_loss, heatmap_loss
-from cocmt.mapfusion import confident_cells, map_transform, turned_to
+from cocmt.mapfusion import bev_maps, confident_cells, map_transform, turned_to
 from cocmt.model import CoCMT
 from cocmt.pillars import collate_points
 from cocmt.postprocess import drop_own_box
@@ -43,20 +43,10 @@ class MapSample:
     own_box: np.ndarray         # (7,)
 
 
-@torch.no_grad()
-def agent_maps(model: CoCMT, clouds: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Every cloud's BEV map (A, C, S, S) and centre logits (A, S, S): what its agent
-    computes before its decoder, batched over the frame's agents."""
-    points, batch_index, batch_size = collate_points(clouds)
-    tokens = model.detector.bev_tokens(points, batch_index, batch_size)
-    heat, _ = model.detector.centre(tokens.flatten(2).transpose(1, 2))
-    return tokens, heat
-
-
 def map_sample(model: CoCMT, sample: FrameSample) -> MapSample:
     ego = sample.poses[0]
     clouds = [turned_to(torch.from_numpy(c), p, ego) for c, p in zip(sample.clouds, sample.poses)]
-    maps, heat = agent_maps(model, clouds)
+    maps, heat = bev_maps(model.detector, clouds)
     transforms = torch.from_numpy(np.stack([map_transform(p, ego) for p in sample.poses])).float()
     return MapSample(maps, heat, transforms, clouds[0], torch.from_numpy(sample.targets).float(),
                      sample.own_box)

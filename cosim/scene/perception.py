@@ -31,9 +31,8 @@ import numpy as np
 import torch
 import xxhash
 
-from cocmt.mapfusion import turned_to
+from cocmt.mapfusion import bev_maps, turned_to
 from cocmt.model import CoCMT
-from cocmt.pillars import collate_points
 from cosim.core.config import Scenario, to_dict
 from cosim.core.arrayfile import read_arrays, write_arrays
 from cosim.scene.capture import capture_offsets
@@ -257,13 +256,9 @@ class Perception:
         bev, heat = det.tokens.clone(), det.heatmap.clone()
         cavs = [row for row, i in enumerate(slots) if i != 0]
         if cavs:
-            detector = self.model.detector
             clouds = [turned_to(torch.from_numpy(views[slots[row]].points), views[slots[row]].pose,
                                 views[0].pose) for row in cavs]
-            points, batch_index, count = collate_points(clouds)
-            device = detector.token_xy.device
-            tokens = detector.bev_tokens(points.to(device), batch_index.to(device), count)
-            logits, _ = detector.centre(tokens.flatten(2).transpose(1, 2))
+            tokens, logits = bev_maps(self.model.detector, clouds)
             bev[cavs], heat[cavs] = tokens.cpu(), logits.cpu()
         return bev, heat
 
