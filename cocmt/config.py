@@ -113,6 +113,10 @@ class ModelConfig:
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
     use_score_mask: bool = True
+    # False: no slot attends to another (every pair blocked but itself), so the EQFormer's
+    # layers read each query alone: the paper's "no EQFormer" ablation, with the same
+    # MLN, co-heads and parameter count.
+    eqformer_attention: bool = True
     mln_frequencies: int = 6         # 2^0 .. 2^5
     # MLN also conditions on each message's age (cocmt/mln.py), as StreamPETR's MLN takes
     # the time between frames; a fine-tune with stale messages teaches it what to do with

@@ -47,13 +47,14 @@ class EQFormer(nn.Module):
                  attention_dropout: float = 0.1,
                  layers: int = 3, head_hidden: int = 64, num_logits: int = 2, range_xy_m: float,
                  z_min_m: float, z_max_m: float, softmax: bool = True, tau_m: float | None = 10.0,
-                 theta: float | None = 0.2, use_validity: bool = True):
+                 theta: float | None = 0.2, use_validity: bool = True, isolated: bool = False):
         super().__init__()
         self.layers = nn.ModuleList(EncoderLayer(width, heads, ffn_dim, dropout, attention_dropout)
                                     for _ in range(layers))
         self.heads = build_heads(layers, width=width, hidden=head_hidden, num_logits=num_logits,
                                  range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m, softmax=softmax)
         self.tau_m, self.theta, self.use_validity = tau_m, theta, use_validity
+        self.isolated = isolated  # no slot attends to another (the "no EQFormer" ablation)
 
     def forward(self, queries: Tensor, reference: Tensor, valid: Tensor, centres: Tensor,
                 scores: Tensor, prior_codes: Tensor | None = None,
@@ -66,7 +67,8 @@ class EQFormer(nn.Module):
         assert reference.shape == (b, s, 3) and centres.shape == (b, s, 3), (reference.shape, centres.shape)
         assert valid.shape == (b, s) and scores.shape == (b, s), (valid.shape, scores.shape)
         blocked = attention_mask(valid, centres.detach(), scores.detach(), tau_m=self.tau_m,
-                                 theta=self.theta, use_validity=self.use_validity)  # (B, S, S)
+                                 theta=self.theta, use_validity=self.use_validity,
+                                 isolated=self.isolated)  # (B, S, S)
         x = queries
         features, codes, logits = [], [], []
         for layer, head in zip(self.layers, self.heads):

@@ -216,7 +216,7 @@ def build_eqformer(cfg: ModelConfig) -> EQFormer:
                     softmax=cfg.classification == "softmax",
                     tau_m=cfg.proximity_m if cfg.use_proximity_mask else None,
                     theta=cfg.score_threshold if cfg.use_score_mask else None,
-                    use_validity=cfg.use_validity_mask)
+                    use_validity=cfg.use_validity_mask, isolated=not cfg.eqformer_attention)
 
 
 def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CooperativeFusion:

@@ -53,8 +53,13 @@ def combine_masks(*blocked: Tensor, size: int | None = None, batch: int | None =
 
 
 def attention_mask(valid: Tensor, centres: Tensor, scores: Tensor, *, tau_m: float | None = 10.0,
-                   theta: float | None = 0.2, use_validity: bool = True) -> Tensor:
-    """The EQFormer's M_all (B, S, S); ``tau_m``/``theta`` None (or inf / <0) switch a mask off."""
+                   theta: float | None = 0.2, use_validity: bool = True,
+                   isolated: bool = False) -> Tensor:
+    """The EQFormer's M_all (B, S, S); ``tau_m``/``theta`` None (or inf / <0) switch a mask off;
+    ``isolated`` blocks every pair but the identity (no slot attends to another)."""
+    if isolated:
+        b, s = valid.shape
+        return ~torch.eye(s, dtype=torch.bool, device=valid.device).expand(b, s, s).clone()
     masks = []
     if use_validity:
         masks.append(validity_mask(valid))

@@ -101,6 +101,7 @@ class FrameSample:
     targets: np.ndarray        # (G, 7) in the ego frame
     own_box: np.ndarray        # (7,) the ego's own vehicle in its frame (never a target)
     ages: list[float]          # per agent, seconds its capture precedes the ego's (0: ego)
+    seen: np.ndarray           # (G, agents) bool: which agents' LiDAR hit each target
 
 
 def own_box(frame: dict[str, np.ndarray]) -> np.ndarray:
@@ -120,7 +121,8 @@ def stage2_sample(frame: dict[str, np.ndarray], range_m: float, max_agents: int,
         keep &= points.sum(axis=1) > 0
     return FrameSample(clouds=[frame[f"points_{a}"].astype(np.float32) for a in range(agents)],
                        poses=[frame["poses"][a] for a in range(agents)], targets=boxes[keep],
-                       own_box=own_box(frame), ages=capture_ages(frame)[:agents])
+                       own_box=own_box(frame), ages=capture_ages(frame)[:agents],
+                       seen=points[keep] > 0)
 
 
 def capture_ages(frame: dict[str, np.ndarray]) -> list[float]:

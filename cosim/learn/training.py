@@ -38,7 +38,7 @@ import pandas as pd
 import torch
 
 from cocmt.checkpoint import CheckpointError
-from cocmt.checkpoint import load_checkpoint, save_checkpoint
+from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
 from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
@@ -51,6 +51,7 @@ from cosim.core.files import replacing, writable_directory
 from cosim.learn.dataset import describe
 from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
 from cosim.learn.mapstage import map_step, validate_maps
+from cosim.learn.stagecache import DetectionStore
 from cosim.scene.localisation import with_error
 
 log = logging.getLogger(__name__)
@@ -87,6 +88,10 @@ class TrainConfig:
     # Stage 2 with a frozen detector: keep each (frame, flip)'s stage-1 messages in memory
     # (about 0.6 MB per frame of 5 agents at N = 120), so later passes run only the fusion.
     cache_detector: bool = True
+    # Stage 2 with a frozen detector: a directory where those messages are also kept on
+    # disk (cosim/learn/stagecache.py), shared by every run on the same detector; "" keeps
+    # them in memory only.
+    detections_dir: str = ""
     # Stage 2: queries per CAV message (0: the fusion's N slots, as the paper trains); the
     # ego keeps N of its own. Training at the k a table is measured at also halves the
     # fused sequence (EQFormer cost grows with its square and with its length).
@@ -117,6 +122,19 @@ class TrainConfig:
     # (cosim.scene.localisation applies the same error in runs). 0: exact poses.
     pose_noise_xy: float = bounded(0.0, lo=0.0, hi=10.0)
     pose_noise_yaw_deg: float = bounded(0.0, lo=0.0, hi=90.0)
+    # Stage 2 message augmentation, free with the detector frozen (no stage 1 rerun): each
+    # step every CAV's message is dropped with this probability, and with ``cav_k_min``
+    # the others keep a k drawn uniformly in [cav_k_min, cav_k]; the targets are then the
+    # objects the kept agents' LiDARs hit. 0: every CAV, every query.
+    cav_dropout: float = bounded(0.0, lo=0.0, hi=1.0)
+    cav_k_min: int = bounded(0, lo=0, hi=4096)
+    # Stage 2: the fusion (MLN, EQFormer, co-heads) starts from the seeded initialisation
+    # instead of --init's, which then lends only its detector: one fresh model per
+    # ablation row, each from the same detector.
+    fresh_fusion: bool = False
+    # Stage 2: every EQFormer layer (and every decoder layer of the ego) pays the loss, the
+    # synergistic deep supervision; false: only the last of each (the paper's ablation).
+    deep_supervision: bool = True
     checkpoint_every_s: float = bounded(120.0, lo=0.0, hi=1e6)
     val_every: int = bounded(250, lo=0, hi=10**8)  # steps; 0 disables
     val_frames: int = bounded(40, lo=1, hi=10**6)
@@ -136,7 +154,8 @@ class TrainConfig:
         if self.cohead_init not in ("random", "detector"):
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
         for name in ("quality_assign", "bag_assign", "own_box_target", "pose_noise_xy",
-                     "pose_noise_yaw_deg"):
+                     "pose_noise_yaw_deg", "fresh_fusion", "detections_dir", "cav_dropout",
+                     "cav_k_min"):
             if getattr(self, name) and self.stage != 2:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
         if self.map_part not in ("detection", "compressors"):
@@ -206,6 +225,9 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     started = time.monotonic()
     bar = _progress(cfg.steps, step, progress)
     cache = {} if cfg.stage == 2 and cfg.freeze_detector and cfg.cache_detector else None
+    disk = None
+    if cache is not None and cfg.detections_dir:
+        disk = DetectionStore(writable_directory(Path(cfg.detections_dir)), detector_digest(model))
     val_names = {t: f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds}
     val_columns = tuple(val_names.values()) if val_store is not None and cfg.val_every else ()
     while step < cfg.steps:
@@ -220,7 +242,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         if cfg.stage == 3:
             model.eval()           # the shared detector makes the maps as a sender's does
             (model.maps.detection if cfg.map_part == "detection" else model.maps.compressors).train()
-        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache, coop_loss)
+        loss, parts, samples = _step(model, loss_fn, store, order, cfg, gen, cache, coop_loss, disk)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
@@ -273,7 +295,8 @@ def _frames(directories: list[Path], flag: str) -> FrameStore:
 
 def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, cfg: TrainConfig,
           gen: torch.Generator, cache: dict | None = None,
-          coop_loss: SetLoss | None = None) -> tuple[torch.Tensor, dict, int]:
+          coop_loss: SetLoss | None = None,
+          disk: DetectionStore | None = None) -> tuple[torch.Tensor, dict, int]:
     rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
     # Dropout draws from torch's global generator: seed it from ours every step, so a
     # resumed run repeats the uninterrupted one exactly.
@@ -306,10 +329,12 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
         key = (int(index), flipped)
         sample = cache.get(key) if cache is not None else None
         if sample is None:
-            sample = _stage2_detections(model, store, key, cfg)
+            sample = stored_detections(model, store, key, cfg, disk)
             if cache is not None:
                 cache[key] = sample
         samples.append(sample)
+    if cfg.cav_dropout or cfg.cav_k_min:
+        samples = [_thinned(s, cfg, rng) for s in samples]
     if cfg.pose_noise_xy or cfg.pose_noise_yaw_deg:
         samples = [replace(s, messages=_misplaced(s.messages, cfg, rng)) for s in samples]
     targets = [s.targets for s in samples]
@@ -319,12 +344,37 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
         fused = _as_fp32(model.fuse_batch([s.messages for s in samples]))
     ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
     ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
-    terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused.layer_codes,
-                                  fused.layer_logits, fused.valid, targets, cooperative_loss=coop_loss,
+    fused_codes, fused_logits = fused.layer_codes, fused.layer_logits
+    if not cfg.deep_supervision:  # the last layer of each half alone
+        ego_codes, ego_logits = ego_codes[-1:], ego_logits[-1:]
+        fused_codes, fused_logits = fused_codes[-1:], fused_logits[-1:]
+    terms = deep_supervision_loss(loss_fn, ego_codes, ego_logits, fused_codes, fused_logits,
+                                  fused.valid, targets, cooperative_loss=coop_loss,
                                   fused_targets=fused_targets)
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
     return terms.total, parts, len(samples)
+
+
+def _thinned(sample: _Detections, cfg: TrainConfig, rng: np.random.Generator) -> _Detections:
+    """``sample`` with each CAV's message dropped at ``cfg.cav_dropout`` and the rest cut to a
+    k drawn in [``cfg.cav_k_min``, their k] (messages are sorted best first); the targets
+    are the objects some kept agent's LiDAR hit."""
+    kept, messages = [0], [sample.messages[0]]
+    for a, m in enumerate(sample.messages[1:], start=1):
+        if rng.random() < cfg.cav_dropout:
+            continue
+        k = int(rng.integers(min(cfg.cav_k_min, m.k), m.k + 1)) if cfg.cav_k_min else m.k
+        messages.append(_first(m, k))
+        kept.append(a)
+    seen = sample.seen[:, kept].any(dim=1)
+    return replace(sample, messages=messages, targets=sample.targets[seen], seen=sample.seen[seen])
+
+
+def _first(m: QueryMessage, k: int) -> QueryMessage:
+    """The message's ``k`` best queries."""
+    return replace(m, queries=m.queries[:k], centres=m.centres[:k], scores=m.scores[:k],
+                   codes=None if m.codes is None else m.codes[:k])
 
 
 def _misplaced(messages: list[QueryMessage], cfg: TrainConfig,
@@ -357,6 +407,21 @@ class _Detections:
     ego_logits: torch.Tensor    # (decoder layers, Q, C)
     targets: torch.Tensor       # (G, 7) ego frame
     own_box: torch.Tensor       # (7,) the ego's own vehicle, ego frame
+    seen: torch.Tensor          # (G, agents) bool: which agents' LiDAR hit each target
+
+
+def stored_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool], cfg: TrainConfig,
+                       disk: DetectionStore | None) -> _Detections:
+    """``_stage2_detections``, read from ``disk`` where it holds them (and kept there)."""
+    if disk is None:
+        return _stage2_detections(model, store, key, cfg)
+    path = disk.path(store.files[key[0]], key[1], cfg.cav_k, cfg.cav_boxes)
+    stored = disk.load(path)
+    if stored is not None:
+        return _Detections(**stored)
+    sample = _stage2_detections(model, store, key, cfg)
+    disk.save(path, **vars(sample))
+    return sample
 
 
 def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
@@ -372,7 +437,7 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
     messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes, sample.ages)
     return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
                        torch.from_numpy(sample.targets).float(),
-                       torch.from_numpy(sample.own_box).float())
+                       torch.from_numpy(sample.own_box).float(), torch.from_numpy(sample.seen))
 
 
 def _messages(model: CoCMT, det, poses: list[np.ndarray], cav_k: int,
@@ -443,10 +508,30 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
         if cfg.map_part == "compressors" and not model.maps.compressors:
             raise ConfigError("--option map_part=compressors needs --model map_ratios=[R, ...]")
         return model
-    model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.")) if cfg.model
-             else _load_init(init).model)
+    if cfg.fresh_fusion:
+        model = _fresh_fusion_model(cfg, init)
+    else:
+        model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.")) if cfg.model
+                 else _load_init(init).model)
     if cfg.cohead_init == "detector":
         copy_detector_head(model)
+    return model
+
+
+def _fresh_fusion_model(cfg: TrainConfig, init: Path) -> CoCMT:
+    """--init's detector under a fusion built afresh from ``cfg.seed``, with the
+    ``cfg.model`` settings (see ``TrainConfig.fresh_fusion``)."""
+    trained = _load_init(init)
+    try:
+        model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"model settings: {exc}") from None
+    try:
+        model.detector.load_state_dict(trained.model.detector.state_dict())
+    except RuntimeError:
+        raise ConfigError(f"--init {init}: the model settings change the detector") from None
+    if model.fusion.prior is not None:  # the senders' reading of their queries: the detector's
+        model.fusion.prior.load_state_dict(model.detector.last_head.state_dict())
     return model
 
 

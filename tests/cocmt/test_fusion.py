@@ -295,3 +295,16 @@ def test_each_message_age_reaches_its_agents_alignment_and_the_ego_stays_at_zero
         fresh = fusion([[ego, cav]])
         stale = fusion([[ego, replace(cav, age_s=0.15)]])
     assert not torch.allclose(stale.layer_codes, fresh.layer_codes)
+
+
+def test_without_eqformer_attention_a_cav_changes_none_of_the_egos_slots():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, score_threshold=0.0, proximity_m=1e3)   # masks let all meet
+    ego, cav = message(5, pose(0, 0, 0), 0), message(4, pose(3, 1, 0.2), 1, agent=1)
+    for attention in (True, False):
+        fusion = build_fusion(dataclasses.replace(cfg, eqformer_attention=attention), 0).eval()
+        with torch.no_grad():
+            alone, with_cav = fusion([[ego]]), fusion([[ego, cav]])
+        same = torch.allclose(alone.layer_codes[:, 0, :5], with_cav.layer_codes[:, 0, :5], atol=1e-6)
+        assert same == (not attention)

@@ -80,3 +80,13 @@ def test_thresholds_at_their_exact_values():
     # theta needs a score above it: a score exactly theta is not confident
     scores = torch.tensor([[0.25, 0.5]])
     assert score_mask(scores, 0.25)[0, 0, 1] and not score_mask(scores, 0.2)[0, 0, 1]
+
+
+def test_isolated_blocks_every_pair_but_each_query_itself():
+    valid = torch.tensor([[True, True, False, True]])
+    centres = torch.zeros(1, 4, 3)                     # all near each other
+    scores = torch.ones(1, 4)                          # all confident
+    open_ = attention_mask(valid, centres, scores)
+    assert not open_[0, 0, 1]                          # the other masks let 0 and 1 meet
+    blocked = attention_mask(valid, centres, scores, isolated=True)
+    assert torch.equal(blocked[0], ~torch.eye(4, dtype=torch.bool))

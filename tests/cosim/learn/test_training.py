@@ -424,3 +424,114 @@ def test_stage3_trains_the_map_layers_then_the_compressors_and_nothing_else(data
     assert log.mse_x4.iloc[-1] < log.mse_x4.iloc[0] and log.mse_x16.iloc[-1] < log.mse_x16.iloc[0]
     with pytest.raises(Exception, match="map_fusion"):
         train(_cfg(stage=3, steps=1), [data], tmp_path / "x", init=stage1)
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_stored_detections_are_the_computed_ones_and_name_their_detector_frame_and_flip(data, tmp_path):
+    from cocmt.checkpoint import detector_digest
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.stagecache import DetectionStore
+    from cosim.learn.training import _stage2_detections, stored_detections
+
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store, cfg = FrameStore([data]), _cfg(stage=2, cav_k=5)
+    disk = DetectionStore(tmp_path, detector_digest(model))
+    computed = _stage2_detections(model, store, (1, True), cfg)
+    first = stored_detections(model, store, (1, True), cfg, disk)     # computed, then kept
+    path = disk.path(store.files[1], True, 5, True)
+    assert path.is_file()
+    again = stored_detections(model, store, (1, True), cfg, disk)     # read back
+    for got in (first, again):
+        assert torch.equal(got.targets, computed.targets) and torch.equal(got.seen, computed.seen)
+        assert torch.equal(got.ego_logits, computed.ego_logits)
+        for m, want in zip(got.messages, computed.messages, strict=True):
+            assert torch.equal(m.queries, want.queries) and torch.equal(m.codes, want.codes)
+            assert (m.pose_matrix() == want.pose_matrix()).all() and m.agent_id == want.agent_id
+    # another flip, frame, k, or detector is another entry; a torn file is recomputed
+    others = {disk.path(store.files[1], False, 5, True), disk.path(store.files[2], True, 5, True),
+              disk.path(store.files[1], True, 6, True)}
+    other_model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 1)
+    others.add(DetectionStore(tmp_path, detector_digest(other_model)).path(store.files[1], True, 5, True))
+    assert path not in others and len(others) == 4
+    path.write_bytes(b"torn")
+    assert disk.load(path) is None
+    assert torch.equal(stored_detections(model, store, (1, True), cfg, disk).targets, computed.targets)
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_thinned_messages_keep_the_ego_and_the_targets_some_kept_agent_saw(data):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _stage2_detections, _thinned
+
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6), 0).eval()
+    store = FrameStore([data])
+    sample = max((_stage2_detections(model, store, (i, False), _cfg(stage=2, cav_k=8))
+                  for i in range(len(store))), key=lambda s: len(s.messages))
+    assert len(sample.messages) >= 3
+    rng = np.random.default_rng(0)
+    sizes, dropped = [], 0
+    for _ in range(200):
+        thin = _thinned(sample, _cfg(stage=2, cav_dropout=0.5, cav_k_min=3), rng)
+        assert thin.messages[0] is sample.messages[0]                   # the ego always fuses
+        kept = [int(m.agent_id) for m in thin.messages]   # training names agents by index
+        for m, a in zip(thin.messages[1:], kept[1:]):
+            full = sample.messages[a]
+            assert 3 <= m.k <= full.k and torch.equal(m.queries, full.queries[:m.k])
+            assert torch.equal(m.scores, full.scores[:m.k]) and torch.equal(m.codes, full.codes[:m.k])
+            sizes.append(m.k)
+        dropped += len(sample.messages) - len(thin.messages)
+        want = sample.seen[:, kept].any(dim=1)
+        assert torch.equal(thin.targets, sample.targets[want])
+    cavs = 200 * (len(sample.messages) - 1)
+    assert 0.4 < dropped / cavs < 0.6 and min(sizes) == 3 and max(sizes) == 8
+    unchanged = _thinned(sample, _cfg(stage=2, cav_dropout=0.0, cav_k_min=0), rng)
+    assert [m.k for m in unchanged.messages] == [m.k for m in sample.messages]
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_a_fresh_fusion_keeps_the_detector_starts_at_the_senders_boxes_and_can_drop_deep_supervision(
+        data, tmp_path):
+    import numpy as np
+
+    from cocmt.config import ModelConfig
+    from cocmt.losses import SetLoss
+    from cocmt.model import build_model
+    from cosim.learn.frames import FrameStore
+    from cosim.learn.training import _initial_model, _stage2_detections, _step
+
+    trained = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6,
+                                           cohead_residual=True), 0)
+    for p in trained.fusion.parameters():   # a fusion that has moved far from any start
+        p.data.add_(0.5)
+    from cocmt.checkpoint import save_checkpoint
+    save_checkpoint(tmp_path / "init.pt", trained)
+    model = _initial_model(_cfg(stage=2, fresh_fusion=True, model={"use_score_mask": False}),
+                           tmp_path / "init.pt").eval()
+    a, b = trained.detector.state_dict(), model.detector.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not model.config.use_score_mask and model.fusion.eqformer.theta is None
+    store = FrameStore([data])
+    messages = _stage2_detections(model, store, (0, False), _cfg(stage=2)).messages
+    with torch.no_grad():
+        fused = model.fuse(messages[0], messages[1:])
+        prior = model.fusion.pack([messages]).prior_codes
+    valid = fused.valid[0]   # zero residuals: every slot is its sender's box
+    assert torch.allclose(fused.layer_codes[-1, 0][valid, 3:], prior[0][valid, 3:], atol=1e-5)
+    # without deep supervision only the last layer's co-head learns
+    model.train()
+    loss = SetLoss(classification=model.config.classification)
+    for deep in (True, False):
+        model.zero_grad()
+        total, _, _ = _step(model, loss, store, np.array([0, 1]), _cfg(stage=2, deep_supervision=deep),
+                            torch.Generator().manual_seed(0))
+        total.backward()
+        first = model.fusion.eqformer.heads[0].cls[-1].weight.grad
+        last = model.fusion.eqformer.heads[-1].cls[-1].weight.grad
+        assert last is not None and last.abs().sum() > 0
+        assert (first is not None and first.abs().sum() > 0) == deep
