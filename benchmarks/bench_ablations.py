@@ -15,7 +15,7 @@ stop); ``table`` scores each row's model.pt on dataset frames with the merging N
 (``bench_fusion.evaluate``), beside the paper's V2V4Real figures.
 
     .venv/bin/python benchmarks/bench_ablations.py train --runs runs/ablations \\
-        --data data/intersection/train-s{0,1,2,3,4,5} [--steps 3000] [--detections DIR]
+        --data data/intersection/train-s{0,1,2,3,4,5} [--steps 1500] [--detections DIR]
     .venv/bin/python benchmarks/bench_ablations.py table --runs runs/ablations \\
         DATA_DIR [DATA_DIR ...] [--frames 1000] [--detections DIR]
 """
@@ -44,9 +44,10 @@ ROWS = (
     ("full", "+ score (SSM): CoCMT", {}, {}, (0.710, 0.471)),
     ("no-deep", "without deep supervision", {}, {"deep_supervision": False}, (0.698, 0.422)),
 )
-# The recipe every row shares: the shipped stage 2's (checkpoints/README.md) from a fresh fusion.
+# The recipe every row shares: the shipped stage 2's (checkpoints/README.md, box-led matching,
+# messages with their boxes, CAV dropout and random k) from a fresh fusion.
 RECIPE = {"fresh_fusion": True, "match_reg_weight": 2.0, "batch": 2, "lr": 4e-4, "warmup_steps": 100,
-          "cav_k": 50, "val_every": 0}
+          "cav_k": 50, "cav_dropout": 0.25, "cav_k_min": 10, "val_every": 0}
 
 
 def train_rows(args: argparse.Namespace) -> None:
@@ -91,7 +92,7 @@ def main() -> None:
     t.add_argument("--runs", type=Path, required=True)
     t.add_argument("--data", type=Path, nargs="+", required=True)
     t.add_argument("--init", type=Path, default=ROOT / "checkpoints" / "cocmt-cpu.pt")
-    t.add_argument("--steps", type=int, default=3000)
+    t.add_argument("--steps", type=int, default=1500)
     t.add_argument("--detections", type=Path, default=None)
     t.add_argument("--progress", action="store_true")
     s = sub.add_parser("table")

@@ -123,6 +123,13 @@ class ModelConfig:
     # it. Off by default, so configs stored before it existed load as they were.
     mln_time: bool = False
 
+    # Each slot's query also carries an embedding of the box and score its sender reported
+    # (ego-frame centre, size, yaw), and of how far that sender's sensor was from it, added
+    # before the EQFormer: attention then compares the views' refined boxes, which the
+    # queries alone encode loosely (cocmt/fusion.py). Its last layer starts at zero, so a
+    # model extended with it starts unchanged. Needs residual co-heads (the priors). Off by
+    # default, so configs stored before it existed load as they were.
+    box_embedding: bool = False
     # ---- feature-map fusion (cocmt/mapfusion.py, the baselines that send BEV maps) ----
     # Detection layers fine-tuned on fused maps beside CoCMT's (``CoCMT.maps``), and one
     # learned channel compressor per ratio in ``map_ratios``. Off by default, so configs
@@ -156,6 +163,8 @@ class ModelConfig:
             problems.append("refine_points must be >= 0")
         if self.cohead_residual and self.classification != "focal":
             problems.append("cohead_residual needs classification 'focal' (a logit per class)")
+        if self.box_embedding and not self.cohead_residual:
+            problems.append("box_embedding needs cohead_residual (the senders' boxes)")
         if self.merge_iou is not None and not 0.15 <= self.merge_iou <= 1.0:
             problems.append("merge_iou must lie in [0.15, 1] (the NMS IoU is 0.15) or be None")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:

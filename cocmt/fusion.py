@@ -46,7 +46,8 @@ class FusedBatch:
     (B, S, 3, ego frame), ``scores`` (B, S), ``valid`` (B, S), ``agent`` (B, S) the message
     each slot came from (0 = the ego; padding's is arbitrary), ``transforms`` (B, L, 4, 4)
     agent -> ego, ``ages`` (B, L) each message's age in seconds; with residual co-heads the priors ``prior_codes`` (B, S, 8, ego frame)
-    and ``prior_logits`` (B, S, C), detached."""
+    and ``prior_logits`` (B, S, C), detached; ``sender_range`` (B, S) metres from each slot's
+    box to its sender's sensor."""
 
     queries: Tensor
     centres: Tensor
@@ -57,6 +58,7 @@ class FusedBatch:
     ages: Tensor
     prior_codes: Tensor | None = None
     prior_logits: Tensor | None = None
+    sender_range: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -76,11 +78,15 @@ class FusionOutput:
     blocked: Tensor
 
 
+# What the box embedding reads per slot: centre (3), log size (3), yaw (2), score, sender range.
+BOX_FEATURES = 10
+
+
 class CooperativeFusion(nn.Module):
     def __init__(self, *, width: int, max_agents: int, slots: int, range_xy_m: float, z_min_m: float,
                  z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str,
                  trim_padding: bool = True, prior: DetectionHead | None = None,
-                 mln_time: bool = False):
+                 mln_time: bool = False, box_embedding: bool = False):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
         self.trim_padding = trim_padding
@@ -89,6 +95,10 @@ class CooperativeFusion(nn.Module):
         self.eqformer = eqformer
         self.classification = classification
         self.prior = prior  # registered last: a model without one draws the same weights
+        self.box_embed = None  # after the prior, for the same reason
+        if box_embedding:
+            self.box_embed = nn.Sequential(nn.Linear(BOX_FEATURES, width), nn.ReLU(inplace=True),
+                                           nn.Linear(width, width))
 
     @torch.no_grad()
     def _prior(self, m: QueryMessage, transform: Tensor, centres: Tensor, codes: Tensor,
@@ -134,6 +144,7 @@ class CooperativeFusion(nn.Module):
                                torch.full((m.k,), slot, dtype=torch.long, device=device)])
                 if residual:
                     blocks[-1] += self._prior(m, t, c.detach(), codes[slot], logits[slot])
+                blocks[-1].append(m.centres[:, :2].detach().norm(dim=-1))
                 transforms.append(t)
                 ages.append(0.0 if slot == 0 else float(m.age_s))
             for _ in range(len(frame), l):  # agents the frame lacks: padding in the full layout
@@ -148,7 +159,7 @@ class CooperativeFusion(nn.Module):
         return FusedBatch(*stacked[:5], transforms=torch.stack(transforms).view(len(frames), l, 4, 4),
                           ages=torch.tensor(ages, dtype=torch.float32, device=device).view(len(frames), l),
                           prior_codes=stacked[5] if residual else None,
-                          prior_logits=stacked[6] if residual else None)
+                          prior_logits=stacked[6] if residual else None, sender_range=stacked[-1])
 
     def forward(self, frames: Sequence[Sequence[QueryMessage]]) -> FusionOutput:
         """B frames, each a list of 1..L messages with the ego's own first."""
@@ -163,6 +174,9 @@ class CooperativeFusion(nn.Module):
         prior = {}
         if prior_codes is not None:
             prior = dict(prior_codes=prior_codes, prior_logits=prior_logits)
+        if self.box_embed is not None and prior_codes is not None:
+            x = x + torch.where(valid[..., None], self.box_embed(self._box_features(
+                prior_codes, reference, scores, torch.where(valid, batch.sender_range, 0.0))), 0.0)
         out: EQFormerOutput = self.eqformer(x, reference, valid, centres, scores, **prior)
         # A slot whose sent centre lies outside the ego's range has its reference clamped
         # to the range's edge, where its box would land: it takes part in attention but
@@ -172,6 +186,14 @@ class CooperativeFusion(nn.Module):
         scores = foreground_scores(out.layer_logits[-1], self.classification) * valid * inside
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
                             scores=scores, blocked=out.blocked)
+
+
+    def _box_features(self, prior_codes: Tensor, reference: Tensor, scores: Tensor,
+                      sender_range: Tensor) -> Tensor:
+        """(B, S, BOX_FEATURES): each slot's reported box (centre in [0, 1] of the range, log
+        size, yaw's sine and cosine), its score, and its sender's distance over the range."""
+        far = (sender_range / self.range_kwargs["range_xy_m"])[..., None]
+        return torch.cat([reference, prior_codes[..., 3:], scores[..., None], far], dim=-1)
 
 
 def _padded(t: Tensor, length: int) -> Tensor:
@@ -231,7 +253,12 @@ def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = Non
         width=cfg.width, max_agents=cfg.max_agents, slots=cfg.fusion_queries, range_xy_m=cfg.range_xy_m,
         z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
         eqformer=build_eqformer(cfg), classification=cfg.classification,
-        trim_padding=cfg.use_validity_mask, prior=prior(), mln_time=cfg.mln_time), generator)
+        trim_padding=cfg.use_validity_mask, prior=prior(), mln_time=cfg.mln_time,
+        box_embedding=cfg.box_embedding), generator)
+    if fusion.box_embed is not None:
+        with torch.no_grad():  # at the start the embedding adds nothing
+            fusion.box_embed[-1].weight.zero_()
+            fusion.box_embed[-1].bias.zero_()
     if cfg.cohead_residual:
         for head in fusion.eqformer.heads:
             head.zero_residuals()  # at the start the co-heads return the senders' boxes

@@ -511,7 +511,8 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if cfg.fresh_fusion:
         model = _fresh_fusion_model(cfg, init)
     else:
-        model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.")) if cfg.model
+        model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.", "fusion.box_embed."))
+                 if cfg.model
                  else _load_init(init).model)
     if cfg.cohead_init == "detector":
         copy_detector_head(model)
@@ -572,6 +573,7 @@ _START_FRESH = {
     "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
     "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
+    "fusion.box_embed.": lambda m: None,  # built ending in zero: it adds nothing at the start
     "maps.": lambda m: m.maps.start_from(m.detector),   # the trained detection layers
     "maps.compressors.": lambda m: None,  # the seeded initialisation
 }

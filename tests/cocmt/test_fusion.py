@@ -308,3 +308,39 @@ def test_without_eqformer_attention_a_cav_changes_none_of_the_egos_slots():
             alone, with_cav = fusion([[ego]]), fusion([[ego, cav]])
         same = torch.allclose(alone.layer_codes[:, 0, :5], with_cav.layer_codes[:, 0, :5], atol=1e-6)
         assert same == (not attention)
+
+
+def test_the_box_embedding_starts_at_nothing_and_then_lets_slots_read_each_others_sent_boxes():
+    import dataclasses
+
+    from cocmt.heads import boxes_to_codes
+
+    cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0, proximity_m=1e3)
+    with pytest.raises(ValueError, match="box_embedding needs cohead_residual"):
+        ModelConfig.tiny(box_embedding=True)
+    plain = build_fusion(cfg, 0).eval()
+    boxed = build_fusion(dataclasses.replace(cfg, box_embedding=True), 0).eval()
+    missing, _ = boxed.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(k.startswith("box_embed.") for k in missing)
+    g = torch.Generator().manual_seed(7)
+    ego_pose, cav_pose = pose(0.0, 0.0, 0.0), pose(4.0, 2.0, 0.5)
+    ego = message(3, ego_pose, 0)
+
+    def cav_sending(length: float) -> QueryMessage:
+        sent = torch.tensor([[1.0, 0.5, -1.0, length, 1.8, 1.5, 0.2]] * 2)
+        m = message(2, cav_pose, 1, agent=1)
+        return QueryMessage(m.queries, sent[:, :3], m.scores, cav_pose, 1, 0, codes=boxes_to_codes(sent))
+
+    with torch.no_grad():
+        a, b = plain([[ego, cav_sending(4.5)]]), boxed([[ego, cav_sending(4.5)]])
+        torch.testing.assert_close(a.layer_codes, b.layer_codes)    # the zero last layer adds nothing
+        torch.testing.assert_close(a.layer_logits, b.layer_logits)
+        # trained (any non-zero last layer), the ego's slots read the length the CAV sent
+        boxed.box_embed[-1].weight.copy_(torch.randn(boxed.box_embed[-1].weight.shape, generator=g) * 0.1)
+        for fusion in (plain, boxed):   # co-heads that read their features (zero residuals do not)
+            for head in fusion.eqformer.heads:
+                head.cls[-1].weight.copy_(torch.randn(head.cls[-1].weight.shape, generator=g))
+        short, long = boxed([[ego, cav_sending(3.0)]]), boxed([[ego, cav_sending(6.0)]])
+        unseen = plain([[ego, cav_sending(3.0)]]), plain([[ego, cav_sending(6.0)]])
+    assert not torch.allclose(short.layer_logits[:, 0, :3], long.layer_logits[:, 0, :3])
+    torch.testing.assert_close(unseen[0].layer_logits[:, 0, :3], unseen[1].layer_logits[:, 0, :3])
