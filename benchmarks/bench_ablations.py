@@ -51,6 +51,7 @@ RECIPE = {"fresh_fusion": True, "match_reg_weight": 2.0, "batch": 2, "lr": 4e-4,
 
 
 def train_rows(args: argparse.Namespace) -> None:
+    flush_denormals()   # as `cosim train` does: denormal floats slow the steps several times
     for directory, label, model, options, _ in ROWS:
         out = args.runs / directory
         if (out / "model.pt").exists():
