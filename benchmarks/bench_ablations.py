@@ -15,7 +15,7 @@ stop); ``table`` scores each row's model.pt on dataset frames with the merging N
 (``bench_fusion.evaluate``), beside the paper's V2V4Real figures.
 
     .venv/bin/python benchmarks/bench_ablations.py train --runs runs/ablations \\
-        --data data/intersection/train-s{0,1,2,3,4,5} [--steps 1500] [--detections DIR]
+        --data data/intersection/train-s{0,1,2,3,4,5} [--steps 1500] [--detections DIR] [--rows DIR ...]
     .venv/bin/python benchmarks/bench_ablations.py table --runs runs/ablations \\
         DATA_DIR [DATA_DIR ...] [--frames 1000] [--detections DIR]
 """
@@ -53,6 +53,8 @@ RECIPE = {"fresh_fusion": True, "match_reg_weight": 2.0, "batch": 2, "lr": 4e-4,
 def train_rows(args: argparse.Namespace) -> None:
     flush_denormals()   # as `cosim train` does: denormal floats slow the steps several times
     for directory, label, model, options, _ in ROWS:
+        if args.rows and directory not in args.rows:
+            continue
         out = args.runs / directory
         if (out / "model.pt").exists():
             print(f"{label}: {out / 'model.pt'} exists")
@@ -96,6 +98,8 @@ def main() -> None:
     t.add_argument("--steps", type=int, default=1500)
     t.add_argument("--detections", type=Path, default=None)
     t.add_argument("--progress", action="store_true")
+    t.add_argument("--rows", nargs="+", default=None, metavar="DIR",
+                   help="train only these rows (their directories), in the table's order")
     s = sub.add_parser("table")
     s.add_argument("data", type=Path, nargs="+")
     s.add_argument("--runs", type=Path, required=True)

@@ -10,7 +10,9 @@ post-processing (score cut, the merging NMS, the ego's own box dropped) scores:
 - ``fused``: the co-heads' boxes and scores of the last EQFormer layer, and of each layer;
 - ``fused boxes, sent scores`` and ``sent boxes, fused scores``: which half moves AP;
 - for each object, whether some slot's box reaches BEV IoU 0.7 before and after the
-  co-heads (``reach``): boxes the co-heads could rank, against those they were handed.
+  co-heads (``reach``): boxes the co-heads could rank, against those they were handed;
+  and whether a detection the post-processing keeps does, for the bypass and the fusion:
+  what the NMS's choice of box costs.
 
     .venv/bin/python benchmarks/bench_fusion.py DATA_DIR [DATA_DIR ...] [--checkpoint PATH]
         [--frames 100] [--k 50] [--detections DIR] [--merge-iou 0.5]
@@ -49,9 +51,10 @@ def frame_picks(store: FrameStore, frames: int) -> np.ndarray:
 
 
 def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionStore | None,
-             merge_iou: float) -> tuple[dict[str, APAccumulator], tuple[int, int, int]]:
+             merge_iou: float) -> tuple[dict[str, APAccumulator], tuple]:
     """The rows of this module over ``frames`` frames of ``store``: {name: APAccumulator},
-    and (objects, objects a sent box reaches, objects a fused box reaches)."""
+    and (objects, objects a sent box reaches, objects a fused box reaches, {"bypass",
+    "fused": objects a box kept by the post-processing reaches})."""
     cfg = model.config
     train_cfg = TrainConfig(stage=2, cav_k=k)
     layers = cfg.eqformer_layers
@@ -59,6 +62,7 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
     names += [f"fused, layer {i + 1}" for i in range(layers - 1)]
     acc = {name: APAccumulator() for name in names}
     reach_in = reach_out = objects = 0
+    kept_reach = {"bypass": 0, "fused": 0}
     for index in frame_picks(store, frames):
         det = stored_detections(model, store, (int(index), False), train_cfg, disk)
         truth = stage2_sample(store.frame(int(index)), cfg.range_xy_m, cfg.max_agents, targets="all")
@@ -86,12 +90,15 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
         for name, (boxes, scores) in candidates.items():
             kept = postprocess(boxes, scores, score_threshold=cfg.detection_threshold, nms_iou=0.15,
                                top=300, range_m=cfg.range_xy_m, merge_iou=merge_iou)
-            acc[name].add(*drop_own_box(*kept, truth.own_box), truth.targets)
+            kept = drop_own_box(*kept, truth.own_box)
+            acc[name].add(*kept, truth.targets)
+            if name in kept_reach and len(truth.targets) and len(kept[0]):
+                kept_reach[name] += int((bev_iou(truth.targets, kept[0]).max(1) >= REACH_IOU).sum())
         if len(truth.targets):
             objects += len(truth.targets)
             reach_in += int((bev_iou(truth.targets, prior_boxes).max(1, initial=0) >= REACH_IOU).sum())
             reach_out += int((bev_iou(truth.targets, fused_boxes).max(1, initial=0) >= REACH_IOU).sum())
-    return acc, (objects, reach_in, reach_out)
+    return acc, (objects, reach_in, reach_out, kept_reach)
 
 
 def main() -> None:
@@ -108,7 +115,7 @@ def main() -> None:
     model = load_checkpoint(args.checkpoint).model.eval()
     store = FrameStore(args.data)
     disk = DetectionStore(args.detections, detector_digest(model)) if args.detections else None
-    acc, (objects, reach_in, reach_out) = evaluate(model, store, frames=args.frames, k=args.k,
+    acc, (objects, reach_in, reach_out, kept_reach) = evaluate(model, store, frames=args.frames, k=args.k,
                                                    disk=disk, merge_iou=args.merge_iou)
     print(f"{min(args.frames, len(store))} frames of {', '.join(map(str, args.data))}; k = {args.k}; "
           f"{objects} objects")
@@ -118,6 +125,8 @@ def main() -> None:
         print(f"{name:28s} {ap[0.3]:.3f}  {ap[0.5]:.3f}  {ap[0.7]:.3f}")
     print(f"objects some slot reaches at IoU {REACH_IOU}: sent boxes {reach_in / max(objects, 1):.3f}, "
           f"fused boxes {reach_out / max(objects, 1):.3f}")
+    print(f"objects a kept detection reaches at IoU {REACH_IOU}: bypass "
+          f"{kept_reach['bypass'] / max(objects, 1):.3f}, fused {kept_reach['fused'] / max(objects, 1):.3f}")
 
 
 if __name__ == "__main__":
