@@ -522,11 +522,7 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
 def _fresh_fusion_model(cfg: TrainConfig, init: Path) -> CoCMT:
     """--init's detector under a fusion built afresh from ``cfg.seed``, with the
     ``cfg.model`` settings (see ``TrainConfig.fresh_fusion``)."""
-    trained = _load_init(init)
-    try:
-        model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"model settings: {exc}") from None
+    trained, model = _rebuilt(cfg, init)
     try:
         model.detector.load_state_dict(trained.model.detector.state_dict())
     except RuntimeError:
@@ -534,6 +530,16 @@ def _fresh_fusion_model(cfg: TrainConfig, init: Path) -> CoCMT:
     if model.fusion.prior is not None:  # the senders' reading of their queries: the detector's
         model.fusion.prior.load_state_dict(model.detector.last_head.state_dict())
     return model
+
+
+def _rebuilt(cfg: TrainConfig, init: Path):
+    """(--init's checkpoint, a model of its config with the ``cfg.model`` settings, drawn
+    from ``cfg.seed``)."""
+    trained = _load_init(init)
+    try:
+        return trained, build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"model settings: {exc}") from None
 
 
 def _load_init(init: Path):
@@ -548,11 +554,7 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: tuple[str, ...]) -> CoC
     """A trained model with the ``cfg.model`` settings changed: its weights, and only the
     parameters those settings add (names starting with one of ``fresh``: the point refiner
     in stage 1, the co-heads' prior head or MLN's age input in stage 2) start fresh."""
-    trained = _load_init(init)
-    try:
-        model = build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"model settings: {exc}") from None
+    trained, model = _rebuilt(cfg, init)
     try:
         missing, unexpected = model.load_state_dict(trained.model.state_dict(), strict=False)
     except RuntimeError as exc:  # a changed shape
