@@ -20,6 +20,10 @@ size and yaw that the sender's head, ``prior``, a copy of the detector's head on
 shared queries, reads from the query). The prior's logits are that head's, shifted so
 that the best class has the sent score. Zero residuals return the senders' boxes,
 which late fusion merges by NMS; the co-heads learn where the fused evidence moves them.
+
+With ``box_embedding`` each slot's query also carries an embedding of its prior (the
+box and score its sender reported, in the ego frame) and of its sender's distance to
+it, added before the EQFormer, so attention can compare the views' refined boxes.
 """
 
 from __future__ import annotations
@@ -186,7 +190,6 @@ class CooperativeFusion(nn.Module):
         scores = foreground_scores(out.layer_logits[-1], self.classification) * valid * inside
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
                             scores=scores, blocked=out.blocked)
-
 
     def _box_features(self, prior_codes: Tensor, reference: Tensor, scores: Tensor,
                       sender_range: Tensor) -> Tensor:
