@@ -66,9 +66,9 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
     for index in frame_picks(store, frames):
         det = stored_detections(model, store, (int(index), False), train_cfg, disk)
         truth = stage2_sample(store.frame(int(index)), cfg.range_xy_m, cfg.max_agents, targets="all")
-        with torch.no_grad():
-            fused = model.fuse(det.messages[0], det.messages[1:])
+        with torch.no_grad():   # packed once: the priors and the fusion read the same batch
             batch = model.fusion.pack([det.messages])
+            fused = model.fusion.forward_packed(batch)
         valid = fused.valid[0]
         prior_codes = batch.prior_codes if batch.prior_codes is not None else fused.layer_codes[0]
         prior_boxes = codes_to_boxes(prior_codes[0][valid]).double().numpy()

@@ -2,8 +2,8 @@
 
 With the detector frozen, a stage-2 sample's messages depend only on the detector's
 weights, the frame, its flip and how many queries each CAV sends. Computing them is
-most of a fine-tune's cost (a frame of five clouds takes about 0.6 s on 2 cores; the
-fusion's step on it, under 0.1 s), so every run on the same detector (fine-tunes,
+most of a fine-tune's cost (measured on 2 cores: a fine-tune runs 1.1 steps of 2 frames
+a second while it computes them, 5.4 once they are read from here), so every run on the same detector (fine-tunes,
 ablations, one model per row) reads them from one directory instead.
 
 An entry is named by a SHA-256 of the detector digest (:func:`cocmt.checkpoint.detector_digest`),
