@@ -5,10 +5,21 @@ queries, each CAV's top k with their boxes) goes through the fusion once, and th
 post-processing (score cut, the merging NMS, the ego's own box dropped) scores:
 
 - ``no fusion``: the ego's own queries' boxes and scores;
+- ``late fusion, merged``: each agent's message boxes post-processed in its own frame (a
+  CAV's are its top k), then pooled in the ego's by the merging NMS: ``late_merged`` of a
+  run, read from the same messages;
 - ``bypass``: every fused slot's prior, the box and score its sender reported; this is
   late fusion of the messages' boxes with the merging NMS, the co-heads skipped;
 - ``fused``: the co-heads' boxes and scores of the last EQFormer layer, and of each layer;
 - ``fused boxes, sent scores`` and ``sent boxes, fused scores``: which half moves AP;
+- ``fused, class scores`` (a model with a quality head): the fused boxes scored by the
+  co-heads' class scores alone, without the predicted quality; ``fused, predicted-best
+  pick``: each cluster of the merging NMS reports its member the head predicts best
+  placed instead of the score-weighted mean; and how the predicted quality correlates
+  with the true IoU over the slots within IoU 0.3 of an object;
+- ``fused, oracle pick``: each object's cluster in the merging NMS reports its member box
+  truly best placed (its IoU with the objects, ``cocmt.boxes.merge_bev``'s quality), the
+  most a choice among the boxes the fusion holds can give;
 - for each object, whether some slot's box reaches BEV IoU 0.7 before and after the
   co-heads (``reach``): boxes the co-heads could rank, against those they were handed;
   and whether a detection the post-processing keeps does, for the bypass and the fusion:
@@ -32,10 +43,12 @@ import torch
 
 from common import ROOT
 
-from cocmt.boxes import bev_iou
+from cocmt.boxes import bev_iou, relative_pose
 from cocmt.checkpoint import detector_digest, load_checkpoint
 from cocmt.evaluate import APAccumulator
 from cocmt.heads import codes_to_boxes, foreground_scores
+from cocmt.late import AgentDetections, late_fusion
+from cocmt.losses import QUALITY_MIN_IOU
 from cocmt.postprocess import drop_own_box, postprocess
 from cosim.core.runtime import flush_denormals
 from cosim.learn.frames import FrameStore, stage2_sample
@@ -54,15 +67,19 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
              merge_iou: float) -> tuple[dict[str, APAccumulator], tuple]:
     """The rows of this module over ``frames`` frames of ``store``: {name: APAccumulator},
     and (objects, objects a sent box reaches, objects a fused box reaches, {"bypass",
-    "fused": objects a box kept by the post-processing reaches})."""
+    "fused": objects a box kept by the post-processing reaches}, the correlation of the
+    predicted quality with the true IoU or None)."""
     cfg = model.config
     train_cfg = TrainConfig(stage=2, cav_k=k)
     layers = cfg.eqformer_layers
-    names = ["no fusion", "bypass", "fused", "fused boxes, sent scores", "sent boxes, fused scores"]
+    names = ["no fusion", "late fusion, merged", "bypass", "fused", "fused boxes, sent scores", "sent boxes, fused scores"]
     names += [f"fused, layer {i + 1}" for i in range(layers - 1)]
+    rated = model.fusion.quality is not None
+    names += ["fused, class scores", "fused, predicted-best pick"] * rated + ["fused, oracle pick"]
     acc = {name: APAccumulator() for name in names}
     reach_in = reach_out = objects = 0
     kept_reach = {"bypass": 0, "fused": 0}
+    predicted, placed_near = [], []   # quality against the true IoU, slots near an object
     for index in frame_picks(store, frames):
         det = stored_detections(model, store, (int(index), False), train_cfg, disk)
         truth = stage2_sample(store.frame(int(index)), cfg.range_xy_m, cfg.max_agents, targets="all")
@@ -75,6 +92,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
         prior_scores = batch.scores[0][valid].double().numpy()
         fused_boxes = codes_to_boxes(fused.layer_codes[-1, 0][valid]).double().numpy()
         fused_scores = fused.scores[0][valid].double().numpy()
+        placed = (bev_iou(fused_boxes, truth.targets).max(1) if len(truth.targets) and len(fused_boxes)
+                  else np.zeros(len(fused_boxes)))
         ego = det.messages[0]
         candidates = {
             "no fusion": (codes_to_boxes(ego.codes).double().numpy(), ego.scores.double().numpy()),
@@ -82,14 +101,25 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
             "fused": (fused_boxes, fused_scores),
             "fused boxes, sent scores": (fused_boxes, prior_scores),
             "sent boxes, fused scores": (prior_boxes, fused_scores),
+            "fused, oracle pick": (fused_boxes, fused_scores, placed),
         }
+        if rated:  # scores = sqrt(class x quality), and quality > 0
+            quality = fused.quality[0][valid].double().numpy()
+            candidates["fused, class scores"] = (fused_boxes, fused_scores ** 2 / quality)
+            candidates["fused, predicted-best pick"] = (fused_boxes, fused_scores, quality)
+            near = placed >= QUALITY_MIN_IOU
+            predicted.append(quality[near])
+            placed_near.append(placed[near])
         for i in range(layers - 1):
             scores = foreground_scores(fused.layer_logits[i, 0][valid], cfg.classification)
             candidates[f"fused, layer {i + 1}"] = (codes_to_boxes(fused.layer_codes[i, 0][valid]).double().numpy(),
                                                    scores.double().numpy())
-        for name, (boxes, scores) in candidates.items():
+        late = _late_merged(det.messages, cfg, merge_iou)
+        acc["late fusion, merged"].add(*drop_own_box(*late, truth.own_box), truth.targets)
+        for name, (boxes, scores, *quality) in candidates.items():
             kept = postprocess(boxes, scores, score_threshold=cfg.detection_threshold, nms_iou=0.15,
-                               top=300, range_m=cfg.range_xy_m, merge_iou=merge_iou)
+                               top=300, range_m=cfg.range_xy_m, merge_iou=merge_iou,
+                               quality=quality[0] if quality else None)
             kept = drop_own_box(*kept, truth.own_box)
             acc[name].add(*kept, truth.targets)
             if name in kept_reach and len(truth.targets) and len(kept[0]):
@@ -98,7 +128,22 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
             objects += len(truth.targets)
             reach_in += int((bev_iou(truth.targets, prior_boxes).max(1, initial=0) >= REACH_IOU).sum())
             reach_out += int((bev_iou(truth.targets, fused_boxes).max(1, initial=0) >= REACH_IOU).sum())
-    return acc, (objects, reach_in, reach_out, kept_reach)
+    correlation = (float(np.corrcoef(np.concatenate(predicted), np.concatenate(placed_near))[0, 1])
+                   if rated else None)
+    return acc, (objects, reach_in, reach_out, kept_reach, correlation)
+
+
+def _late_merged(messages, cfg, merge_iou: float) -> tuple[np.ndarray, np.ndarray]:
+    """Late fusion with the merging NMS over the boxes the messages carry."""
+    def own(m) -> tuple[np.ndarray, np.ndarray]:
+        return postprocess(codes_to_boxes(m.codes).double().numpy(), m.scores.double().numpy(),
+                           score_threshold=cfg.detection_threshold, nms_iou=0.15, top=300,
+                           range_m=cfg.range_xy_m)
+
+    ego_pose = messages[0].pose_matrix()
+    sent = [AgentDetections(*own(m), relative_pose(m.pose_matrix(), ego_pose)) for m in messages[1:]]
+    return late_fusion(*own(messages[0]), sent, nms_iou=0.15, range_m=cfg.range_xy_m,
+                       merge_iou=merge_iou)
 
 
 def main() -> None:
@@ -115,7 +160,7 @@ def main() -> None:
     model = load_checkpoint(args.checkpoint).model.eval()
     store = FrameStore(args.data)
     disk = DetectionStore(args.detections, detector_digest(model)) if args.detections else None
-    acc, (objects, reach_in, reach_out, kept_reach) = evaluate(model, store, frames=args.frames, k=args.k,
+    acc, (objects, reach_in, reach_out, kept_reach, correlation) = evaluate(model, store, frames=args.frames, k=args.k,
                                                    disk=disk, merge_iou=args.merge_iou)
     print(f"{min(args.frames, len(store))} frames of {', '.join(map(str, args.data))}; k = {args.k}; "
           f"{objects} objects")
@@ -127,6 +172,9 @@ def main() -> None:
           f"fused boxes {reach_out / max(objects, 1):.3f}")
     print(f"objects a kept detection reaches at IoU {REACH_IOU}: bypass "
           f"{kept_reach['bypass'] / max(objects, 1):.3f}, fused {kept_reach['fused'] / max(objects, 1):.3f}")
+    if correlation is not None:
+        print(f"correlation of the predicted quality with the true IoU, slots within IoU "
+              f"{QUALITY_MIN_IOU} of an object: {correlation:.2f}")
 
 
 if __name__ == "__main__":

@@ -250,7 +250,7 @@ def nms_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.n
 
 
 def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
-              merge_iou: float | None) -> tuple[np.ndarray, np.ndarray]:
+              merge_iou: float | None, quality: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """NMS whose kept boxes absorb their duplicates -> merged (K, 7) boxes, (K,) scores.
 
     The greedy pass is ``nms_bev``'s. A kept box's duplicates are the boxes it suppresses
@@ -262,6 +262,10 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
     several views of one object share its probability rather than each carrying it;
     the best view's score alone ranks the object too low. Weighted box fusion (Solovyev
     et al., 2021) merges overlapping boxes from several detectors the same way.
+    With ``quality`` (N,), each box's predicted IoU with its object, a kept box reports
+    the whole box (yaw too) of its duplicate with the highest quality instead of the
+    average (IoU-guided NMS, Jiang et al., 2018): an average of a well-placed view and a
+    poor one is placed worse than the first. The score is the noisy-or as before.
     Returns best first; equal scores keep the input order. ``merge_iou`` None is plain NMS.
     """
     b = _as_boxes(boxes)
@@ -271,10 +275,14 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
         return b[kept], s[kept]
     if s.shape != (len(b),):
         raise ValueError(f"scores must be ({len(b)},), got shape {s.shape}")
+    q = None if quality is None else np.asarray(quality, dtype=np.float64)
+    if q is not None and q.shape != (len(b),):
+        raise ValueError(f"quality must be ({len(b)},), got shape {q.shape}")
     if not 0.0 <= iou_threshold <= merge_iou <= 1.0:
         raise ValueError(f"need 0 <= iou_threshold <= merge_iou <= 1, got {iou_threshold}, {merge_iou}")
     order = np.argsort(-s, kind="stable")
     b, s = b[order], s[order]
+    q = None if q is None else q[order]
     iou = bev_iou(b, b)
     suppressed = np.zeros(len(b), dtype=bool)
     out_b, out_s = [], []
@@ -285,8 +293,11 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
         members[rank] = True
         box, score = b[rank].copy(), s[rank]
         if members.sum() > 1:
-            weights = s[members] + 1e-12  # all-zero scores still average
-            box[:6] = weights @ b[members, :6] / weights.sum()
+            if q is None:
+                weights = s[members] + 1e-12  # all-zero scores still average
+                box[:6] = weights @ b[members, :6] / weights.sum()
+            else:  # the first of the best placed, in score order
+                box = b[np.flatnonzero(members)[np.argmax(q[members])]].copy()
             score = 1.0 - np.prod(1.0 - np.clip(s[members], 0.0, 1.0))
         out_b.append(box)
         out_s.append(score)

@@ -130,6 +130,12 @@ class ModelConfig:
     # model extended with it starts unchanged. Needs residual co-heads (the priors). Off by
     # default, so configs stored before it existed load as they were.
     box_embedding: bool = False
+    # A localisation-quality head on the last EQFormer layer predicts each slot's BEV IoU
+    # with its object, and a fused score becomes the geometric mean of the class score and
+    # that quality (IoU-aware scoring, as VarifocalNet and IoU-aware RetinaNet score), so
+    # well-placed boxes rank first, which is what AP@0.7 counts (cocmt/fusion.py). Off by
+    # default, so configs stored before it existed load as they were.
+    quality_head: bool = False
     # ---- feature-map fusion (cocmt/mapfusion.py, the baselines that send BEV maps) ----
     # Detection layers fine-tuned on fused maps beside CoCMT's (``CoCMT.maps``), and one
     # learned channel compressor per ratio in ``map_ratios``. Off by default, so configs

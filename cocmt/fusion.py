@@ -24,6 +24,11 @@ which late fusion merges by NMS; the co-heads learn where the fused evidence mov
 With ``box_embedding`` each slot's query also carries an embedding of its prior (the
 box and score its sender reported, in the ego frame) and of its sender's distance to
 it, added before the EQFormer, so attention can compare the views' refined boxes.
+
+With ``quality_head`` a small head reads each slot's last-layer features with its fused
+box, class score and sender's distance, and predicts the BEV IoU of that box with its
+object; the slot's score is then sqrt(class score x quality). One-to-one matching teaches
+the class scores which slot is an object's positive, not how well its box is placed.
 """
 
 from __future__ import annotations
@@ -72,7 +77,9 @@ class FusionOutput:
     ``layer_codes`` (layers, B, S, 8) and ``layer_logits`` (layers, B, S, C) feed the
     losses; ``valid`` (B, S) marks real slots; ``scores`` (B, S) are the last layer's
     foreground probabilities (0 on padding and on slots sent from outside the range);
-    ``blocked`` (B, S, S) is the mask used.
+    ``blocked`` (B, S, S) is the mask used. With a quality head, ``quality_logits`` (B, S)
+    predict each slot's last-layer box's BEV IoU with its object, ``quality`` is their
+    sigmoid, and ``scores`` are sqrt(foreground probability x quality).
     """
 
     layer_codes: Tensor
@@ -80,6 +87,11 @@ class FusionOutput:
     valid: Tensor
     scores: Tensor
     blocked: Tensor
+    quality_logits: Tensor | None = None
+
+    @property
+    def quality(self) -> Tensor | None:
+        return None if self.quality_logits is None else torch.sigmoid(self.quality_logits)
 
 
 # What the box embedding reads per slot: centre (3), log size (3), yaw (2), score, sender range.
@@ -90,7 +102,8 @@ class CooperativeFusion(nn.Module):
     def __init__(self, *, width: int, max_agents: int, slots: int, range_xy_m: float, z_min_m: float,
                  z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str,
                  trim_padding: bool = True, prior: DetectionHead | None = None,
-                 mln_time: bool = False, box_embedding: bool = False):
+                 mln_time: bool = False, box_embedding: bool = False, quality_head: bool = False,
+                 quality_hidden: int = 64):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
         self.trim_padding = trim_padding
@@ -103,6 +116,10 @@ class CooperativeFusion(nn.Module):
         if box_embedding:
             self.box_embed = nn.Sequential(nn.Linear(BOX_FEATURES, width), nn.ReLU(inplace=True),
                                            nn.Linear(width, width))
+        self.quality = None  # last of all, for the same reason
+        if quality_head:
+            self.quality = nn.Sequential(nn.Linear(width + BOX_FEATURES, quality_hidden),
+                                         nn.ReLU(inplace=True), nn.Linear(quality_hidden, 1))
 
     @torch.no_grad()
     def _prior(self, m: QueryMessage, transform: Tensor, centres: Tensor, codes: Tensor,
@@ -188,15 +205,22 @@ class CooperativeFusion(nn.Module):
         # co-heads), keeping those edge boxes held CoCMT AP@0.3 at 0.897 against 0.923.
         inside = (centres[..., :2].abs() <= self.range_kwargs["range_xy_m"]).all(-1)
         scores = foreground_scores(out.layer_logits[-1], self.classification) * valid * inside
+        quality = None
+        if self.quality is not None:  # its loss reaches the EQFormer's features, never a box
+            codes = out.layer_codes[-1].detach()
+            boxes = self._box_features(codes, normalise_centres(codes[..., :3], **self.range_kwargs),
+                                       scores.detach(), torch.where(valid, batch.sender_range, 0.0))
+            quality = self.quality(torch.cat([out.layer_features[-1], boxes], dim=-1))[..., 0]
+            scores = (scores * torch.sigmoid(quality)).sqrt()
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
-                            scores=scores, blocked=out.blocked)
+                            scores=scores, blocked=out.blocked, quality_logits=quality)
 
-    def _box_features(self, prior_codes: Tensor, reference: Tensor, scores: Tensor,
+    def _box_features(self, codes: Tensor, reference: Tensor, scores: Tensor,
                       sender_range: Tensor) -> Tensor:
-        """(B, S, BOX_FEATURES): each slot's reported box (centre in [0, 1] of the range, log
-        size, yaw's sine and cosine), its score, and its sender's distance over the range."""
+        """(B, S, BOX_FEATURES): each slot's box ``codes`` (centre in [0, 1] of the range,
+        log size, yaw's sine and cosine), its score, and its sender's distance over the range."""
         far = (sender_range / self.range_kwargs["range_xy_m"])[..., None]
-        return torch.cat([reference, prior_codes[..., 3:], scores[..., None], far], dim=-1)
+        return torch.cat([reference, codes[..., 3:], scores[..., None], far], dim=-1)
 
 
 def _padded(t: Tensor, length: int) -> Tensor:
@@ -257,7 +281,8 @@ def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = Non
         z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
         eqformer=build_eqformer(cfg), classification=cfg.classification,
         trim_padding=cfg.use_validity_mask, prior=prior(), mln_time=cfg.mln_time,
-        box_embedding=cfg.box_embedding), generator)
+        box_embedding=cfg.box_embedding, quality_head=cfg.quality_head, quality_hidden=cfg.head_hidden),
+        generator)
     if fusion.box_embed is not None:
         with torch.no_grad():  # at the start the embedding adds nothing
             fusion.box_embed[-1].weight.zero_()

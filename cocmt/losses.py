@@ -204,6 +204,31 @@ def noisy_or_bag_loss(logits: Tensor, bags: Tensor, target_labels: Sequence[Tens
     return total
 
 
+# Slots a quality head learns on: those whose box overlaps an object at least this much,
+# the boxes a merging NMS gathers around an object and chooses among (IoU-Net trains on
+# boxes above 0.5 with their object; the merge IoU here is 0.5 against the leading box).
+QUALITY_MIN_IOU = 0.3
+
+
+def quality_loss(quality_logits: Tensor, codes: Tensor, target_boxes: Sequence[Tensor],
+                 valid: Tensor, min_iou: float = QUALITY_MIN_IOU) -> Tensor:
+    """Binary cross-entropy of each slot's predicted quality (B, S logits) against the BEV
+    IoU of its box (``codes`` (B, S, 8), detached) with the object it overlaps best, over
+    the valid slots whose best IoU is at least ``min_iou``; their mean (0 when none)."""
+    logits, targets = [], []
+    for i, boxes in enumerate(target_boxes):
+        rows = valid[i].nonzero()[:, 0]
+        if len(boxes) == 0 or len(rows) == 0:
+            continue
+        best, _ = _best_overlap(codes[i][rows], boxes)
+        near = best >= min_iou
+        logits.append(quality_logits[i][rows[near.to(rows.device)]])
+        targets.append(best[near].to(quality_logits))
+    if not logits or not sum(len(t) for t in targets):
+        return quality_logits.sum() * 0.0  # still a graph: backward() runs
+    return F.binary_cross_entropy_with_logits(torch.cat(logits), torch.cat(targets))
+
+
 @dataclass(frozen=True)
 class CoCMTLossTerms:
     total: Tensor

@@ -21,13 +21,15 @@ def postprocess(
     top: int = 300,
     range_m: float,
     merge_iou: float | None = None,
+    quality: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 7) boxes and (N,) scores -> the kept (K, 7) boxes and (K,) scores, best first.
 
     Steps: the ``top`` highest scores; scores strictly above ``score_threshold``;
     rotated BEV NMS suppressing IoU > ``nms_iou``, where with ``merge_iou`` each kept
-    box absorbs the duplicates it suppresses above that IoU (``cocmt.boxes.merge_bev``);
-    centres with |x| <= range_m and |y| <= range_m (the square evaluation range).
+    box absorbs the duplicates it suppresses above that IoU (``cocmt.boxes.merge_bev``;
+    with ``quality`` (N,), its best-placed duplicate's box); centres with |x| <= range_m
+    and |y| <= range_m (the square evaluation range).
     """
     b = np.asarray(boxes, dtype=np.float64)
     s = np.asarray(scores, dtype=np.float64)
@@ -41,8 +43,13 @@ def postprocess(
     order = np.argsort(-s, kind="stable")[:top]
     order = order[s[order] > score_threshold]
     b, s = b[order], s[order]
+    if quality is not None:
+        quality = np.asarray(quality, dtype=np.float64)
+        if quality.shape != (len(boxes),):
+            raise ValueError(f"quality must be ({len(boxes)},), got shape {quality.shape}")
+        quality = quality[order]
 
-    b, s = merge_bev(b, s, nms_iou, merge_iou)
+    b, s = merge_bev(b, s, nms_iou, merge_iou, quality)
 
     inside = (np.abs(b[:, 0]) <= range_m) & (np.abs(b[:, 1]) <= range_m)
     return b[inside], s[inside]

@@ -41,7 +41,7 @@ from cocmt.checkpoint import CheckpointError
 from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
-from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss
+from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss, quality_loss
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
 from cocmt.postprocess import drop_own_box
@@ -135,6 +135,12 @@ class TrainConfig:
     # Stage 2: every EQFormer layer (and every decoder layer of the ego) pays the loss, the
     # synergistic deep supervision; false: only the last of each (the paper's ablation).
     deep_supervision: bool = True
+    # Stage 2 with a quality head (``--model quality_head=true``): the weight of its loss
+    # (cocmt.losses.quality_loss), and with ``quality_only`` only the head trains, every
+    # other weight as --init has it (the co-heads too, whatever ``cohead_init`` says), so
+    # the fused boxes and class scores are --init's and only the quality factor is new.
+    quality_weight: float = bounded(1.0, lo=0.0, hi=1e3)
+    quality_only: bool = False
     checkpoint_every_s: float = bounded(120.0, lo=0.0, hi=1e6)
     val_every: int = bounded(250, lo=0, hi=10**8)  # steps; 0 disables
     val_frames: int = bounded(40, lo=1, hi=10**6)
@@ -155,13 +161,16 @@ class TrainConfig:
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
         for name in ("quality_assign", "bag_assign", "own_box_target", "pose_noise_xy",
                      "pose_noise_yaw_deg", "fresh_fusion", "detections_dir", "cav_dropout",
-                     "cav_k_min"):
+                     "cav_k_min", "quality_only"):
             if getattr(self, name) and self.stage != 2:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
         if self.map_part not in ("detection", "compressors"):
             raise ConfigError(f"--option map_part={self.map_part!r}: accepted detection, compressors")
         if self.bag_assign and self.quality_assign:
             raise ConfigError("--option bag_assign and quality_assign exclude each other")
+        if self.quality_only and not self.freeze_detector:
+            raise ConfigError("--option quality_only trains the quality head alone: it needs the "
+                              "detector frozen")
 
 
 def load_train_config(options: dict[str, Any], model: dict[str, Any] | None = None) -> TrainConfig:
@@ -236,6 +245,9 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         model.train()
         if cfg.stage == 2 and cfg.freeze_detector:
             model.detector.eval()  # frozen: no dropout noise in the shared queries
+        if cfg.stage == 2 and cfg.quality_only:
+            model.fusion.eval()    # the head reads the features inference gives it
+            model.fusion.quality.train()
         if cfg.stage == 1 and cfg.refine_only:
             model.detector.eval()  # frozen up to the refiner: batch norms keep their statistics
             model.detector.refiner.train()
@@ -342,6 +354,11 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
                      if cfg.own_box_target else targets)
     with _autocast(cfg):
         fused = _as_fp32(model.fuse_batch([s.messages for s in samples]))
+    quality = None
+    if fused.quality_logits is not None:
+        quality = quality_loss(fused.quality_logits, fused.layer_codes[-1], fused_targets, fused.valid)
+        if cfg.quality_only:  # nothing else trains: the set losses would only cost time
+            return quality, {"quality": float(quality.detach())}, len(samples)
     ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
     ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
     fused_codes, fused_logits = fused.layer_codes, fused.layer_logits
@@ -353,7 +370,10 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
                                   fused_targets=fused_targets)
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
-    return terms.total, parts, len(samples)
+    if quality is None:
+        return terms.total, parts, len(samples)
+    parts["quality"] = float(quality.detach())
+    return terms.total + cfg.quality_weight * quality, parts, len(samples)
 
 
 def _thinned(sample: _Detections, cfg: TrainConfig, rng: np.random.Generator) -> _Detections:
@@ -511,10 +531,13 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if cfg.fresh_fusion:
         model = _fresh_fusion_model(cfg, init)
     else:
-        model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.", "fusion.box_embed."))
+        model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.", "fusion.box_embed.",
+                                             "fusion.quality."))
                  if cfg.model
                  else _load_init(init).model)
-    if cfg.cohead_init == "detector":
+    if cfg.quality_only and model.fusion.quality is None:
+        raise ConfigError("--option quality_only needs a quality head (--model quality_head=true)")
+    if cfg.cohead_init == "detector" and not cfg.quality_only:
         copy_detector_head(model)
     return model
 
@@ -576,6 +599,7 @@ _START_FRESH = {
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
     "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
     "fusion.box_embed.": lambda m: None,  # built ending in zero: it adds nothing at the start
+    "fusion.quality.": lambda m: None,    # the seeded initialisation (a read-out: it moves no box)
     "maps.": lambda m: m.maps.start_from(m.detector),   # the trained detection layers
     "maps.compressors.": lambda m: None,  # the seeded initialisation
 }
@@ -607,7 +631,10 @@ def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
             p.requires_grad_(True)
     model.detector.frozen_base = refine_only
     for p in model.fusion.parameters():
-        p.requires_grad_(cfg.stage == 2)
+        p.requires_grad_(cfg.stage == 2 and not cfg.quality_only)
+    if cfg.quality_only:
+        for p in model.fusion.quality.parameters():
+            p.requires_grad_(True)
     if model.maps is not None:
         for name, p in model.maps.named_parameters():
             p.requires_grad_(cfg.stage == 3 and name.startswith(cfg.map_part + "."))
@@ -624,6 +651,8 @@ def _optimiser(model: CoCMT, cfg: TrainConfig):
         params = model.detector.refiner.parameters()
     elif cfg.stage == 3:
         params = getattr(model.maps, cfg.map_part).parameters()
+    elif cfg.stage == 2 and cfg.quality_only:
+        params = model.fusion.quality.parameters()
     elif cfg.stage == 2 and cfg.freeze_detector:
         params = model.fusion.parameters()
     else:

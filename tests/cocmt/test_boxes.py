@@ -276,6 +276,22 @@ def test_merging_at_iou_one_is_plain_nms(seed):
     assert np.array_equal(merged, boxes[kept]) and np.array_equal(merged_scores, scores[kept])
 
 
+def test_with_quality_a_cluster_reports_its_best_placed_box_whole_and_the_same_score():
+    # three views of one object, the least confident predicted best placed
+    boxes = np.concatenate([box(x=0.1, l=2.0, yaw=math.pi), box(l=2.2), box(x=-0.1, l=2.1, yaw=0.05),
+                            box(x=9.0)])
+    scores = np.array([0.5, 0.6, 0.2, 0.7])
+    merged, merged_scores = merge_bev(boxes, scores, 0.15, 0.5, quality=np.array([0.6, 0.5, 0.9, 0.1]))
+    assert merged_scores == pytest.approx([1 - 0.5 * 0.4 * 0.8, 0.7])   # the noisy-or, unchanged
+    assert merged[0].tolist() == boxes[2].tolist()                      # yaw and all
+    assert merged[1].tolist() == box(x=9.0)[0].tolist()                 # alone: its own box
+    # equal quality: the first in score order; and the shape is checked
+    tied, _ = merge_bev(boxes, scores, 0.15, 0.5, quality=np.array([0.5, 0.5, 0.5, 0.5]))
+    assert tied[0].tolist() == boxes[1].tolist()
+    with pytest.raises(ValueError, match="quality"):
+        merge_bev(boxes, scores, 0.15, 0.5, quality=np.ones(3))
+
+
 def test_merge_thresholds_are_checked():
     with pytest.raises(ValueError, match="merge_iou"):
         merge_bev(box(), np.array([0.5]), 0.5, 0.3)

@@ -344,3 +344,31 @@ def test_the_box_embedding_starts_at_nothing_and_then_lets_slots_read_each_other
         unseen = plain([[ego, cav_sending(3.0)]]), plain([[ego, cav_sending(6.0)]])
     assert not torch.allclose(short.layer_logits[:, 0, :3], long.layer_logits[:, 0, :3])
     torch.testing.assert_close(unseen[0].layer_logits[:, 0, :3], unseen[1].layer_logits[:, 0, :3])
+
+
+def test_the_quality_head_reads_the_fusion_rescores_it_and_moves_no_box():
+    import dataclasses
+
+    from cocmt.heads import codes_to_boxes
+    from cocmt.losses import quality_loss
+
+    cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0)
+    plain = build_fusion(cfg, 0).eval()
+    rated = build_fusion(dataclasses.replace(cfg, quality_head=True), 0).eval()
+    missing, _ = rated.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(k.startswith("quality.") for k in missing)
+    frame = [message(4, pose(0.0, 0.0, 0.0), 0), message(3, pose(4.0, 2.0, 0.5), 1, agent=1)]
+    a, b = plain([frame]), rated([frame])
+    assert a.quality is None
+    torch.testing.assert_close(a.layer_codes, b.layer_codes)     # the head moves no box
+    torch.testing.assert_close(a.layer_logits, b.layer_logits)
+    assert b.quality.shape == b.scores.shape and ((b.quality > 0) & (b.quality < 1)).all()
+    torch.testing.assert_close(b.scores, (a.scores * b.quality).sqrt())   # IoU-aware scores
+    # its loss reaches the head and the EQFormer's features, never a co-head
+    target = codes_to_boxes(b.layer_codes[-1, 0, :2].detach())
+    loss = quality_loss(b.quality_logits, b.layer_codes[-1], [target], b.valid)
+    loss.backward()
+    grads = {name: p.grad for name, p in rated.named_parameters()}
+    assert all(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("quality."))
+    assert all(grads[n].abs().sum() > 0 for n in grads if n.startswith("eqformer.layers.0."))
+    assert all(g is None for n, g in grads.items() if n.startswith("eqformer.heads."))

@@ -233,3 +233,32 @@ def test_fused_targets_replace_the_targets_of_the_fused_layers_only():
     assert float(more.cooperative.total.detach()) != pytest.approx(float(same.cooperative.total.detach()))
     alone = loss(fused_codes, fused_logits, extra, valid=valid)
     assert float(more.cooperative.total.detach()) == pytest.approx(float(alone.total.detach()))
+
+
+def test_quality_loss_targets_each_near_slots_iou_and_ignores_far_and_padded_slots():
+    import numpy as np
+    import torch.nn.functional as F
+
+    from cocmt.boxes import bev_iou
+    from cocmt.losses import quality_loss
+
+    target = torch.tensor([[0.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0]])
+    slots = torch.tensor([[0.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0],     # on the object: IoU 1
+                          [0.8, 0.3, -1.0, 4.0, 2.0, 1.5, 0.1],     # near it
+                          [20.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0],    # far: no target
+                          [0.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0]])    # padding
+    codes = boxes_to_codes(slots)[None]
+    logits = torch.tensor([[0.3, -0.2, 1.0, 5.0]], requires_grad=True)
+    valid = torch.tensor([[True, True, True, False]])
+    near = float(bev_iou(slots[1:2].double().numpy(), target.double().numpy())[0, 0])
+    assert 0.3 < near < 0.9
+    loss = quality_loss(logits, codes, [target], valid)
+    expected = F.binary_cross_entropy_with_logits(torch.tensor([0.3, -0.2]), torch.tensor([1.0, near]))
+    assert float(loss.detach()) == pytest.approx(float(expected), rel=1e-4)
+    loss.backward()
+    assert logits.grad[0, 2:].abs().sum() == 0 and logits.grad[0, :2].abs().sum() > 0
+    # no object near any slot: zero, and backward still runs
+    empty = quality_loss(logits, codes, [torch.zeros(0, 7)], valid)
+    assert float(empty.detach()) == 0.0 and empty.requires_grad
+    far = quality_loss(logits, codes, [target + torch.tensor([50.0, 0, 0, 0, 0, 0, 0])], valid)
+    assert np.isfinite(float(far.detach()))

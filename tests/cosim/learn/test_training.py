@@ -535,3 +535,27 @@ def test_a_fresh_fusion_keeps_the_detector_starts_at_the_senders_boxes_and_can_d
         last = model.fusion.eqformer.heads[-1].cls[-1].weight.grad
         assert last is not None and last.abs().sum() > 0
         assert (first is not None and first.abs().sum() > 0) == deep
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_quality_only_trains_the_quality_head_and_leaves_every_other_weight_as_init(data, tmp_path):
+    from cocmt.checkpoint import save_checkpoint
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+    from cosim.core.errors import ConfigError
+
+    trained = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6,
+                                           cohead_residual=True), 0)
+    save_checkpoint(tmp_path / "init.pt", trained)
+    with pytest.raises(ConfigError, match="quality head"):
+        train(_cfg(stage=2, quality_only=True), [data], tmp_path / "none", init=tmp_path / "init.pt")
+    out = train(_cfg(stage=2, steps=3, quality_only=True, lr=1e-2, model={"quality_head": True}),
+                [data], tmp_path / "q", init=tmp_path / "init.pt")
+    before, after = trained.state_dict(), load_checkpoint(out).model.state_dict()
+    added = {k for k in after if k not in before}
+    assert added and all(k.startswith("fusion.quality.") for k in added)
+    assert all(torch.equal(before[k], after[k]) for k in before)   # the co-heads too (no head copy)
+    fresh = build_model(load_checkpoint(out).model.config, 3).state_dict()
+    assert any(not torch.equal(fresh[k], after[k]) for k in added)  # the head learned
+    log = pd.read_csv(tmp_path / "q" / "log.csv")
+    assert list(log.columns[:3]) == ["step", "loss", "quality"] and (log.loss == log.quality).all()
