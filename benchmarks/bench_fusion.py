@@ -72,7 +72,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
     cfg = model.config
     train_cfg = TrainConfig(stage=2, cav_k=k)
     layers = cfg.eqformer_layers
-    names = ["no fusion", "late fusion, merged", "bypass", "fused", "fused boxes, sent scores", "sent boxes, fused scores"]
+    names = ["no fusion", "late fusion, merged", "bypass", "fused", "fused boxes, sent scores",
+             "sent boxes, fused scores"]
     names += [f"fused, layer {i + 1}" for i in range(layers - 1)]
     rated = model.fusion.quality is not None
     names += ["fused, class scores", "fused, predicted-best pick"] * rated + ["fused, oracle pick"]
@@ -160,8 +161,8 @@ def main() -> None:
     model = load_checkpoint(args.checkpoint).model.eval()
     store = FrameStore(args.data)
     disk = DetectionStore(args.detections, detector_digest(model)) if args.detections else None
-    acc, (objects, reach_in, reach_out, kept_reach, correlation) = evaluate(model, store, frames=args.frames, k=args.k,
-                                                   disk=disk, merge_iou=args.merge_iou)
+    acc, (objects, reach_in, reach_out, kept_reach, correlation) = evaluate(
+        model, store, frames=args.frames, k=args.k, disk=disk, merge_iou=args.merge_iou)
     print(f"{min(args.frames, len(store))} frames of {', '.join(map(str, args.data))}; k = {args.k}; "
           f"{objects} objects")
     print(f"{'':28s} AP@0.3 AP@0.5 AP@0.7")
