@@ -192,12 +192,13 @@ class CooperativeFusion(nn.Module):
         valid, centres, scores, prior_codes, prior_logits = _finite_slots(batch, x)
         x = torch.where(valid[..., None], x, 0.0)  # padding stays zero after MLN's shift
         reference = normalise_centres(centres, **self.range_kwargs)  # (B, S, 3) in [0, 1]
+        sender_range = torch.where(valid, batch.sender_range, 0.0)
         prior = {}
         if prior_codes is not None:
             prior = dict(prior_codes=prior_codes, prior_logits=prior_logits)
         if self.box_embed is not None and prior_codes is not None:
             x = x + torch.where(valid[..., None], self.box_embed(self._box_features(
-                prior_codes, reference, scores, torch.where(valid, batch.sender_range, 0.0))), 0.0)
+                prior_codes, reference, scores, sender_range)), 0.0)
         out: EQFormerOutput = self.eqformer(x, reference, valid, centres, scores, **prior)
         # A slot whose sent centre lies outside the ego's range has its reference clamped
         # to the range's edge, where its box would land: it takes part in attention but
@@ -209,7 +210,7 @@ class CooperativeFusion(nn.Module):
         if self.quality is not None:  # its loss reaches the EQFormer's features, never a box
             codes = out.layer_codes[-1].detach()
             boxes = self._box_features(codes, normalise_centres(codes[..., :3], **self.range_kwargs),
-                                       scores.detach(), torch.where(valid, batch.sender_range, 0.0))
+                                       scores.detach(), sender_range)
             quality = self.quality(torch.cat([out.layer_features[-1], boxes], dim=-1))[..., 0]
             scores = (scores * torch.sigmoid(quality)).sqrt()
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
