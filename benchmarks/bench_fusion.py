@@ -16,7 +16,8 @@ post-processing (score cut, the merging NMS, the ego's own box dropped) scores:
   co-heads' class scores alone, without the predicted quality; ``fused, predicted-best
   pick``: each cluster of the merging NMS reports its member the head predicts best
   placed instead of the score-weighted mean; and how the predicted quality correlates
-  with the true IoU over the slots within IoU 0.3 of an object;
+  with the true IoU over the slots within IoU 0.3 of an object; ``fused, merge x
+  quality^p``: each cluster's boxes averaged with weights score x quality ** p;
 - ``fused, oracle pick``: each object's cluster in the merging NMS reports its member box
   truly best placed (its IoU with the objects, ``cocmt.boxes.merge_bev``'s quality), the
   most a choice among the boxes the fusion holds can give;
@@ -36,6 +37,7 @@ the fusion.
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +66,8 @@ def frame_picks(store: FrameStore, frames: int) -> np.ndarray:
 
 
 def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionStore | None,
-             merge_iou: float) -> tuple[dict[str, APAccumulator], tuple]:
+             merge_iou: float, quality_powers: tuple[float, ...] = (1.0, 2.0, 4.0)
+             ) -> tuple[dict[str, APAccumulator], tuple]:
     """The rows of this module over ``frames`` frames of ``store``: {name: APAccumulator},
     and (objects, objects a sent box reaches, objects a fused box reaches, {"bypass",
     "fused": objects a box kept by the post-processing reaches}, the correlation of the
@@ -76,7 +79,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
              "sent boxes, fused scores"]
     names += [f"fused, layer {i + 1}" for i in range(layers - 1)]
     rated = model.fusion.quality is not None
-    names += ["fused, class scores", "fused, predicted-best pick"] * rated + ["fused, oracle pick"]
+    weighted = [f"fused, merge x quality^{p:g}" for p in quality_powers]
+    names += (["fused, class scores", "fused, predicted-best pick"] + weighted) * rated + ["fused, oracle pick"]
     acc = {name: APAccumulator() for name in names}
     reach_in = reach_out = objects = 0
     kept_reach = {"bypass": 0, "fused": 0}
@@ -108,6 +112,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
             quality = fused.quality[0][valid].double().numpy()
             candidates["fused, class scores"] = (fused_boxes, fused_scores ** 2 / quality)
             candidates["fused, predicted-best pick"] = (fused_boxes, fused_scores, quality)
+            for name, power in zip(weighted, quality_powers):
+                candidates[name] = (fused_boxes, fused_scores, quality, power)
             near = placed >= QUALITY_MIN_IOU
             predicted.append(quality[near])
             placed_near.append(placed[near])
@@ -120,7 +126,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
         for name, (boxes, scores, *quality) in candidates.items():
             kept = postprocess(boxes, scores, score_threshold=cfg.detection_threshold, nms_iou=0.15,
                                top=300, range_m=cfg.range_xy_m, merge_iou=merge_iou,
-                               quality=quality[0] if quality else None)
+                               quality=quality[0] if quality else None,
+                               quality_power=quality[1] if len(quality) > 1 else math.inf)
             kept = drop_own_box(*kept, truth.own_box)
             acc[name].add(*kept, truth.targets)
             if name in kept_reach and len(truth.targets) and len(kept[0]):
@@ -156,13 +163,16 @@ def main() -> None:
     parser.add_argument("--detections", type=Path, default=None, help="stage-1 messages kept here")
     parser.add_argument("--merge-iou", type=float, default=0.5,
                         help="the NMS's merge IoU (cosim's model.merge_iou); 1 for plain NMS")
+    parser.add_argument("--quality-powers", type=float, nargs="*", default=[1.0, 2.0, 4.0],
+                        help="powers p of the `fused, merge x quality^p` rows (a quality head)")
     args = parser.parse_args()
     flush_denormals()
     model = load_checkpoint(args.checkpoint).model.eval()
     store = FrameStore(args.data)
     disk = DetectionStore(args.detections, detector_digest(model)) if args.detections else None
     acc, (objects, reach_in, reach_out, kept_reach, correlation) = evaluate(
-        model, store, frames=args.frames, k=args.k, disk=disk, merge_iou=args.merge_iou)
+        model, store, frames=args.frames, k=args.k, disk=disk, merge_iou=args.merge_iou,
+        quality_powers=tuple(args.quality_powers))
     print(f"{min(args.frames, len(store))} frames of {', '.join(map(str, args.data))}; k = {args.k}; "
           f"{objects} objects")
     print(f"{'':28s} AP@0.3 AP@0.5 AP@0.7")

@@ -14,6 +14,8 @@ driving scene).
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -250,7 +252,8 @@ def nms_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.n
 
 
 def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
-              merge_iou: float | None, quality: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+              merge_iou: float | None, quality: np.ndarray | None = None,
+              quality_power: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
     """NMS whose kept boxes absorb their duplicates -> merged (K, 7) boxes, (K,) scores.
 
     The greedy pass is ``nms_bev``'s. A kept box's duplicates are the boxes it suppresses
@@ -262,10 +265,11 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
     several views of one object share its probability rather than each carrying it;
     the best view's score alone ranks the object too low. Weighted box fusion (Solovyev
     et al., 2021) merges overlapping boxes from several detectors the same way.
-    With ``quality`` (N,), each box's predicted IoU with its object, a kept box reports
-    the whole box (yaw too) of its duplicate with the highest quality instead of the
-    average (IoU-guided NMS, Jiang et al., 2018): an average of a well-placed view and a
-    poor one is placed worse than the first. The score is the noisy-or as before.
+    With ``quality`` (N,), each box's predicted IoU with its object, the weights become
+    score x quality ** ``quality_power``: an average of a well-placed view and a poor one
+    is placed worse than the first. With the power infinite (the default) a kept box
+    reports the whole box (yaw too) of its duplicate with the highest quality (IoU-guided
+    NMS, Jiang et al., 2018). The score is the noisy-or as before.
     Returns best first; equal scores keep the input order. ``merge_iou`` None is plain NMS.
     """
     b = _as_boxes(boxes)
@@ -278,6 +282,8 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
     q = None if quality is None else np.asarray(quality, dtype=np.float64)
     if q is not None and q.shape != (len(b),):
         raise ValueError(f"quality must be ({len(b)},), got shape {q.shape}")
+    if not quality_power >= 0.0:
+        raise ValueError(f"quality_power must be >= 0, got {quality_power}")
     if not 0.0 <= iou_threshold <= merge_iou <= 1.0:
         raise ValueError(f"need 0 <= iou_threshold <= merge_iou <= 1, got {iou_threshold}, {merge_iou}")
     order = np.argsort(-s, kind="stable")
@@ -293,11 +299,13 @@ def merge_bev(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
         members[rank] = True
         box, score = b[rank].copy(), s[rank]
         if members.sum() > 1:
-            if q is None:
-                weights = s[members] + 1e-12  # all-zero scores still average
-                box[:6] = weights @ b[members, :6] / weights.sum()
-            else:  # the first of the best placed, in score order
+            if q is not None and math.isinf(quality_power):  # the first of the best placed
                 box = b[np.flatnonzero(members)[np.argmax(q[members])]].copy()
+            else:
+                weights = s[members] + 1e-12  # all-zero scores still average
+                if q is not None:
+                    weights = weights * np.clip(q[members], 1e-12, None) ** quality_power
+                box[:6] = weights @ b[members, :6] / weights.sum()
             score = 1.0 - np.prod(1.0 - np.clip(s[members], 0.0, 1.0))
         out_b.append(box)
         out_s.append(score)

@@ -136,6 +136,14 @@ class ModelConfig:
     # well-placed boxes rank first, which is what AP@0.7 counts (cocmt/fusion.py). Off by
     # default, so configs stored before it existed load as they were.
     quality_head: bool = False
+    # The last co-head refines a learned weighted mean of the sent boxes within
+    # ``view_merge_radius_m`` of its slot's and sent with a score of at least
+    # ``view_merge_min_score`` (its object's other views) instead of the slot's own sent
+    # box (cocmt/viewmerge.py). Needs residual co-heads (the sent boxes). Off by default,
+    # so configs stored before it existed load as they were.
+    view_merge: bool = False
+    view_merge_radius_m: float = 2.0
+    view_merge_min_score: float = 0.0
     # ---- feature-map fusion (cocmt/mapfusion.py, the baselines that send BEV maps) ----
     # Detection layers fine-tuned on fused maps beside CoCMT's (``CoCMT.maps``), and one
     # learned channel compressor per ratio in ``map_ratios``. Off by default, so configs
@@ -171,6 +179,10 @@ class ModelConfig:
             problems.append("cohead_residual needs classification 'focal' (a logit per class)")
         if self.box_embedding and not self.cohead_residual:
             problems.append("box_embedding needs cohead_residual (the senders' boxes)")
+        if self.view_merge and not self.cohead_residual:
+            problems.append("view_merge needs cohead_residual (the senders' boxes)")
+        if not self.view_merge_radius_m > 0:
+            problems.append(f"view_merge_radius_m must be > 0, got {self.view_merge_radius_m}")
         if self.merge_iou is not None and not 0.15 <= self.merge_iou <= 1.0:
             problems.append("merge_iou must lie in [0.15, 1] (the NMS IoU is 0.15) or be None")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:

@@ -8,6 +8,7 @@ layer; every layer's output goes to its own co-head (synergistic deep supervisio
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -58,11 +59,14 @@ class EQFormer(nn.Module):
 
     def forward(self, queries: Tensor, reference: Tensor, valid: Tensor, centres: Tensor,
                 scores: Tensor, prior_codes: Tensor | None = None,
-                prior_logits: Tensor | None = None) -> EQFormerOutput:
+                prior_logits: Tensor | None = None,
+                last_prior: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None) -> EQFormerOutput:
         """queries (B, S, D); reference (B, S, 3) in [0, 1]; valid (B, S); centres (B, S, 3) metres;
         scores (B, S): the aligned stage-1 predictions the masks are built from. With
         ``prior_codes`` (B, S, 8) and ``prior_logits`` (B, S, C), every co-head predicts
-        residuals on them (see :class:`cocmt.heads.DetectionHead`)."""
+        residuals on them (see :class:`cocmt.heads.DetectionHead`). ``last_prior`` maps the
+        last layer's features to the reference points and prior codes its co-head reads
+        instead (``cocmt.viewmerge``)."""
         b, s, _ = queries.shape
         assert reference.shape == (b, s, 3) and centres.shape == (b, s, 3), (reference.shape, centres.shape)
         assert valid.shape == (b, s) and scores.shape == (b, s), (valid.shape, scores.shape)
@@ -71,8 +75,10 @@ class EQFormer(nn.Module):
                                  isolated=self.isolated)  # (B, S, S)
         x = queries
         features, codes, logits = [], [], []
-        for layer, head in zip(self.layers, self.heads):
+        for i, (layer, head) in enumerate(zip(self.layers, self.heads)):
             x = layer(x, blocked)
+            if last_prior is not None and i == len(self.layers) - 1:
+                reference, prior_codes = last_prior(x)
             c, l = head(x, reference, prior_codes, prior_logits)
             features.append(x)
             codes.append(c)

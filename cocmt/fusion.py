@@ -29,6 +29,10 @@ With ``quality_head`` a small head reads each slot's last-layer features with it
 box, class score and sender's distance, and predicts the BEV IoU of that box with its
 object; the slot's score is then sqrt(class score x quality). One-to-one matching teaches
 the class scores which slot is an object's positive, not how well its box is placed.
+
+With ``view_merge`` the last co-head refines, instead of its slot's sent box, a learned
+weighted mean of the sent boxes of the slots around it, its object's other views
+(``cocmt.viewmerge``).
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ from cocmt.heads import DetectionHead, foreground_scores, inverse_sigmoid, norma
 from cocmt.init import seeded_build
 from cocmt.message import QueryMessage
 from cocmt.mln import MotionLayerNorm
+from cocmt.viewmerge import ViewMerge
 
 
 @dataclass(frozen=True)
@@ -79,7 +84,8 @@ class FusionOutput:
     foreground probabilities (0 on padding and on slots sent from outside the range);
     ``blocked`` (B, S, S) is the mask used. With a quality head, ``quality_logits`` (B, S)
     predict each slot's last-layer box's BEV IoU with its object, ``quality`` is their
-    sigmoid, and ``scores`` are sqrt(foreground probability x quality).
+    sigmoid, and ``scores`` are sqrt(foreground probability x quality). With view merging,
+    ``merged_codes`` (B, S, 8) are the merged boxes the last co-head refined.
     """
 
     layer_codes: Tensor
@@ -88,6 +94,7 @@ class FusionOutput:
     scores: Tensor
     blocked: Tensor
     quality_logits: Tensor | None = None
+    merged_codes: Tensor | None = None
 
     @property
     def quality(self) -> Tensor | None:
@@ -103,7 +110,8 @@ class CooperativeFusion(nn.Module):
                  z_max_m: float, mln_frequencies: int, eqformer: EQFormer, classification: str,
                  trim_padding: bool = True, prior: DetectionHead | None = None,
                  mln_time: bool = False, box_embedding: bool = False, quality_head: bool = False,
-                 quality_hidden: int = 64):
+                 quality_hidden: int = 64, view_merge_radius_m: float | None = None,
+                 view_merge_min_score: float = 0.0):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
         self.trim_padding = trim_padding
@@ -120,6 +128,10 @@ class CooperativeFusion(nn.Module):
         if quality_head:
             self.quality = nn.Sequential(nn.Linear(width + BOX_FEATURES, quality_hidden),
                                          nn.ReLU(inplace=True), nn.Linear(quality_hidden, 1))
+        self.merge = None  # after the quality head, for the same reason
+        if view_merge_radius_m is not None:
+            self.merge = ViewMerge(width=width, hidden=quality_hidden, radius_m=view_merge_radius_m,
+                                   range_xy_m=range_xy_m, min_score=view_merge_min_score)
 
     @torch.no_grad()
     def _prior(self, m: QueryMessage, transform: Tensor, centres: Tensor, codes: Tensor,
@@ -199,7 +211,13 @@ class CooperativeFusion(nn.Module):
         if self.box_embed is not None and prior_codes is not None:
             x = x + torch.where(valid[..., None], self.box_embed(self._box_features(
                 prior_codes, reference, scores, sender_range)), 0.0)
-        out: EQFormerOutput = self.eqformer(x, reference, valid, centres, scores, **prior)
+        last_prior, merged = None, []
+        if self.merge is not None and prior_codes is not None:
+            def last_prior(features: Tensor) -> tuple[Tensor, Tensor]:
+                merged.append(self.merge(features, prior_codes, scores, sender_range, valid)[0])
+                return normalise_centres(merged[-1][..., :3], **self.range_kwargs), merged[-1]
+        out: EQFormerOutput = self.eqformer(x, reference, valid, centres, scores, **prior,
+                                            last_prior=last_prior)
         # A slot whose sent centre lies outside the ego's range has its reference clamped
         # to the range's edge, where its box would land: it takes part in attention but
         # scores 0. Measured on validation (100 frames, k = 50, the weights before residual
@@ -214,7 +232,8 @@ class CooperativeFusion(nn.Module):
             quality = self.quality(torch.cat([out.layer_features[-1], boxes], dim=-1))[..., 0]
             scores = (scores * torch.sigmoid(quality)).sqrt()
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
-                            scores=scores, blocked=out.blocked, quality_logits=quality)
+                            scores=scores, blocked=out.blocked, quality_logits=quality,
+                            merged_codes=merged[-1] if merged else None)
 
     def _box_features(self, codes: Tensor, reference: Tensor, scores: Tensor,
                       sender_range: Tensor) -> Tensor:
@@ -282,7 +301,9 @@ def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = Non
         z_min_m=cfg.z_min_m, z_max_m=cfg.z_max_m, mln_frequencies=cfg.mln_frequencies,
         eqformer=build_eqformer(cfg), classification=cfg.classification,
         trim_padding=cfg.use_validity_mask, prior=prior(), mln_time=cfg.mln_time,
-        box_embedding=cfg.box_embedding, quality_head=cfg.quality_head, quality_hidden=cfg.head_hidden),
+        box_embedding=cfg.box_embedding, quality_head=cfg.quality_head, quality_hidden=cfg.head_hidden,
+        view_merge_radius_m=cfg.view_merge_radius_m if cfg.view_merge else None,
+        view_merge_min_score=cfg.view_merge_min_score),
         generator)
     if fusion.box_embed is not None:
         with torch.no_grad():  # at the start the embedding adds nothing

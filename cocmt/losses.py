@@ -229,6 +229,28 @@ def quality_loss(quality_logits: Tensor, codes: Tensor, target_boxes: Sequence[T
     return F.binary_cross_entropy_with_logits(torch.cat(logits), torch.cat(targets))
 
 
+def view_box_loss(codes: Tensor, target_boxes: Sequence[Tensor], valid: Tensor,
+                  min_iou: float = QUALITY_MIN_IOU) -> Tensor:
+    """Code-weighted L1 of every valid slot's box (``codes`` (B, S, 8)) against the object
+    its box overlaps best, over the slots whose best BEV IoU is at least ``min_iou``
+    (assigned on the detached boxes); the sum over their codes, averaged over the slots
+    (0 when none). One-to-many: every view of an object is taught the object's box, where
+    one-to-one matching teaches only the view already placed best (``cocmt.viewmerge``)."""
+    weights = torch.tensor(CODE_WEIGHTS, dtype=codes.dtype, device=codes.device)
+    errors = []
+    for i, boxes in enumerate(target_boxes):
+        rows = valid[i].nonzero()[:, 0]
+        if len(boxes) == 0 or len(rows) == 0:
+            continue
+        best, which = _best_overlap(codes[i][rows], boxes)
+        near = (best >= min_iou).to(rows.device)
+        target = boxes_to_codes(boxes.to(codes)[which.to(boxes.device)[near.to(boxes.device)]])
+        errors.append(((codes[i][rows[near]] - target).abs() * weights).sum(-1))
+    if not errors or not sum(len(e) for e in errors):
+        return codes.sum() * 0.0  # still a graph: backward() runs
+    return torch.cat(errors).mean()
+
+
 @dataclass(frozen=True)
 class CoCMTLossTerms:
     total: Tensor

@@ -7,6 +7,8 @@ it, exactly as in OpenCOOD's post-processing.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cocmt.boxes import BOX_DIM, bev_iou, merge_bev
@@ -22,13 +24,15 @@ def postprocess(
     range_m: float,
     merge_iou: float | None = None,
     quality: np.ndarray | None = None,
+    quality_power: float = math.inf,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 7) boxes and (N,) scores -> the kept (K, 7) boxes and (K,) scores, best first.
 
     Steps: the ``top`` highest scores; scores strictly above ``score_threshold``;
     rotated BEV NMS suppressing IoU > ``nms_iou``, where with ``merge_iou`` each kept
     box absorbs the duplicates it suppresses above that IoU (``cocmt.boxes.merge_bev``;
-    with ``quality`` (N,), its best-placed duplicate's box); centres with |x| <= range_m
+    with ``quality`` (N,), the duplicates' mean weighted by score x quality **
+    ``quality_power``, by default its best-placed duplicate's box); centres with |x| <= range_m
     and |y| <= range_m (the square evaluation range).
     """
     b = np.asarray(boxes, dtype=np.float64)
@@ -49,7 +53,7 @@ def postprocess(
             raise ValueError(f"quality must be ({len(boxes)},), got shape {quality.shape}")
         quality = quality[order]
 
-    b, s = merge_bev(b, s, nms_iou, merge_iou, quality)
+    b, s = merge_bev(b, s, nms_iou, merge_iou, quality, quality_power)
 
     inside = (np.abs(b[:, 0]) <= range_m) & (np.abs(b[:, 1]) <= range_m)
     return b[inside], s[inside]

@@ -41,7 +41,8 @@ from cocmt.checkpoint import CheckpointError
 from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
-from cocmt.losses import SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss, quality_loss
+from cocmt.losses import (SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss, quality_loss,
+                          view_box_loss)
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
 from cocmt.postprocess import drop_own_box
@@ -140,6 +141,10 @@ class TrainConfig:
     # other weight as --init has it (the co-heads too, whatever ``cohead_init`` says), so
     # the fused boxes and class scores are --init's and only the quality factor is new.
     quality_weight: float = bounded(1.0, lo=0.0, hi=1e3)
+    # Weight of cocmt.losses.view_box_loss: every view of an object taught the object's box,
+    # on the merged boxes with view merging (it trains the merge's weights alone,
+    # cocmt/viewmerge.py), else on the last EQFormer layer's. 0: off.
+    view_box_weight: float = bounded(0.0, lo=0.0, hi=1e3)
     quality_only: bool = False
     checkpoint_every_s: float = bounded(120.0, lo=0.0, hi=1e6)
     val_every: int = bounded(250, lo=0, hi=10**8)  # steps; 0 disables
@@ -370,10 +375,16 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
                                   fused_targets=fused_targets)
     parts = {"cls": terms.cooperative.cls[-1], "reg": terms.cooperative.reg[-1],
              "single": float(terms.single.total.detach())}
+    total = terms.total
+    if cfg.view_box_weight:
+        boxes = fused.layer_codes[-1] if fused.merged_codes is None else fused.merged_codes
+        views = view_box_loss(boxes, fused_targets, fused.valid)
+        parts["views"] = float(views.detach())
+        total = total + cfg.view_box_weight * views
     if quality is None:
-        return terms.total, parts, len(samples)
+        return total, parts, len(samples)
     parts["quality"] = float(quality.detach())
-    return terms.total + cfg.quality_weight * quality, parts, len(samples)
+    return total + cfg.quality_weight * quality, parts, len(samples)
 
 
 def _thinned(sample: _Detections, cfg: TrainConfig, rng: np.random.Generator) -> _Detections:
@@ -532,7 +543,7 @@ def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
         model = _fresh_fusion_model(cfg, init)
     else:
         model = (_extended_model(cfg, init, ("fusion.prior.", "fusion.mln.time.", "fusion.box_embed.",
-                                             "fusion.quality."))
+                                             "fusion.quality.", "fusion.merge."))
                  if cfg.model
                  else _load_init(init).model)
     if cfg.quality_only and model.fusion.quality is None:
@@ -598,6 +609,7 @@ _START_FRESH = {
     "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
     "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
+    "fusion.merge.": lambda m: None,      # built keeping each slot's own box, nearly
     "fusion.box_embed.": lambda m: None,  # built ending in zero: it adds nothing at the start
     "fusion.quality.": lambda m: None,    # the seeded initialisation (a read-out: it moves no box)
     "maps.": lambda m: m.maps.start_from(m.detector),   # the trained detection layers

@@ -372,3 +372,37 @@ def test_the_quality_head_reads_the_fusion_rescores_it_and_moves_no_box():
     assert all(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("quality."))
     assert all(grads[n].abs().sum() > 0 for n in grads if n.startswith("eqformer.layers.0."))
     assert all(g is None for n, g in grads.items() if n.startswith("eqformer.heads."))
+
+
+def test_view_merging_hands_the_last_co_head_a_weighted_mean_of_the_views_sent_boxes():
+    import dataclasses
+    import math
+
+    from cocmt.heads import boxes_to_codes, codes_to_boxes
+
+    cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0, proximity_m=1e3)
+    with pytest.raises(ValueError, match="view_merge needs cohead_residual"):
+        ModelConfig.tiny(view_merge=True)
+    plain = build_fusion(cfg, 0).eval()
+    merging = build_fusion(dataclasses.replace(cfg, view_merge=True), 0).eval()
+    missing, _ = merging.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(k.startswith("merge.") for k in missing)
+    ego_pose, cav_pose = pose(0.0, 0.0, 0.0), pose(4.0, 2.0, 0.5)
+
+    def sending(p: np.ndarray, boxes: list[list[float]], seed: int, agent: int) -> QueryMessage:
+        sent = torch.tensor(boxes)
+        m = message(len(boxes), p, seed, agent=agent)
+        return QueryMessage(m.queries, sent[:, :3], m.scores, p, agent, 0, codes=boxes_to_codes(sent))
+
+    # one car at ego (10, 0) seen by both, 0.6 m apart; a second car only the ego sees
+    car_in_cav = (relative_pose(ego_pose, cav_pose)[:3] @ np.array([10.6, 0.0, 0.0, 1.0])).tolist()
+    ego = sending(ego_pose, [[10.0, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0], [-20.0, 5.0, 0.0, 4.5, 1.8, 1.5, 1.0]], 0, 0)
+    cav = sending(cav_pose, [[*car_in_cav, 4.5, 1.8, 1.5, -0.5]], 1, 1)
+    with torch.no_grad():
+        a, b = plain([[ego, cav]]), merging([[ego, cav]])
+    torch.testing.assert_close(a.layer_codes[:-1], b.layer_codes[:-1])   # the layers before the last
+    last, sent = codes_to_boxes(b.layer_codes[-1, 0]), codes_to_boxes(a.layer_codes[-1, 0])
+    own = math.e / (math.e + 1.0)   # the start: its own box weighs e against e^0
+    assert abs(float(last[0, 0]) - (10.0 * own + 10.6 * (1 - own))) < 1e-3
+    assert abs(float(last[2, 0]) - (10.6 * own + 10.0 * (1 - own))) < 1e-3
+    torch.testing.assert_close(last[1], sent[1])   # no other view within 2 m: its own box

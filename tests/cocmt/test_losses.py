@@ -262,3 +262,24 @@ def test_quality_loss_targets_each_near_slots_iou_and_ignores_far_and_padded_slo
     assert float(empty.detach()) == 0.0 and empty.requires_grad
     far = quality_loss(logits, codes, [target + torch.tensor([50.0, 0, 0, 0, 0, 0, 0])], valid)
     assert np.isfinite(float(far.detach()))
+
+
+def test_the_view_box_loss_teaches_every_view_near_an_object_its_box_and_ignores_the_rest():
+    from cocmt.losses import view_box_loss
+    from cocmt.matcher import CODE_WEIGHTS
+
+    objects = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], [10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    views = objects[[0, 0, 1, 0]].clone()
+    views[0, 0] += 0.4    # two views of the first object, 0.4 m and 0.2 m off along x
+    views[1, 1] += 0.2    # (across: IoU 0.8)
+    views[3, 0] += 30.0   # a slot on no object
+    codes = boxes_to_codes(views)[None].requires_grad_(True)
+    valid = torch.tensor([[True, True, True, True]])
+    loss = view_box_loss(codes, [objects], valid)
+    w = torch.tensor(CODE_WEIGHTS)
+    torch.testing.assert_close(loss, (0.4 * w[0] + 0.2 * w[1] + 0.0) / 3)   # three slots near an object
+    loss.backward()
+    assert codes.grad[0, 0, 0] > 0 and codes.grad[0, 1, 1] > 0   # descent moves both views onto it
+    assert codes.grad[0, 3].abs().sum() == 0                      # the stray slot is not pulled in
+    none = view_box_loss(codes, [objects], torch.zeros(1, 4, dtype=torch.bool))
+    assert float(none.detach()) == 0.0 and none.requires_grad

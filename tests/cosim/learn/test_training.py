@@ -559,3 +559,24 @@ def test_quality_only_trains_the_quality_head_and_leaves_every_other_weight_as_i
     assert any(not torch.equal(fresh[k], after[k]) for k in added)  # the head learned
     log = pd.read_csv(tmp_path / "q" / "log.csv")
     assert list(log.columns[:3]) == ["step", "loss", "quality"] and (log.loss == log.quality).all()
+
+
+@pytest.mark.sumo            # the module's data fixture exports a SUMO run
+def test_view_merging_extends_a_trained_fusion_and_the_view_box_loss_trains_it(data, tmp_path):
+    from cocmt.checkpoint import save_checkpoint
+    from cocmt.config import ModelConfig
+    from cocmt.model import build_model
+
+    trained = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=12, range_xy_m=25.6,
+                                           cohead_residual=True), 0)
+    save_checkpoint(tmp_path / "init.pt", trained)
+    # an untrained detector's boxes lie anywhere: a radius that makes every slot a candidate
+    merging = {"view_merge": True, "view_merge_radius_m": 100.0}
+    out = train(_cfg(stage=2, steps=3, lr=1e-2, view_box_weight=1.0, model=merging),
+                [data], tmp_path / "m", init=tmp_path / "init.pt")
+    before, after = trained.state_dict(), load_checkpoint(out).model.state_dict()
+    added = {k for k in after if k not in before}
+    assert added and all(k.startswith("fusion.merge.") for k in added)
+    assert after["fusion.merge.out.weight"].abs().sum() > 0   # built at zero: the weights learned
+    log = pd.read_csv(tmp_path / "m" / "log.csv")
+    assert "views" in log.columns and (log.views >= 0).all()
