@@ -24,7 +24,10 @@ post-processing (score cut, the merging NMS, the ego's own box dropped) scores:
 - for each object, whether some slot's box reaches BEV IoU 0.7 before and after the
   co-heads (``reach``): boxes the co-heads could rank, against those they were handed;
   and whether a detection the post-processing keeps does, for the bypass and the fusion:
-  what the NMS's choice of box costs.
+  what the NMS's choice of box costs;
+- how far the co-heads move a confident slot's box (fused score above 0.3) from its
+  sent box, and with view merging (``cocmt.viewmerge``) the mean BEV IoU with its
+  object of each slot sent above 0.2 near one (IoU 0.3), sent and merged.
 
     .venv/bin/python benchmarks/bench_fusion.py DATA_DIR [DATA_DIR ...] [--checkpoint PATH]
         [--frames 100] [--k 50] [--detections DIR] [--merge-iou 0.5]
@@ -58,6 +61,8 @@ from cosim.learn.stagecache import DetectionStore
 from cosim.learn.training import TrainConfig, stored_detections
 
 REACH_IOU = 0.7
+MOVED_SCORE = 0.3   # a confident slot, for how far the co-heads move boxes
+VIEW_SCORE = 0.2    # a view worth merging (the score mask's theta)
 
 
 def frame_picks(store: FrameStore, frames: int) -> np.ndarray:
@@ -71,7 +76,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
     """The rows of this module over ``frames`` frames of ``store``: {name: APAccumulator},
     and (objects, objects a sent box reaches, objects a fused box reaches, {"bypass",
     "fused": objects a box kept by the post-processing reaches}, the correlation of the
-    predicted quality with the true IoU or None)."""
+    predicted quality with the true IoU or None, the confident slots' centre moves (m),
+    and with view merging the (views, 2) sent and merged IoUs, else None)."""
     cfg = model.config
     train_cfg = TrainConfig(stage=2, cav_k=k)
     layers = cfg.eqformer_layers
@@ -85,6 +91,7 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
     reach_in = reach_out = objects = 0
     kept_reach = {"bypass": 0, "fused": 0}
     predicted, placed_near = [], []   # quality against the true IoU, slots near an object
+    moved, merged_iou = [], []   # centre moves of confident slots; (sent, merged) IoU of views
     for index in frame_picks(store, frames):
         det = stored_detections(model, store, (int(index), False), train_cfg, disk)
         truth = stage2_sample(store.frame(int(index)), cfg.range_xy_m, cfg.max_agents, targets="all")
@@ -132,13 +139,22 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
             acc[name].add(*kept, truth.targets)
             if name in kept_reach and len(truth.targets) and len(kept[0]):
                 kept_reach[name] += int((bev_iou(truth.targets, kept[0]).max(1) >= REACH_IOU).sum())
+        confident = fused_scores > MOVED_SCORE
+        moved.append(np.linalg.norm(fused_boxes[confident, :2] - prior_boxes[confident, :2], axis=1))
+        if fused.merged_codes is not None and len(truth.targets):
+            merged_boxes = codes_to_boxes(fused.merged_codes[0][valid]).double().numpy()
+            sent_iou = bev_iou(prior_boxes, truth.targets).max(1)
+            view = (prior_scores >= VIEW_SCORE) & (sent_iou >= QUALITY_MIN_IOU)
+            merged_iou.append(np.stack([sent_iou[view], bev_iou(merged_boxes[view], truth.targets).max(1)], 1))
         if len(truth.targets):
             objects += len(truth.targets)
             reach_in += int((bev_iou(truth.targets, prior_boxes).max(1, initial=0) >= REACH_IOU).sum())
             reach_out += int((bev_iou(truth.targets, fused_boxes).max(1, initial=0) >= REACH_IOU).sum())
     correlation = (float(np.corrcoef(np.concatenate(predicted), np.concatenate(placed_near))[0, 1])
                    if rated else None)
-    return acc, (objects, reach_in, reach_out, kept_reach, correlation)
+    moves = np.concatenate(moved)
+    views = np.concatenate(merged_iou) if merged_iou else None
+    return acc, (objects, reach_in, reach_out, kept_reach, correlation, moves, views)
 
 
 def _late_merged(messages, cfg, merge_iou: float) -> tuple[np.ndarray, np.ndarray]:
@@ -170,7 +186,7 @@ def main() -> None:
     model = load_checkpoint(args.checkpoint).model.eval()
     store = FrameStore(args.data)
     disk = DetectionStore(args.detections, detector_digest(model)) if args.detections else None
-    acc, (objects, reach_in, reach_out, kept_reach, correlation) = evaluate(
+    acc, (objects, reach_in, reach_out, kept_reach, correlation, moves, views) = evaluate(
         model, store, frames=args.frames, k=args.k, disk=disk, merge_iou=args.merge_iou,
         quality_powers=tuple(args.quality_powers))
     print(f"{min(args.frames, len(store))} frames of {', '.join(map(str, args.data))}; k = {args.k}; "
@@ -183,6 +199,11 @@ def main() -> None:
           f"fused boxes {reach_out / max(objects, 1):.3f}")
     print(f"objects a kept detection reaches at IoU {REACH_IOU}: bypass "
           f"{kept_reach['bypass'] / max(objects, 1):.3f}, fused {kept_reach['fused'] / max(objects, 1):.3f}")
+    print(f"slots fused above {MOVED_SCORE}: {len(moves)}, their centres moved by the co-heads "
+          f"{moves.mean() if len(moves) else 0.0:.4f} m on average (median {np.median(moves) if len(moves) else 0.0:.4f} m)")
+    if views is not None:
+        print(f"views sent above {VIEW_SCORE} within IoU {QUALITY_MIN_IOU} of an object: {len(views)}, mean BEV IoU "
+              f"sent {views[:, 0].mean():.3f}, merged {views[:, 1].mean():.3f}")
     if correlation is not None:
         print(f"correlation of the predicted quality with the true IoU, slots within IoU "
               f"{QUALITY_MIN_IOU} of an object: {correlation:.2f}")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import os
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +125,8 @@ def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Check
                               f"{detector_digest(base)[:12]})")
     try:
         config = ModelConfig.from_dict(payload["config"])
+        if part == "maps":  # the base's model, its fusion included, with the file's maps
+            config = replace(base.config, map_fusion=config.map_fusion, map_ratios=config.map_ratios)
         model = build_model(config)
         state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         if part is not None:

@@ -103,6 +103,8 @@ class FusionOutput:
 
 # What the box embedding reads per slot: centre (3), log size (3), yaw (2), score, sender range.
 BOX_FEATURES = 10
+SIZE_CLAMP = 10.0   # log metres, in the box features
+FAR_CLAMP = 4.0     # ranges, the sender's distance in the box features
 
 
 class CooperativeFusion(nn.Module):
@@ -238,9 +240,13 @@ class CooperativeFusion(nn.Module):
     def _box_features(self, codes: Tensor, reference: Tensor, scores: Tensor,
                       sender_range: Tensor) -> Tensor:
         """(B, S, BOX_FEATURES): each slot's box ``codes`` (centre in [0, 1] of the range,
-        log size, yaw's sine and cosine), its score, and its sender's distance over the range."""
-        far = (sender_range / self.range_kwargs["range_xy_m"])[..., None]
-        return torch.cat([reference, codes[..., 3:], scores[..., None], far], dim=-1)
+        log size, yaw's sine and cosine), its score, and its sender's distance over the range.
+        Log sizes are clamped to +-10 and the distance to 4 ranges: an absurd but finite sender
+        (a centre of 1e30, whose distance overflows to inf) must not turn a feature into inf,
+        and inf times weights of both signs into NaN. A real slot is far inside both bounds."""
+        far = (sender_range / self.range_kwargs["range_xy_m"]).clamp(0.0, FAR_CLAMP)[..., None]
+        sizes = codes[..., 3:6].clamp(-SIZE_CLAMP, SIZE_CLAMP)
+        return torch.cat([reference, sizes, codes[..., 6:], scores[..., None], far], dim=-1)
 
 
 def _padded(t: Tensor, length: int) -> Tensor:

@@ -4,8 +4,9 @@ Several agents see one car, and each sends its own box of it, placed from the fa
 LiDAR saw. The co-heads refine a slot's box from its features, but those encode other
 slots' boxes only loosely (a reference point over a 100 m range), and their residuals
 stay near zero. Here, after the last EQFormer layer, slot i looks at every valid slot j
-whose sent centre lies within ``radius_m`` of its own and whose sent score is at least
-``min_score`` (itself always) and weighs it by
+whose sent centre lies within ``radius_m`` of its own, whose heading agrees with its own
+within ``MAX_TURN`` modulo pi and whose sent score is at least ``min_score`` (itself
+always), and weighs it by
 
     e_ij = v . relu(A f_i + B f_j + C p_ij) + self_bias [j = i]
 
@@ -18,9 +19,18 @@ this merged box as it refined the sent one. ``v`` starts at zero and ``self_bias
 ``SELF_BIAS_INIT``, so a new merge keeps a slot's own box with weight e / (e + n - 1)
 over n candidates: a lean to the slot's own view that Adam's steps (about the learning
 rate each) can undo within the few thousand steps of a fine-tune. It learns from the
-co-head's box losses, through the weights alone: the sent boxes are detached. Trained
-by one-to-one matching alone it barely moves, because the matched slot is the view
-already placed best; ``cocmt.losses.view_box_loss`` teaches every view its object's box.
+co-head's box losses, through the weights alone: the sent boxes are detached. One-to-one
+matching supervises only the view already placed best, for which a mean with others is
+rarely better; ``cocmt.losses.view_box_loss`` teaches every view its object's box.
+
+The heading test keeps out what is not a view of the same car: a neighbour in a queue
+or across a junction, or a box placed across its car, towards which a slot's yaw could
+otherwise turn by a radian.
+
+Measured (checkpoints/README.md, "The shipped fusion"): trained with the view box loss
+the merge raises the mean BEV IoU of the confident views near an object (0.828 -> 0.886
+on the validation frames) but lowers AP@0.7 (0.840 against 0.896 without it), because it
+pulls an object's best view towards its worse ones. It is off by default.
 
 This is weighted box fusion (Solovyev et al., 2021) with the weights learned from what
 each view's query knows of its own evidence: the scores that rank views by class do not
@@ -37,6 +47,7 @@ from torch import Tensor, nn
 from cocmt.heads import CODE_DIM
 
 SELF_BIAS_INIT = 1.0
+MAX_TURN = math.pi / 6  # rad: views of one object agree on its heading (modulo pi) within it
 PAIR_FEATURES = 11  # along, across, up (m), 3 log size ratios, sin/cos of 2 dyaw, score, far, self
 
 
@@ -78,13 +89,14 @@ class ViewMerge(nn.Module):
                             *(log_size[:, None, :, :] - log_size[:, :, None, :]).unbind(-1),
                             (2 * turn).sin(), (2 * turn).cos(),
                             scores[:, None, :].expand(b, s, s).detach(),
-                            (sender_range / self.range_xy_m)[:, None, :].expand(b, s, s),
+                            (sender_range / self.range_xy_m).clamp(0.0, 4.0)[:, None, :].expand(b, s, s),
                             eye.to(codes.dtype)], dim=-1)  # (B, i, j, PAIR_FEATURES)
         hidden = self.query(features)[:, :, None, :] + self.key(features)[:, None, :, :] + self.pair(pair)
         logits = self.out(torch.relu(hidden))[..., 0] + self.self_bias * eye
         near = offset[..., :2].norm(dim=-1) <= self.radius_m
         sure = valid & (scores.detach() >= self.min_score)  # (B, S): views worth reading
-        candidate = (near & valid[:, :, None] & sure[:, None, :]) | eye
+        aligned = turn.abs() <= MAX_TURN
+        candidate = (near & aligned & valid[:, :, None] & sure[:, None, :]) | eye
         weights = torch.softmax(logits.masked_fill(~candidate, float("-inf")), dim=-1)  # (B, i, j)
         merged_centre = weights @ centre
         merged_size = weights @ log_size

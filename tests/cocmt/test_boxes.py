@@ -292,6 +292,23 @@ def test_with_quality_a_cluster_reports_its_best_placed_box_whole_and_the_same_s
         merge_bev(boxes, scores, 0.15, 0.5, quality=np.ones(3))
 
 
+def test_a_finite_quality_power_weighs_each_duplicate_by_score_times_quality_to_that_power():
+    boxes = np.concatenate([box(x=0.0, l=2.0), box(x=0.3, l=2.2)])
+    scores = np.array([0.6, 0.3])
+    quality = np.array([0.5, 0.9])
+    plain, plain_scores = merge_bev(boxes, scores, 0.15, 0.5)
+    for power in (0.0, 1.0, 3.0):
+        merged, merged_scores = merge_bev(boxes, scores, 0.15, 0.5, quality=quality, quality_power=power)
+        w = scores * quality ** power
+        assert merged[0, 0] == pytest.approx(0.3 * w[1] / w.sum())
+        assert merged[0, 3] == pytest.approx((2.0 * w[0] + 2.2 * w[1]) / w.sum())
+        assert merged_scores == pytest.approx(plain_scores)   # the noisy-or, unchanged
+    same, _ = merge_bev(boxes, scores, 0.15, 0.5, quality=quality, quality_power=0.0)
+    assert np.allclose(same, plain)   # power 0: the score-weighted merge
+    with pytest.raises(ValueError, match="quality_power"):
+        merge_bev(boxes, scores, 0.15, 0.5, quality=quality, quality_power=-1.0)
+
+
 def test_merge_thresholds_are_checked():
     with pytest.raises(ValueError, match="merge_iou"):
         merge_bev(box(), np.array([0.5]), 0.5, 0.3)

@@ -101,3 +101,19 @@ def test_a_fusion_checkpoint_loads_onto_its_detector_and_no_other(tmp_path):
         load_checkpoint(path, base=build_model(cfg, 4))
     with pytest.raises(ValueError, match="part must be"):
         save_checkpoint(tmp_path / "x.pt", tuned, part="detector")
+
+
+def test_a_maps_checkpoint_takes_the_bases_fusion_whatever_fusion_it_was_saved_beside(tmp_path):
+    import dataclasses
+
+    cfg = ModelConfig.tiny(cohead_residual=True)
+    old = build_model(dataclasses.replace(cfg, map_fusion=True, map_ratios=(4,)), 3).eval()
+    path = tmp_path / "maps.pt"
+    save_checkpoint(path, old, part="maps")
+    base = build_model(dataclasses.replace(cfg, quality_head=True), 5).eval()   # a newer fusion
+    base.detector.load_state_dict(old.detector.state_dict())
+    ck = load_checkpoint(path, base=base)
+    assert ck.model.config.quality_head and ck.model.config.map_ratios == (4,)
+    state = ck.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in base.state_dict().items())   # its fusion too
+    assert all(torch.equal(state[k], v) for k, v in old.state_dict().items() if k.startswith("maps."))

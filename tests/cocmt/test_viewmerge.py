@@ -83,3 +83,12 @@ def test_views_sent_below_the_minimum_score_are_never_read():
     _, weights = m(features, codes, scores, far, valid)
     assert (weights[0, [0, 2], 1] == 0).all() and weights[0, 1, 1] > 0   # read by none but itself
     assert (weights[0, 1, [0, 2]] > 0).all()                            # while it reads the sure ones
+
+
+def test_a_box_across_the_slots_heading_is_not_one_of_its_views():
+    m = merge(self_bias=0.0)
+    features, codes, scores, far, valid = views([[0, 0, 0, 4, 2, 1.5, 0.0], [0.5, 0, 0, 4, 2, 1.5, 1.2],
+                                                 [0.3, 0, 0, 4, 2, 1.5, math.pi - 0.1]])
+    _, weights = m(features, codes, scores, far, valid)
+    assert weights[0, 0, 1] == 0 and weights[0, 1, 0] == 0   # 1.2 rad apart: another car
+    torch.testing.assert_close(weights[0, 0, [0, 2]], torch.tensor([0.5, 0.5]))   # 0.1 rad modulo pi
