@@ -310,6 +310,18 @@ def test_without_eqformer_attention_a_cav_changes_none_of_the_egos_slots():
         assert same == (not attention)
 
 
+def extended(cfg: ModelConfig, prefix: str, **setting):
+    """(a fusion of ``cfg``, the same with ``setting``), the second loaded from the first's
+    weights: what ``setting`` adds is exactly the parameters under ``prefix``."""
+    import dataclasses
+
+    plain = build_fusion(cfg, 0).eval()
+    more = build_fusion(dataclasses.replace(cfg, **setting), 0).eval()
+    missing, _ = more.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(k.startswith(prefix) for k in missing)
+    return plain, more
+
+
 def test_the_box_embedding_starts_at_nothing_and_then_lets_slots_read_each_others_sent_boxes():
     import dataclasses
 
@@ -318,10 +330,7 @@ def test_the_box_embedding_starts_at_nothing_and_then_lets_slots_read_each_other
     cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0, proximity_m=1e3)
     with pytest.raises(ValueError, match="box_embedding needs cohead_residual"):
         ModelConfig.tiny(box_embedding=True)
-    plain = build_fusion(cfg, 0).eval()
-    boxed = build_fusion(dataclasses.replace(cfg, box_embedding=True), 0).eval()
-    missing, _ = boxed.load_state_dict(plain.state_dict(), strict=False)
-    assert missing and all(k.startswith("box_embed.") for k in missing)
+    plain, boxed = extended(cfg, "box_embed.", box_embedding=True)
     g = torch.Generator().manual_seed(7)
     ego_pose, cav_pose = pose(0.0, 0.0, 0.0), pose(4.0, 2.0, 0.5)
     ego = message(3, ego_pose, 0)
@@ -353,10 +362,7 @@ def test_the_quality_head_reads_the_fusion_rescores_it_and_moves_no_box():
     from cocmt.losses import quality_loss
 
     cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0)
-    plain = build_fusion(cfg, 0).eval()
-    rated = build_fusion(dataclasses.replace(cfg, quality_head=True), 0).eval()
-    missing, _ = rated.load_state_dict(plain.state_dict(), strict=False)
-    assert missing and all(k.startswith("quality.") for k in missing)
+    plain, rated = extended(cfg, "quality.", quality_head=True)
     frame = [message(4, pose(0.0, 0.0, 0.0), 0), message(3, pose(4.0, 2.0, 0.5), 1, agent=1)]
     a, b = plain([frame]), rated([frame])
     assert a.quality is None
@@ -383,10 +389,7 @@ def test_view_merging_hands_the_last_co_head_a_weighted_mean_of_the_views_sent_b
     cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0, proximity_m=1e3)
     with pytest.raises(ValueError, match="view_merge needs cohead_residual"):
         ModelConfig.tiny(view_merge=True)
-    plain = build_fusion(cfg, 0).eval()
-    merging = build_fusion(dataclasses.replace(cfg, view_merge=True), 0).eval()
-    missing, _ = merging.load_state_dict(plain.state_dict(), strict=False)
-    assert missing and all(k.startswith("merge.") for k in missing)
+    plain, merging = extended(cfg, "merge.", view_merge=True)
     ego_pose, cav_pose = pose(0.0, 0.0, 0.0), pose(4.0, 2.0, 0.5)
 
     def sending(p: np.ndarray, boxes: list[list[float]], seed: int, agent: int) -> QueryMessage:
