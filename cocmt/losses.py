@@ -229,6 +229,33 @@ def quality_loss(quality_logits: Tensor, codes: Tensor, target_boxes: Sequence[T
     return F.binary_cross_entropy_with_logits(torch.cat(logits), torch.cat(targets))
 
 
+def view_rank_loss(quality_logits: Tensor, codes: Tensor, target_boxes: Sequence[Tensor],
+                   valid: Tensor, min_iou: float = QUALITY_MIN_IOU, tau: float = 0.05) -> Tensor:
+    """Which of an object's views is placed best: for every object with two or more valid
+    slots whose boxes (``codes`` (B, S, 8), detached) overlap it best at BEV IoU >=
+    ``min_iou``, the cross-entropy of the softmax of their quality logits (B, S) against the
+    softmax of their IoUs / ``tau``; the mean over such objects (0 when none). The binary
+    cross-entropy of ``quality_loss`` ranks objects; this ranks an object's views."""
+    losses = []
+    for i, boxes in enumerate(target_boxes):
+        rows = valid[i].nonzero()[:, 0]
+        if len(boxes) == 0 or len(rows) < 2:
+            continue
+        best, which = _best_overlap(codes[i][rows], boxes)
+        near = best >= min_iou
+        rows, best, which = rows[near.to(rows.device)], best[near], which[near]
+        for obj in torch.unique(which):
+            views = (which == obj).nonzero()[:, 0]
+            if len(views) < 2:
+                continue
+            target = torch.softmax(best[views].to(quality_logits) / tau, dim=0)
+            logp = torch.log_softmax(quality_logits[i][rows[views.to(rows.device)]], dim=0)
+            losses.append(-(target * logp).sum())
+    if not losses:
+        return quality_logits.sum() * 0.0  # still a graph: backward() runs
+    return torch.stack(losses).mean()
+
+
 def view_box_loss(codes: Tensor, target_boxes: Sequence[Tensor], valid: Tensor,
                   min_iou: float = QUALITY_MIN_IOU) -> Tensor:
     """Code-weighted L1 of every valid slot's box (``codes`` (B, S, 8)) against the object

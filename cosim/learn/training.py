@@ -42,7 +42,7 @@ from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
 from cocmt.losses import (SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss, quality_loss,
-                          view_box_loss)
+                          view_box_loss, view_rank_loss)
 from cocmt.message import QueryMessage
 from cocmt.model import CoCMT, build_model
 from cocmt.postprocess import drop_own_box
@@ -141,6 +141,9 @@ class TrainConfig:
     # other weight as --init has it (the co-heads too, whatever ``cohead_init`` says), so
     # the fused boxes and class scores are --init's and only the quality factor is new.
     quality_weight: float = bounded(1.0, lo=0.0, hi=1e3)
+    # Weight of cocmt.losses.view_rank_loss beside the quality loss: the quality head also
+    # taught which of an object's views is placed best. 0: off.
+    quality_rank_weight: float = bounded(0.0, lo=0.0, hi=1e3)
     # Weight of cocmt.losses.view_box_loss: every view of an object taught the object's box,
     # on the merged boxes with view merging (it trains the merge's weights alone,
     # cocmt/viewmerge.py), else on the last EQFormer layer's. 0: off.
@@ -362,6 +365,9 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     quality = None
     if fused.quality_logits is not None:
         quality = quality_loss(fused.quality_logits, fused.layer_codes[-1], fused_targets, fused.valid)
+        if cfg.quality_rank_weight:
+            quality = quality + cfg.quality_rank_weight * view_rank_loss(
+                fused.quality_logits, fused.layer_codes[-1], fused_targets, fused.valid)
         if cfg.quality_only:  # nothing else trains: the set losses would only cost time
             return quality, {"quality": float(quality.detach())}, len(samples)
     ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)

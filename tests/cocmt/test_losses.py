@@ -283,3 +283,22 @@ def test_the_view_box_loss_teaches_every_view_near_an_object_its_box_and_ignores
     assert codes.grad[0, 3].abs().sum() == 0                      # the stray slot is not pulled in
     none = view_box_loss(codes, [objects], torch.zeros(1, 4, dtype=torch.bool))
     assert float(none.detach()) == 0.0 and none.requires_grad
+
+
+def test_the_view_rank_loss_raises_an_objects_best_placed_view_against_its_others():
+    from cocmt.losses import view_rank_loss
+
+    objects = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], [10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    views = objects[[0, 0, 1, 0]].clone()
+    views[1, 0] += 0.8    # the first object's worse view
+    views[3, 0] += 30.0   # a slot on no object
+    codes = boxes_to_codes(views)[None]
+    logits = torch.zeros(1, 4, requires_grad=True)
+    loss = view_rank_loss(logits, codes, [objects], torch.ones(1, 4, dtype=torch.bool))
+    # one object has two views: IoU 1 and 6.4 / 9.6 (0.8 m off along its 4 m)
+    iou = torch.tensor([1.0, (3.2 * 2.0) / (16.0 - 3.2 * 2.0)])
+    target = torch.softmax(iou / 0.05, 0)
+    torch.testing.assert_close(loss, -(target * torch.log(torch.tensor([0.5, 0.5]))).sum())
+    loss.backward()
+    assert logits.grad[0, 0] < 0 < logits.grad[0, 1]         # descent raises the best view
+    assert logits.grad[0, 2] == 0 and logits.grad[0, 3] == 0  # a lone view, a stray slot
