@@ -141,15 +141,16 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
                 kept_reach[name] += int((bev_iou(truth.targets, kept[0]).max(1) >= REACH_IOU).sum())
         confident = fused_scores > MOVED_SCORE
         moved.append(np.linalg.norm(fused_boxes[confident, :2] - prior_boxes[confident, :2], axis=1))
-        if fused.merged_codes is not None and len(truth.targets):
-            merged_boxes = codes_to_boxes(fused.merged_codes[0][valid]).double().numpy()
-            sent_iou = bev_iou(prior_boxes, truth.targets).max(1)
-            view = (prior_scores >= VIEW_SCORE) & (sent_iou >= QUALITY_MIN_IOU)
-            merged_iou.append(np.stack([sent_iou[view], bev_iou(merged_boxes[view], truth.targets).max(1)], 1))
         if len(truth.targets):
+            sent_iou = bev_iou(prior_boxes, truth.targets)   # (slots, objects)
             objects += len(truth.targets)
-            reach_in += int((bev_iou(truth.targets, prior_boxes).max(1, initial=0) >= REACH_IOU).sum())
+            reach_in += int((sent_iou.max(0, initial=0) >= REACH_IOU).sum())
             reach_out += int((bev_iou(truth.targets, fused_boxes).max(1, initial=0) >= REACH_IOU).sum())
+            if fused.merged_codes is not None:
+                merged_boxes = codes_to_boxes(fused.merged_codes[0][valid]).double().numpy()
+                best = sent_iou.max(1, initial=0)
+                view = (prior_scores >= VIEW_SCORE) & (best >= QUALITY_MIN_IOU)
+                merged_iou.append(np.stack([best[view], bev_iou(merged_boxes[view], truth.targets).max(1)], 1))
     correlation = (float(np.corrcoef(np.concatenate(predicted), np.concatenate(placed_near))[0, 1])
                    if rated else None)
     moves = np.concatenate(moved)

@@ -210,20 +210,28 @@ def noisy_or_bag_loss(logits: Tensor, bags: Tensor, target_labels: Sequence[Tens
 QUALITY_MIN_IOU = 0.3
 
 
+def _near_slots(codes: Tensor, target_boxes: Sequence[Tensor], valid: Tensor, min_iou: float):
+    """Per frame i with objects and valid slots: (i, the valid slots' rows whose boxes
+    (``codes`` (B, S, 8), detached) overlap an object at BEV IoU >= ``min_iou``, their best
+    IoU, the object it is with)."""
+    for i, boxes in enumerate(target_boxes):
+        rows = valid[i].nonzero()[:, 0]
+        if len(boxes) == 0 or len(rows) == 0:
+            continue
+        best, which = _best_overlap(codes[i][rows], boxes)
+        near = best >= min_iou
+        yield i, rows[near.to(rows.device)], best[near], which[near]
+
+
 def quality_loss(quality_logits: Tensor, codes: Tensor, target_boxes: Sequence[Tensor],
                  valid: Tensor, min_iou: float = QUALITY_MIN_IOU) -> Tensor:
     """Binary cross-entropy of each slot's predicted quality (B, S logits) against the BEV
     IoU of its box (``codes`` (B, S, 8), detached) with the object it overlaps best, over
     the valid slots whose best IoU is at least ``min_iou``; their mean (0 when none)."""
     logits, targets = [], []
-    for i, boxes in enumerate(target_boxes):
-        rows = valid[i].nonzero()[:, 0]
-        if len(boxes) == 0 or len(rows) == 0:
-            continue
-        best, _ = _best_overlap(codes[i][rows], boxes)
-        near = best >= min_iou
-        logits.append(quality_logits[i][rows[near.to(rows.device)]])
-        targets.append(best[near].to(quality_logits))
+    for i, rows, best, _ in _near_slots(codes, target_boxes, valid, min_iou):
+        logits.append(quality_logits[i][rows])
+        targets.append(best.to(quality_logits))
     if not logits or not sum(len(t) for t in targets):
         return quality_logits.sum() * 0.0  # still a graph: backward() runs
     return F.binary_cross_entropy_with_logits(torch.cat(logits), torch.cat(targets))
@@ -237,13 +245,7 @@ def view_rank_loss(quality_logits: Tensor, codes: Tensor, target_boxes: Sequence
     softmax of their IoUs / ``tau``; the mean over such objects (0 when none). The binary
     cross-entropy of ``quality_loss`` ranks objects; this ranks an object's views."""
     losses = []
-    for i, boxes in enumerate(target_boxes):
-        rows = valid[i].nonzero()[:, 0]
-        if len(boxes) == 0 or len(rows) < 2:
-            continue
-        best, which = _best_overlap(codes[i][rows], boxes)
-        near = best >= min_iou
-        rows, best, which = rows[near.to(rows.device)], best[near], which[near]
+    for i, rows, best, which in _near_slots(codes, target_boxes, valid, min_iou):
         for obj in torch.unique(which):
             views = (which == obj).nonzero()[:, 0]
             if len(views) < 2:
@@ -265,14 +267,9 @@ def view_box_loss(codes: Tensor, target_boxes: Sequence[Tensor], valid: Tensor,
     one-to-one matching teaches only the view already placed best (``cocmt.viewmerge``)."""
     weights = torch.tensor(CODE_WEIGHTS, dtype=codes.dtype, device=codes.device)
     errors = []
-    for i, boxes in enumerate(target_boxes):
-        rows = valid[i].nonzero()[:, 0]
-        if len(boxes) == 0 or len(rows) == 0:
-            continue
-        best, which = _best_overlap(codes[i][rows], boxes)
-        near = (best >= min_iou).to(rows.device)
-        target = boxes_to_codes(boxes.to(codes)[which.to(boxes.device)[near.to(boxes.device)]])
-        errors.append(((codes[i][rows[near]] - target).abs() * weights).sum(-1))
+    for i, rows, _, which in _near_slots(codes, target_boxes, valid, min_iou):
+        target = boxes_to_codes(target_boxes[i].to(codes)[which.to(target_boxes[i].device)])
+        errors.append(((codes[i][rows] - target).abs() * weights).sum(-1))
     if not errors or not sum(len(e) for e in errors):
         return codes.sum() * 0.0  # still a graph: backward() runs
     return torch.cat(errors).mean()

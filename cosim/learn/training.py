@@ -615,7 +615,7 @@ _START_FRESH = {
     "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
     "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
-    "fusion.merge.": lambda m: None,      # built keeping each slot's own box, nearly
+    "fusion.merge.": lambda m: None,      # built leaning to each slot's own box (cocmt/viewmerge.py)
     "fusion.box_embed.": lambda m: None,  # built ending in zero: it adds nothing at the start
     "fusion.quality.": lambda m: None,    # the seeded initialisation (a read-out: it moves no box)
     "maps.": lambda m: m.maps.start_from(m.detector),   # the trained detection layers
