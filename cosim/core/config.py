@@ -212,6 +212,51 @@ class LidarConfig:
 
 
 @dataclass(frozen=True)
+class CameraMount:
+    """One camera on a vehicle: placed from its roof centre (x forward, y left, z up),
+    turned by ``yaw`` counter-clockwise (0 looks forward) and pitched down by ``pitch_down``."""
+
+    name: str
+    yaw_rad: float = quantity("angle", 0.0, lo=-2 * math.pi, hi=2 * math.pi)
+    x_m: float = quantity("distance", 0.0, lo=-20.0, hi=20.0)
+    y_m: float = quantity("distance", 0.0, lo=-20.0, hi=20.0)
+    z_m: float = quantity("distance", 0.1, lo=-5.0, hi=5.0)
+    pitch_down_rad: float = quantity("angle", 0.0, lo=-math.pi / 2, hi=math.pi / 2)
+
+
+# Four cameras a quarter turn apart, as OPV2V mounts them: together they see all around.
+FOUR_CAMERAS = (CameraMount("front", 0.0), CameraMount("left", math.pi / 2),
+                CameraMount("rear", math.pi), CameraMount("right", -math.pi / 2))
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole cameras on every agent (``cosim/scene/camera.py``), off unless enabled.
+
+    256 x 128 pixels with a 90 degree horizontal field of view: four of them see all
+    around in 131,072 rays, about twice a LiDAR sweep's 57,600, which a 2-core CPU renders
+    within a frame's budget and a from-scratch image backbone can digest.
+    """
+
+    enabled: bool = False
+    width: int = bounded(256, lo=8, hi=4096)
+    height: int = bounded(128, lo=8, hi=4096)
+    hfov_rad: float = quantity("angle", math.radians(90.0), lo=math.radians(10.0),
+                               hi=math.radians(170.0))
+    range_m: float = quantity("distance", 150.0, lo=1.0, hi=2000.0)
+    noise_sigma: float = bounded(0.01, lo=0.0, hi=1.0)   # per channel, on colours in [0, 1]
+    mounts: tuple[CameraMount, ...] = FOUR_CAMERAS
+
+    def problem(self) -> tuple[str, str] | None:
+        if not self.mounts:
+            return "mounts", "at least one camera is needed"
+        names = [m.name for m in self.mounts]
+        if len(set(names)) != len(names):
+            return "mounts", f"camera names repeat: {', '.join(names)}"
+        return None
+
+
+@dataclass(frozen=True)
 class EvaluationConfig:
     """Ground truth and AP: a square around the ego, as the detector sees it."""
 
@@ -611,6 +656,7 @@ class Scenario:
     traffic: TrafficConfig = TrafficConfig()
     agents: AgentsConfig = AgentsConfig()
     lidar: LidarConfig = LidarConfig()
+    camera: CameraConfig = CameraConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
     channel: ChannelConfig = ChannelConfig()
     model: ModelSettings = ModelSettings()

@@ -25,6 +25,18 @@ V vehicles in the scene):
     world_ids      (V,)     str
     world_classes  (V,)     str
 
+With ``camera.enabled`` (C cameras of H x W pixels per agent, ``camera.mounts`` order):
+
+    images_<a>      (C, H, W, 3) uint8    RGB of agent a's cameras
+    depth_<a>       (C, H, W)    float16  metres along each optical axis (inf on sky)
+    cam_labels_<a>  (C, H, W)    int16    vehicle index seen, -1 ground, -2 building, -3 sky
+    cam_poses_<a>   (C, 4, 4)    float64  camera -> world (x right, y down, z forward)
+    cam_intrinsics  (3, 3)       float64  the pinhole matrix of every camera
+    cam_names       (C,)         str      the cameras' mount names
+
+and ``cameras.png`` shows the first frame's ego views with the ground truth projected.
+Depth and labels are targets for training and checks; runs never send them.
+
 ``index.csv`` columns: ``file, seed, frame, time_s, ego_id, agents, vehicles, gt,
 gt_visible, gt_only_cav, points`` (``points`` = total over agents). Ground truth
 follows the scenario's ``evaluation`` section; ``gt_only_cav`` counts objects the
@@ -46,7 +58,8 @@ import yaml
 from cosim.core.config import Scenario, to_dict
 from cosim.core.files import replacing, writable_directory, write_bytes
 from cosim.scene.capture import capture_offsets
-from cosim.scene.sensing import sense
+from cosim.scene.ground import ground_map
+from cosim.scene.sensing import photograph, sense
 from cosim.scene.traffic import Traffic
 from cosim.scene.truth import ground_truth
 
@@ -77,6 +90,7 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
     rows = []
     bar = _progress(frames, progress)
     with Traffic(scenario, seed=seed) as traffic:
+        ground = ground_map(traffic.scene.net) if scenario.camera.enabled else None
         for world in traffic.frames(frames, follow_next_ego=True):
             offsets = capture_offsets(world, scenario.agents, seed, scenario.dt_s)
             views = sense(world, scenario.lidar, seed, offsets if offsets.any() else None)
@@ -92,6 +106,11 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
                 gt_classes=np.array(truth.classes, dtype=str), gt_points=truth.points,
                 world_boxes=world.vehicle_boxes, world_ids=np.array(world.vehicle_ids),
                 world_classes=np.array(world.vehicle_classes))
+            if ground is not None:
+                cameras = photograph(world, scenario.camera, ground, seed, offsets if offsets.any() else None)
+                arrays.update(_camera_arrays(cameras))
+                if not rows:
+                    _camera_figure(out / "cameras.png", cameras[0], world)
             _atomic_npz(out / name, arrays)
             rows.append({
                 "file": name, "seed": seed, "frame": world.frame, "time_s": world.time_s,
@@ -133,6 +152,20 @@ def _progress(total: int, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, unit="frame", disable=not enabled, desc="dataset")
+
+
+def _camera_arrays(cameras) -> dict[str, np.ndarray]:
+    arrays = {"cam_intrinsics": cameras[0].intrinsics, "cam_names": np.array(cameras[0].names)}
+    for a, c in enumerate(cameras):
+        arrays.update({f"images_{a}": c.images, f"depth_{a}": c.depth.astype(np.float16),
+                       f"cam_labels_{a}": c.labels.astype(np.int16), f"cam_poses_{a}": c.poses})
+    return arrays
+
+
+def _camera_figure(path: Path, cameras, world) -> None:
+    from cosim.sim.plots import camera_views
+
+    camera_views(cameras, world.vehicle_boxes, path)
 
 
 def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:

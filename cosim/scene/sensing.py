@@ -1,4 +1,4 @@
-"""Every agent's LiDAR view of one frame: the step between traffic and perception."""
+"""Every agent's LiDAR (and camera) view of one frame: the step between traffic and perception."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cosim.scene import lidar
-from cosim.core.config import LidarConfig
+from cosim.scene import camera, lidar
+from cosim.core.config import CameraConfig, LidarConfig
 from cosim.core.seeding import stream
 from cosim.scene.capture import world_at
+from cosim.scene.ground import GroundMap
 from cosim.scene.world import WorldState
 
 GROUND = -1     # label of a ground return
@@ -52,3 +53,50 @@ def sense(world: WorldState, cfg: LidarConfig, seed: int,
         views.append(AgentView(vehicle=agent, vehicle_id=world.vehicle_ids[agent], pose=pose,
                                points=scan.points, labels=labels))
     return views
+
+
+@dataclass(frozen=True)
+class AgentCameras:
+    """One agent's camera images, one per mount (``CameraConfig.mounts`` order):
+    ``images`` (C, H, W, 3) uint8, ``depth`` (C, H, W) float32 metres along each optical
+    axis (inf on sky), ``labels`` (C, H, W) int32 (vehicle index, GROUND, BUILDING or
+    camera.SKY), ``poses`` (C, 4, 4) camera -> world, ``intrinsics`` (3, 3), ``names`` the
+    mounts'."""
+
+    vehicle: int
+    vehicle_id: str
+    names: tuple[str, ...]
+    images: np.ndarray
+    depth: np.ndarray
+    labels: np.ndarray
+    poses: np.ndarray
+    intrinsics: np.ndarray
+
+
+def photograph(world: WorldState, cfg: CameraConfig, ground: GroundMap, seed: int,
+               offsets_s: np.ndarray | None = None) -> list[AgentCameras]:
+    """Every agent's cameras (ego first), as :func:`sense` scans: the scene as it was at
+    each agent's capture; pixel noise keyed by (frame, vehicle id, camera)."""
+    vehicles = len(world.vehicle_ids)
+    colours = np.concatenate([camera.body_colours(world.vehicle_ids),
+                              camera.facade_colours(len(world.building_boxes))])
+    k = camera.intrinsics(cfg)
+    out = []
+    for i, agent in enumerate(world.agents):
+        lag = 0.0 if offsets_s is None else float(offsets_s[i])
+        at = world_at(world, world.time_s - lag)
+        boxes = np.concatenate([at.vehicle_boxes, at.building_boxes], axis=0)
+        renders, poses = [], []
+        for mount in cfg.mounts:
+            pose = camera.camera_pose(boxes[agent], mount)
+            rng = stream(seed, "camera", world.frame, world.vehicle_ids[agent], mount.name)
+            renders.append(camera.render(boxes, colours, vehicles, pose, cfg, ground, rng, exclude=agent))
+            poses.append(pose)
+        labels = np.stack([r.labels for r in renders])
+        labels[labels >= vehicles] = BUILDING
+        out.append(AgentCameras(vehicle=agent, vehicle_id=world.vehicle_ids[agent],
+                                names=tuple(m.name for m in cfg.mounts),
+                                images=np.stack([r.image for r in renders]),
+                                depth=np.stack([r.depth for r in renders]), labels=labels,
+                                poses=np.stack(poses), intrinsics=k))
+    return out

@@ -327,3 +327,56 @@ def sweep_figures(points: pd.DataFrame) -> dict[str, Figure]:
     ax.set_title("AP@0.5 vs fragment loss (budgets shaded)")
     figures["sweep_ap_vs_loss.png"] = fig
     return figures
+
+
+# The 12 edges of a box by corner index (bit 0: +x, bit 1: +y, bit 2: +z).
+_BOX_EDGES = [(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit]
+
+
+def camera_views(cameras, vehicle_boxes: np.ndarray, path: Path) -> None:
+    _save(camera_views_figure(cameras, vehicle_boxes), path)
+
+
+def camera_views_figure(cameras, vehicle_boxes: np.ndarray) -> Figure:
+    """One agent's camera images (``cosim.scene.sensing.AgentCameras``) in a grid, with the
+    box of every vehicle a camera sees (some pixel labelled with it) projected as a green
+    wireframe; ``vehicle_boxes`` (V, 7) are the world frame's, indexed as the labels."""
+    from cosim.scene.camera import NEAR_M, project
+
+    count = len(cameras.images)
+    cols = 2 if count > 1 else 1
+    rows = (count + cols - 1) // cols
+    height, width = cameras.images.shape[1:3]
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows * height / width + 0.4),
+                             squeeze=False)
+    corners = _box_corners(np.asarray(vehicle_boxes, dtype=np.float64).reshape(-1, 7))   # (V, 8, 3)
+    for c, ax in enumerate(axes.ravel()):
+        ax.axis("off")
+        if c >= count:
+            continue
+        ax.imshow(cameras.images[c], interpolation="nearest")
+        uv, depth = project(corners.reshape(-1, 3), cameras.poses[c], cameras.intrinsics)
+        uv, depth = uv.reshape(-1, 8, 2), depth.reshape(-1, 8)
+        seen = np.unique(cameras.labels[c])
+        seen = seen[(seen >= 0) & (seen < len(corners)) & (seen != cameras.vehicle)]
+        for g in seen:
+            for a, b in _BOX_EDGES:
+                if depth[g, a] > NEAR_M and depth[g, b] > NEAR_M:
+                    ax.plot(uv[g, [a, b], 0], uv[g, [a, b], 1], color="lime", lw=0.7)
+        ax.set_xlim(0, width)
+        ax.set_ylim(height, 0)
+        ax.set_title(f"{cameras.names[c]}: {len(seen)} vehicles seen", fontsize=8)
+    fig.suptitle(f"{cameras.vehicle_id}: cameras with ground truth (green)", fontsize=9)
+    return fig
+
+
+def _box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(G, 7) boxes -> (G, 8, 3) corners, corner k at (+-l/2, +-w/2, +-h/2) by its bits."""
+    signs = np.array([[1 if k & 1 else -1, 1 if k & 2 else -1, 1 if k & 4 else -1] for k in range(8)])
+    local = signs[None] * boxes[:, None, 3:6] / 2.0                        # (G, 8, 3)
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    out = np.empty_like(local)
+    out[..., 0] = boxes[:, None, 0] + c * local[..., 0] - s * local[..., 1]
+    out[..., 1] = boxes[:, None, 1] + s * local[..., 0] + c * local[..., 1]
+    out[..., 2] = boxes[:, None, 2] + local[..., 2]
+    return out

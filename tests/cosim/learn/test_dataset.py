@@ -81,3 +81,40 @@ def test_cli_writes_a_dataset(tmp_path, capsys):
     assert code == 0
     assert "wrote 2 frames" in capsys.readouterr().out
     assert len(pd.read_csv(tmp_path / "index.csv")) == 2
+
+
+@pytest.mark.sumo
+def test_cameras_are_written_with_their_calibration_and_labels_where_vehicles_project(tmp_path):
+    cameras = {**SMALL, "camera.enabled": True, "camera.width": 64, "camera.height": 32}
+    export(load_scenario(SCENARIO, cameras), tmp_path, frames=2, seed=5)
+    again = tmp_path / "again"
+    export(load_scenario(SCENARIO, cameras), again, frames=1, seed=5)
+    arrays = load_frame(tmp_path / "frames/000000.npz")
+    assert (tmp_path / "cameras.png").stat().st_size > 0
+    np.testing.assert_array_equal(arrays["images_0"], load_frame(again / "frames/000000.npz")["images_0"])
+    assert list(arrays["cam_names"]) == ["front", "left", "rear", "right"]
+    k = arrays["cam_intrinsics"]
+    seen_any = 0
+    for a in range(len(arrays["agent_ids"])):
+        images, labels, depth = arrays[f"images_{a}"], arrays[f"cam_labels_{a}"], arrays[f"depth_{a}"]
+        assert images.shape == (4, 32, 64, 3) and images.dtype == np.uint8
+        assert labels.shape == depth.shape == (4, 32, 64)
+        for c, pose in enumerate(arrays[f"cam_poses_{a}"]):
+            # Each labelled vehicle pixel back-projects (depth along the axis) inside its box.
+            v, u = np.nonzero(labels[c] >= 0)
+            if not len(v):
+                continue
+            seen_any += 1
+            z = depth[c][v, u].astype(np.float64)
+            cam = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0] * z, (v + 0.5 - k[1, 2]) / k[1, 1] * z, z], 1)
+            world = cam @ pose[:3, :3].T + pose[:3, 3]
+            boxes = arrays["world_boxes"][labels[c][v, u]]
+            local = world - boxes[:, :3]
+            cos, sin = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+            along = local[:, 0] * cos + local[:, 1] * sin
+            across = -local[:, 0] * sin + local[:, 1] * cos
+            slack = 0.02 * z + 0.05    # float16 depth
+            assert (np.abs(along) <= boxes[:, 3] / 2 + slack).all()
+            assert (np.abs(across) <= boxes[:, 4] / 2 + slack).all()
+            assert (np.abs(local[:, 2]) <= boxes[:, 5] / 2 + slack).all()
+    assert seen_any > 0

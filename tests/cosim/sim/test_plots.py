@@ -320,3 +320,32 @@ def test_sweep_curves_writes_every_figure_and_closes_it(tmp_path):
     paths = sweep_curves(sweep_points(), tmp_path)
     assert [p.name for p in paths] == list(sweep_figures(sweep_points()))
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+
+
+def test_camera_views_draw_the_boxes_each_camera_sees_where_they_project():
+    from cosim.core.config import CameraConfig, CameraMount
+    from cosim.scene import camera
+    from cosim.scene.ground import ASPHALT, GroundMap
+    from cosim.sim.plots import camera_views_figure
+
+    cfg = CameraConfig(enabled=True, width=64, height=32, noise_sigma=0.0)
+    mounts = (CameraMount("front", 0.0), CameraMount("rear", np.pi))
+    ground = GroundMap(np.full((2, 2), ASPHALT, np.uint8), (-500.0, -500.0), 500.0)
+    boxes = np.array([[0.0, 0.0, 0.75, 4.6, 1.8, 1.5, 0.0],      # the agent
+                      [15.0, 0.0, 0.75, 4.6, 1.8, 1.5, 0.0],     # ahead
+                      [30.0, 0.0, 0.6, 4.6, 1.8, 1.2, 0.0]])     # hidden behind it
+    colours = camera.body_colours(("a", "b", "c"))
+    poses = np.stack([camera.camera_pose(boxes[0], m) for m in mounts])
+    renders = [camera.render(boxes, colours, 3, p, cfg, ground, np.random.default_rng(0), exclude=0)
+               for p in poses]
+    views = SimpleNamespace(vehicle=0, vehicle_id="ego", names=("front", "rear"),
+                            images=np.stack([r.image for r in renders]),
+                            labels=np.stack([r.labels for r in renders]), poses=poses,
+                            intrinsics=camera.intrinsics(cfg))
+    fig = camera_views_figure(views, boxes)
+    front, rear = fig.axes[:2]
+    assert front.get_title() == "front: 1 vehicles seen" and rear.get_title() == "rear: 0 vehicles seen"
+    assert len(front.lines) == 12 and len(rear.lines) == 0      # one wireframe, 12 edges
+    uv, _ = camera.project(np.array([[12.7, 0.9, 1.5]]), poses[0], views.intrinsics)  # a near corner
+    drawn = np.concatenate([np.column_stack(line.get_data()) for line in front.lines])
+    assert np.abs(drawn - uv[0]).sum(1).min() < 1e-6
