@@ -12,7 +12,7 @@ from torch import Tensor, nn
 import torch
 
 
-def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> list[nn.Module]:
+def conv_bn_relu(cin: int, cout: int, stride: int = 1) -> list[nn.Module]:
     return [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
             nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True)]
 
@@ -28,9 +28,9 @@ class BEVBackbone(nn.Module):
         self.ups = nn.ModuleList()
         cin = in_channels
         for i, (n, c) in enumerate(zip(layers, channels)):
-            mods = _conv_bn_relu(cin, c, stride=2)
+            mods = conv_bn_relu(cin, c, stride=2)
             for _ in range(n):
-                mods += _conv_bn_relu(c, c)
+                mods += conv_bn_relu(c, c)
             self.blocks.append(nn.Sequential(*mods))
             factor = 2 ** i  # block i is at stride 2^(i+1); bring it back to stride 2
             up = (nn.Conv2d(c, upsample_channels, 1, bias=False) if factor == 1 else
@@ -38,7 +38,7 @@ class BEVBackbone(nn.Module):
             self.ups.append(nn.Sequential(up, nn.BatchNorm2d(upsample_channels, eps=1e-3, momentum=0.01),
                                           nn.ReLU(inplace=True)))
             cin = c
-        self.neck = nn.Sequential(*_conv_bn_relu(3 * upsample_channels, out_channels, stride=2))
+        self.neck = nn.Sequential(*conv_bn_relu(3 * upsample_channels, out_channels, stride=2))
         self.out_channels = out_channels
 
     def forward(self, bev: Tensor) -> Tensor:

@@ -76,6 +76,20 @@ class ModelConfig:
     # before it existed load as they were.
     refine_points: int = 0
 
+    # ---- stage 1, camera agents (CMT-C, cocmt/camera_detector.py) ----
+    # A camera detector beside the LiDAR one, for fleets with camera agents; its queries
+    # have the same width and frame, so they enter the same fusion. Off by default, so
+    # configs stored before it existed load as they were.
+    camera_detector: bool = False
+    # Stem and three stages (strides 2, 4, 8, 16) of the image backbone, trained from
+    # scratch: thin, as the BEV backbone is, for a 2-core CPU.
+    camera_channels: tuple[int, int, int, int] = (32, 64, 128, 128)
+    camera_layers: tuple[int, int, int] = (1, 2, 2)
+    # Depths of each token ray's position code (PETR: 64 over 1-61 m on nuScenes), to the
+    # corner of the detection square (51.2 m x sqrt 2 = 72 m) and a margin.
+    depth_bins: int = 16
+    depth_max_m: float = 75.0
+
     # ---- classes and classification loss ----
     num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
     # "softmax": 2-way CE as in the CoCMT code (background weight 0.1, tuned for 900
@@ -152,7 +166,8 @@ class ModelConfig:
     map_ratios: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        for name in ("backbone_layers", "backbone_channels", "map_ratios"):   # YAML gives lists
+        for name in ("backbone_layers", "backbone_channels", "map_ratios", "camera_channels",
+                     "camera_layers"):   # YAML gives lists
             if isinstance(getattr(self, name), list):
                 object.__setattr__(self, name, tuple(getattr(self, name)))
         problems = []
@@ -185,6 +200,10 @@ class ModelConfig:
             problems.append(f"view_merge_radius_m must be > 0, got {self.view_merge_radius_m}")
         if self.merge_iou is not None and not 0.15 <= self.merge_iou <= 1.0:
             problems.append("merge_iou must lie in [0.15, 1] (the NMS IoU is 0.15) or be None")
+        if len(self.camera_channels) != 4 or len(self.camera_layers) != 3:
+            problems.append("camera_channels holds a stem and three stages, camera_layers three stages")
+        if self.depth_bins < 1 or not self.depth_max_m > 1.0:
+            problems.append("depth_bins must be >= 1 and depth_max_m > 1 (the nearest depth)")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:
             problems.append("backbone_layers and backbone_channels hold three blocks")
         if not (0.0 <= self.dropout < 1.0 and 0.0 <= self.attention_dropout < 1.0):

@@ -45,6 +45,10 @@ class DetectorOutput:
     heatmap: Tensor | None = None   # (B, h, w) token-cell centre logits (heatmap query init)
     dense_codes: Tensor | None = None  # (B, h, w, 8) each token's own box code (heatmap query init)
     tokens: Tensor | None = None    # (B, D, h, w) the BEV map the decoder attended to
+    # Camera agents (cocmt/camera_detector.py): (B, C, h, w) image-token centre logits and
+    # (B, C, h, w, 3) each token's centre offset (tokens) and log depth.
+    image_heat: Tensor | None = None
+    image_place: Tensor | None = None
 
     @property
     def batch_size(self) -> int:

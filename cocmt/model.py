@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from cocmt.camera_detector import CMTCamera, build_camera_detector
 from cocmt.config import ModelConfig
 from cocmt.detector import CMTDetector, DetectorOutput, build_detector
 from cocmt.fusion import CooperativeFusion, FusionOutput, build_fusion
@@ -28,16 +29,24 @@ from cocmt.postprocess import postprocess
 
 class CoCMT(nn.Module):
     def __init__(self, config: ModelConfig, detector: CMTDetector, fusion: CooperativeFusion,
-                 maps: MapFusion | None = None):
+                 maps: MapFusion | None = None, camera: CMTCamera | None = None):
         super().__init__()
         self.config = config
         self.detector = detector
         self.fusion = fusion
         self.maps = maps    # the feature-map baselines' detection (config.map_fusion), or None
+        self.camera = camera    # stage 1 of camera agents (config.camera_detector), or None
 
     def detect(self, clouds: Sequence[Tensor | np.ndarray]) -> DetectorOutput:
         """Stage 1 on B clouds ((P_i, 4) each, own sensor frame) in one batched forward."""
         return self.detector(clouds)
+
+    def detect_images(self, images: Tensor, intrinsics: Tensor, cam_to_sensor: Tensor) -> DetectorOutput:
+        """Stage 1 of B camera agents: (B, C, H, W, 3) images, (B, C, 3, 3) intrinsics and
+        (B, C, 4, 4) camera -> sensor transforms; the outputs are in each agent's sensor frame."""
+        if self.camera is None:
+            raise ValueError("this model has no camera detector (ModelConfig.camera_detector)")
+        return self.camera(images, intrinsics, cam_to_sensor)
 
     def message(self, output: DetectorOutput, index: int, *, pose: np.ndarray | Tensor,
                 agent_id: str | int, frame: int, k: int | None = None) -> QueryMessage:
@@ -91,4 +100,5 @@ def build_model(config: ModelConfig | None = None, generator: torch.Generator | 
         maps = seeded_build(lambda: MapFusion(detector, config.range_xy_m, config.map_ratios),
                             generator)
         maps.start_from(detector)
-    return CoCMT(config, detector, fusion, maps)
+    camera = build_camera_detector(config, generator) if config.camera_detector else None   # drawn last too
+    return CoCMT(config, detector, fusion, maps, camera)

@@ -34,7 +34,8 @@ With ``camera.enabled`` (C cameras of H x W pixels per agent, ``camera.mounts`` 
     cam_intrinsics  (3, 3)       float64  the pinhole matrix of every camera
     cam_names       (C,)         str      the cameras' mount names
 
-and ``cameras.png`` shows the first frame's ego views with the ground truth projected.
+and ``cameras.png`` (``cosim dataset``) shows the first frame's ego views with the
+ground truth projected.
 Depth and labels are targets for training and checks; runs never send them.
 
 ``index.csv`` columns: ``file, seed, frame, time_s, ego_id, agents, vehicles, gt,
@@ -48,6 +49,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,8 +80,12 @@ class DatasetSummary:
 
 
 def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
-           progress: bool = False) -> DatasetSummary:
-    """Simulate ``frames`` frames (following a new ego when one leaves) and write them."""
+           progress: bool = False, camera_figure: Callable | None = None) -> DatasetSummary:
+    """Simulate ``frames`` frames (following a new ego when one leaves) and write them.
+
+    With cameras on, ``camera_figure(cameras, vehicle_boxes, path)`` (the CLI passes
+    ``cosim.sim.plots.camera_views``) draws the first frame's ego views to ``cameras.png``.
+    """
     seed = scenario.seed if seed is None else seed
     out = writable_directory(Path(out))  # before the simulation, not after it
     (out / "frames").mkdir(exist_ok=True)
@@ -109,8 +115,8 @@ def export(scenario: Scenario, out: Path, frames: int, seed: int | None = None,
             if ground is not None:
                 cameras = photograph(world, scenario.camera, ground, seed, offsets if offsets.any() else None)
                 arrays.update(_camera_arrays(cameras))
-                if not rows:
-                    _camera_figure(out / "cameras.png", cameras[0], world)
+                if not rows and camera_figure is not None:
+                    camera_figure(cameras[0], world.vehicle_boxes, out / "cameras.png")
             _atomic_npz(out / name, arrays)
             rows.append({
                 "file": name, "seed": seed, "frame": world.frame, "time_s": world.time_s,
@@ -160,12 +166,6 @@ def _camera_arrays(cameras) -> dict[str, np.ndarray]:
         arrays.update({f"images_{a}": c.images, f"depth_{a}": c.depth.astype(np.float16),
                        f"cam_labels_{a}": c.labels.astype(np.int16), f"cam_poses_{a}": c.poses})
     return arrays
-
-
-def _camera_figure(path: Path, cameras, world) -> None:
-    from cosim.sim.plots import camera_views
-
-    camera_views(cameras, world.vehicle_boxes, path)
 
 
 def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:

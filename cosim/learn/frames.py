@@ -39,6 +39,16 @@ class FrameStore:
     def frame(self, i: int) -> dict[str, np.ndarray]:
         return load_frame(self.files[i])
 
+    def camera_frame(self, i: int, agent: int) -> dict[str, np.ndarray]:
+        """What one camera agent's sample needs; a ConfigError names a dataset without images."""
+        keys = ["poses", "agent_ids", "world_boxes", "world_ids", f"images_{agent}",
+                f"cam_labels_{agent}", f"cam_poses_{agent}", "cam_intrinsics"]
+        try:
+            return load_frame(self.files[i], keys)
+        except KeyError:
+            raise ConfigError(f"{self.files[i]}: no camera images (write the dataset with "
+                              "--set camera.enabled=true)") from None
+
     def agent_frame(self, i: int, agent: int) -> dict[str, np.ndarray]:
         """Only what one agent's sample needs (a fifth of the decompression)."""
         keys = ["poses", "agent_ids", "world_boxes", "world_ids", f"points_{agent}",
@@ -92,6 +102,44 @@ def stage1_sample(frame: dict[str, np.ndarray], agent: int, range_m: float,
         boxes[:, :6] *= scale
     inside = (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
     return points, boxes[inside]
+
+
+MIN_PIXELS = 4   # a vehicle covering fewer pixels of a camera is not one it sees
+
+
+@dataclass(frozen=True)
+class CameraSample:
+    """One camera agent's input and targets: ``images`` (C, H, W, 3) float32 in [0, 1],
+    ``intrinsics`` (C, 3, 3), ``cam_to_sensor`` (C, 4, 4), ``targets`` (M, 7) in its sensor
+    frame (the vehicles some camera sees within the range), ``visible`` (M, C) bool."""
+
+    images: np.ndarray
+    intrinsics: np.ndarray
+    cam_to_sensor: np.ndarray
+    targets: np.ndarray
+    visible: np.ndarray
+
+
+def camera_sample(frame: dict[str, np.ndarray], agent: int, range_m: float,
+                  rng: np.random.Generator | None = None) -> CameraSample:
+    """Agent ``agent``'s cameras and the vehicles they see (>= MIN_PIXELS pixels each);
+    with ``rng``, a photometric jitter (a gain in [0.8, 1.2] per camera and channel)."""
+    labels = frame[f"cam_labels_{agent}"]                                    # (C, H, W)
+    vehicles = len(frame["world_ids"])
+    cams = labels.shape[0]
+    pixels = np.stack([np.bincount(labels[c][labels[c] >= 0].astype(np.int64), minlength=vehicles)[:vehicles]
+                       for c in range(cams)], axis=1)                        # (V, C)
+    sensor = frame["poses"][agent]
+    boxes = transform_boxes(frame["world_boxes"], invert_pose(sensor))
+    seen = pixels >= MIN_PIXELS
+    keep = seen.any(1) & (np.abs(boxes[:, 0]) <= range_m) & (np.abs(boxes[:, 1]) <= range_m)
+    images = frame[f"images_{agent}"].astype(np.float32) / 255.0
+    if rng is not None:
+        images = np.clip(images * rng.uniform(0.8, 1.2, (cams, 1, 1, 3)), 0.0, 1.0).astype(np.float32)
+    to_sensor = invert_pose(sensor) @ frame[f"cam_poses_{agent}"]            # (C, 4, 4)
+    intrinsics = np.broadcast_to(frame["cam_intrinsics"], (cams, 3, 3)).copy()
+    return CameraSample(images=images, intrinsics=intrinsics, cam_to_sensor=to_sensor,
+                        targets=boxes[keep], visible=seen[keep])
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,8 @@ from cocmt.checkpoint import CheckpointError
 from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
+from cocmt.image_backbone import STRIDE as IMAGE_STRIDE
+from cocmt.image_centres import image_centre_loss, image_centre_targets
 from cocmt.losses import (SetLoss, deep_supervision_loss, dense_box_loss, heatmap_loss, quality_loss,
                           view_box_loss, view_rank_loss)
 from cocmt.message import QueryMessage
@@ -50,7 +52,7 @@ from cosim.core.config import bounded, build
 from cosim.core.errors import ConfigError, ModelLoadError
 from cosim.core.files import replacing, writable_directory
 from cosim.learn.dataset import describe
-from cosim.learn.frames import FrameStore, flip_frame, stage1_sample, stage2_sample
+from cosim.learn.frames import FrameStore, camera_sample, flip_frame, stage1_sample, stage2_sample
 from cosim.learn.mapstage import map_step, validate_maps
 from cosim.learn.stagecache import DetectionStore
 from cosim.scene.localisation import with_error
@@ -76,6 +78,10 @@ class TrainConfig:
     seed: int = bounded(0, lo=0, hi=2**31 - 1)
     augment: bool = True
     freeze_detector: bool = True    # stage 2 only
+    # Stage 1: which detector trains, the LiDAR's (CMT-L) or the camera agents' (CMT-C,
+    # ``--model camera_detector=true``) on datasets written with cameras; the other stays
+    # as built or as --init has it.
+    modality: Literal["lidar", "camera"] = "lidar"
     # Stage 1 from --init: fit only the point refiner (cocmt/refine.py), everything before
     # it frozen and run without gradients. ``model`` then holds the sizes the refiner adds
     # to the --init detector's (refine_points).
@@ -172,6 +178,11 @@ class TrainConfig:
                      "cav_k_min", "quality_only"):
             if getattr(self, name) and self.stage != 2:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
+        if self.modality not in ("lidar", "camera"):
+            raise ConfigError(f"--option modality={self.modality!r}: accepted lidar, camera")
+        if self.modality == "camera" and (self.stage != 1 or self.refine_only):
+            raise ConfigError("--option modality=camera trains stage 1's camera detector: "
+                              "--stage 1, without refine_only")
         if self.map_part not in ("detection", "compressors"):
             raise ConfigError(f"--option map_part={self.map_part!r}: accepted detection, compressors")
         if self.bag_assign and self.quality_assign:
@@ -276,7 +287,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
                "lr": sched.get_last_lr()[0]}
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
             aps = (validate_maps(model, val_store, cfg.val_frames) if cfg.stage == 3 else
-                   validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes))
+                   validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes,
+                            cfg.modality))
             row.update({val_names[t]: v for t, v in aps.items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
@@ -324,6 +336,8 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
     range_m = model.config.range_xy_m
     if cfg.stage == 3:
         return map_step(model, loss_fn, store, order, cfg.map_part, cfg.augment, rng)
+    if cfg.stage == 1 and cfg.modality == "camera":
+        return _camera_step(model, loss_fn, store, order, cfg, rng)
     if cfg.stage == 1:
         clouds, targets = [], []
         for index in order:
@@ -447,6 +461,34 @@ class _Detections:
     seen: torch.Tensor          # (G, agents) bool: which agents' LiDAR hit each target
 
 
+def _camera_step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray,
+                 cfg: TrainConfig, rng: np.random.Generator) -> tuple[torch.Tensor, dict, int]:
+    """One stage-1 step of the camera detector: a random agent's cameras per frame."""
+    range_m = model.config.range_xy_m
+    samples = []
+    for index in order:
+        agent = int(rng.integers(store.agents[int(index)]))
+        samples.append(camera_sample(store.camera_frame(int(index), agent), agent, range_m,
+                                     rng if cfg.augment else None))
+    images, intrinsics, to_sensor = (torch.from_numpy(np.stack([getattr(x, name) for x in samples])).float()
+                                     for name in ("images", "intrinsics", "cam_to_sensor"))
+    targets = [torch.from_numpy(x.targets).float() for x in samples]
+    with _autocast(cfg):
+        out = _as_fp32(model.detect_images(images, intrinsics, to_sensor))
+    terms = loss_fn(out.layer_codes, out.layer_logits, targets)
+    heat = place = out.image_heat.new_zeros(())
+    _, _, hp, wp = out.image_heat.shape
+    for b, x in enumerate(samples):
+        wanted = image_centre_targets(targets[b][:, :3], torch.from_numpy(x.visible), intrinsics[b],
+                                      to_sensor[b], height=hp, width=wp, stride=IMAGE_STRIDE)
+        h, p = image_centre_loss(out.image_heat[b], out.image_place[b], wanted)
+        heat, place = heat + h / len(samples), place + p / len(samples)
+    total = terms.total + model.config.heatmap_weight * heat + loss_fn.reg_weight * place
+    parts = {"cls": terms.cls[-1], "reg": terms.reg[-1], "heatmap": float(heat.detach()),
+             "dense": float(place.detach())}
+    return total, parts, len(samples)
+
+
 def stored_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool], cfg: TrainConfig,
                        disk: DetectionStore | None) -> _Detections:
     """``_stage2_detections``, read from ``disk`` where it holds them (and kept there)."""
@@ -498,15 +540,22 @@ def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
 
 @torch.no_grad()
 def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
-             cav_k: int = 0, cav_boxes: bool = True) -> dict[float, float]:
-    """AP of the ego's detections (stage 1: alone; stage 2: fused with every CAV, sending
-    ``cav_k`` queries each, 0 for the fusion's N), its own box dropped as a run drops it."""
+             cav_k: int = 0, cav_boxes: bool = True, modality: str = "lidar") -> dict[float, float]:
+    """AP of the ego's detections (stage 1: alone, from its LiDAR or, ``modality`` camera,
+    its cameras; stage 2: fused with every CAV, sending ``cav_k`` queries each, 0 for the
+    fusion's N), its own box dropped as a run drops it."""
     model.eval()
     acc = APAccumulator()
     count = min(frames, len(store))
     for index in np.linspace(0, len(store) - 1, count).astype(int):
-        sample = stage2_sample(store.frame(int(index)), model.config.range_xy_m,
-                               model.config.max_agents, targets="all")
+        frame = store.frame(int(index))
+        sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents, targets="all")
+        if modality == "camera":
+            cams = camera_sample(frame, 0, model.config.range_xy_m)
+            det = model.detect_images(*(torch.from_numpy(getattr(cams, name)[None]).float()
+                                        for name in ("images", "intrinsics", "cam_to_sensor")))
+            acc.add(*drop_own_box(*model.single_boxes(det, 0), sample.own_box), sample.targets)
+            continue
         clouds = sample.clouds if stage == 2 else sample.clouds[:1]
         det = model.detect([torch.from_numpy(p) for p in clouds])
         if stage == 1:
@@ -524,7 +573,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
 
 def _initial_model(cfg: TrainConfig, init: Path | None) -> CoCMT:
     if cfg.stage == 1 and init is not None:
-        return _extended_model(cfg, init, ("detector.refiner.",))
+        return _extended_model(cfg, init, ("detector.refiner.", "camera."))
     if cfg.stage == 1:
         sizes = dict(cfg.model)
         preset = sizes.pop("preset", "cpu")
@@ -612,6 +661,7 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: tuple[str, ...]) -> CoC
 
 # How the parameters an --init extension adds start, by their name prefix.
 _START_FRESH = {
+    "camera.": lambda m: None,   # the camera detector as built: seeded, from scratch
     "detector.refiner.": lambda m: m.detector.refiner.start_from(m.detector.heads[-1]),
     "fusion.prior.": lambda m: m.fusion.prior.load_state_dict(m.detector.last_head.state_dict()),
     "fusion.mln.time.": lambda m: None,   # built at zero: ages change nothing at the start
@@ -640,7 +690,11 @@ def copy_detector_head(model: CoCMT) -> None:
 
 
 def _set_trainable(model: CoCMT, cfg: TrainConfig) -> None:
-    frozen = cfg.stage == 2 and cfg.freeze_detector
+    camera = cfg.stage == 1 and cfg.modality == "camera"
+    if model.camera is not None:
+        for p in model.camera.parameters():
+            p.requires_grad_(camera)
+    frozen = (cfg.stage == 2 and cfg.freeze_detector) or camera
     refine_only = cfg.stage == 1 and cfg.refine_only
     for p in model.detector.parameters():
         p.requires_grad_(not frozen and not refine_only)
@@ -667,6 +721,11 @@ def _optimiser(model: CoCMT, cfg: TrainConfig):
             raise ConfigError("--option refine_only needs a model with a point refiner "
                               "(--model refine_points=N with --init)")
         params = model.detector.refiner.parameters()
+    elif cfg.stage == 1 and cfg.modality == "camera":
+        if model.camera is None:
+            raise ConfigError("--option modality=camera needs a camera detector "
+                              "(--model camera_detector=true)")
+        params = model.camera.parameters()
     elif cfg.stage == 3:
         params = getattr(model.maps, cfg.map_part).parameters()
     elif cfg.stage == 2 and cfg.quality_only:

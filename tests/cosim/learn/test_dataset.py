@@ -86,11 +86,13 @@ def test_cli_writes_a_dataset(tmp_path, capsys):
 @pytest.mark.sumo
 def test_cameras_are_written_with_their_calibration_and_labels_where_vehicles_project(tmp_path):
     cameras = {**SMALL, "camera.enabled": True, "camera.width": 64, "camera.height": 32}
-    export(load_scenario(SCENARIO, cameras), tmp_path, frames=2, seed=5)
+    from cosim.sim.plots import camera_views
+
+    export(load_scenario(SCENARIO, cameras), tmp_path, frames=2, seed=5, camera_figure=camera_views)
     again = tmp_path / "again"
     export(load_scenario(SCENARIO, cameras), again, frames=1, seed=5)
     arrays = load_frame(tmp_path / "frames/000000.npz")
-    assert (tmp_path / "cameras.png").stat().st_size > 0
+    assert (tmp_path / "cameras.png").stat().st_size > 0 and not (again / "cameras.png").exists()
     np.testing.assert_array_equal(arrays["images_0"], load_frame(again / "frames/000000.npz")["images_0"])
     assert list(arrays["cam_names"]) == ["front", "left", "rear", "right"]
     k = arrays["cam_intrinsics"]

@@ -580,3 +580,33 @@ def test_view_merging_extends_a_trained_fusion_and_the_view_box_loss_trains_it(d
     assert after["fusion.merge.out.weight"].abs().sum() > 0   # built at zero: the weights learned
     log = pd.read_csv(tmp_path / "m" / "log.csv")
     assert "views" in log.columns and (log.views >= 0).all()
+
+
+@pytest.fixture(scope="module")
+def camera_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("camera-data")
+    export(load_scenario(SCENARIO, {"lidar.beams": 8, "traffic.warmup": "30s", "camera.enabled": True,
+                                    "camera.width": 64, "camera.height": 32}), out, frames=3, seed=1)
+    return out
+
+
+@pytest.mark.sumo            # the fixture exports a SUMO run with cameras
+def test_the_camera_detector_trains_alone_on_camera_frames_and_learns(camera_data, data, tmp_path):
+    cfg = _cfg(modality="camera", model={**TINY, "camera_detector": True}, steps=40, batch=3,
+               lr=2e-3, augment=False, val_every=40, val_frames=2)
+    model_path = train(cfg, [camera_data], tmp_path / "cam", val=[camera_data])
+    built = train(_cfg(modality="camera", model={**TINY, "camera_detector": True}, steps=0),
+                  [camera_data], tmp_path / "none")
+    before, after = load_checkpoint(built).model, load_checkpoint(model_path).model
+    lidar_b, lidar_a = before.detector.state_dict(), after.detector.state_dict()
+    assert all(torch.equal(lidar_b[k], lidar_a[k]) for k in lidar_b)     # the LiDAR's untouched
+    cam_b, cam_a = before.camera.state_dict(), after.camera.state_dict()
+    assert any(not torch.equal(cam_b[k], cam_a[k]) for k in cam_b)
+    log = pd.read_csv(tmp_path / "cam" / "log.csv")
+    first, last = log.loss.iloc[:5].mean(), log.loss.iloc[-5:].mean()
+    assert last < 0.8 * first, (first, last)                           # it fits the three frames
+    assert {"heatmap", "dense", "val_ap50"} <= set(log.columns) and log.val_ap50.notna().sum() == 1
+    with pytest.raises(Exception, match="no camera images"):
+        train(cfg, [data], tmp_path / "lidar-only")
+    with pytest.raises(Exception, match="camera detector"):
+        train(_cfg(modality="camera"), [camera_data], tmp_path / "no-camera")
