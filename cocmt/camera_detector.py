@@ -26,8 +26,8 @@ from torch import Tensor, nn
 from cocmt.camera_position import CameraPositionEmbedding, lift, token_pixels
 from cocmt.config import ModelConfig
 from cocmt.decoder import TransformerDecoder
-from cocmt.detector import DetectorOutput
-from cocmt.heads import CLASS_BIAS_INIT, build_heads, foreground_scores, normalise_centres
+from cocmt.detector import DetectorOutput, decode_queries
+from cocmt.heads import CLASS_BIAS_INIT, build_heads, normalise_centres
 from cocmt.image_backbone import STRIDE, ImageBackbone
 from cocmt.init import seeded_build
 from cocmt.position import PositionEmbedding
@@ -111,12 +111,7 @@ class CMTCamera(nn.Module):
             reference = normalise_centres(centres, **self.range_kwargs)         # (B, Q, 3) in [0, 1]
         content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))     # (B, Q, D)
         query_pos = self.query_position(reference[..., :2])                     # (B, Q, D)
-        layers = self.decoder(content, query_pos, memory, memory_pos)
-        codes, logits = zip(*(head(xq, reference) for head, xq in zip(self.heads, layers)))
-        layer_codes, layer_logits = torch.stack(codes), torch.stack(logits)     # (layers, B, Q, 8 / C)
-        return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
-                              centres=layer_codes[-1, ..., :3],
-                              scores=foreground_scores(layer_logits[-1], self.classification),
+        return decode_queries(self, content, query_pos, memory, memory_pos, reference,
                               image_heat=heat.view(b, c, hp, wp), image_place=place.view(b, c, hp, wp, 3))
 
 

@@ -166,13 +166,21 @@ class CMTDetector(nn.Module):
             query_pos = self.position(self.reference[:, :2]).expand(b, -1, -1)  # (B, Q, D)
             content = memory.new_zeros(b, q, d)  # query content starts at zero
             reference = self.reference.expand(b, -1, -1)  # references stay fixed across layers
-        layers = self.decoder(content, query_pos, memory, memory_pos)
-        codes, logits = zip(*(head(x, reference) for head, x in zip(self.heads, layers)))
-        layer_codes, layer_logits = torch.stack(codes), torch.stack(logits)  # (layers, B, Q, 8 / C)
-        return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
-                              centres=layer_codes[-1, ..., :3],
-                              scores=foreground_scores(layer_logits[-1], self.classification),
+        return decode_queries(self, content, query_pos, memory, memory_pos, reference,
                               heatmap=heat, dense_codes=dense, tokens=tokens)
+
+
+def decode_queries(detector: nn.Module, content: Tensor, query_pos: Tensor, memory: Tensor,
+                   memory_pos: Tensor, reference: Tensor, **extra) -> DetectorOutput:
+    """A detector's decoder and per-layer heads on its queries (B, Q, D) over its tokens
+    (B, T, D) -> DetectorOutput (``extra``: the detector's own fields); CMT-L and CMT-C
+    share this half."""
+    layers = detector.decoder(content, query_pos, memory, memory_pos)
+    codes, logits = zip(*(head(x, reference) for head, x in zip(detector.heads, layers)))
+    layer_codes, layer_logits = torch.stack(codes), torch.stack(logits)  # (layers, B, Q, 8 / C)
+    return DetectorOutput(layer_codes=layer_codes, layer_logits=layer_logits, queries=layers[-1],
+                          centres=layer_codes[-1, ..., :3],
+                          scores=foreground_scores(layer_logits[-1], detector.classification), **extra)
 
 
 def build_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTDetector:
