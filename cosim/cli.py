@@ -57,11 +57,13 @@ def _validate(args: argparse.Namespace) -> int:
 
 def _dataset(args: argparse.Namespace) -> int:
     from cosim.learn.dataset import export
-    from cosim.sim.plots import camera_views
 
     s = _scenario(args)
+    figure = None
+    if s.camera.enabled:    # matplotlib only where there is something to draw
+        from cosim.sim.plots import camera_views as figure
     summary = export(s, Path(args.out), frames=args.frames, seed=args.seed,
-                     progress=not args.quiet, camera_figure=camera_views)
+                     progress=not args.quiet, camera_figure=figure)
     print(f"wrote {summary.frames} frames to {summary.directory}: "
           f"{summary.multi_agent_frames} with 3+ agents, "
           f"{summary.only_cav_objects} object-frames seen only by a CAV")

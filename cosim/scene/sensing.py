@@ -82,10 +82,13 @@ def photograph(world: WorldState, cfg: CameraConfig, ground: GroundMap, seed: in
                               camera.facade_colours(len(world.building_boxes))])
     k = camera.intrinsics(cfg)
     out = []
+    scenes: dict[float, np.ndarray] = {}    # the scene's boxes per capture offset, once each
     for i, agent in enumerate(world.agents):
         lag = 0.0 if offsets_s is None else float(offsets_s[i])
-        at = world_at(world, world.time_s - lag)
-        boxes = np.concatenate([at.vehicle_boxes, at.building_boxes], axis=0)
+        if lag not in scenes:
+            at = world_at(world, world.time_s - lag)
+            scenes[lag] = np.concatenate([at.vehicle_boxes, at.building_boxes], axis=0)
+        boxes = scenes[lag]
         renders, poses = [], []
         for mount in cfg.mounts:
             pose = camera.camera_pose(boxes[agent], mount)
