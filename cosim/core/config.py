@@ -145,6 +145,27 @@ def parse_pose_noise(text: str, *, what: str = "--pose-noise") -> tuple[float, f
 
 
 @dataclass(frozen=True)
+class ModalityConfig:
+    """Which sensor each agent carries (``cosim/scene/fleet.py``): the shares of the
+    connected fleet with a roof LiDAR and with four cameras (the ``camera`` section), drawn
+    per vehicle from the seed; the ego takes ``ego`` ("fleet": drawn as any other)."""
+
+    lidar: float = bounded(1.0, lo=0.0, hi=1.0)
+    camera: float = bounded(0.0, lo=0.0, hi=1.0)
+    ego: Literal["lidar", "camera", "fleet"] = "lidar"
+
+    def problem(self) -> tuple[str, str] | None:
+        if abs(self.lidar + self.camera - 1.0) > 1e-9:
+            return "camera", f"the shares must add up to 1 (lidar {self.lidar:g} + camera {self.camera:g})"
+        return None
+
+    @property
+    def default(self) -> bool:
+        """Every agent on LiDAR, as before there were cameras."""
+        return self.camera == 0.0 and self.ego == "lidar"
+
+
+@dataclass(frozen=True)
 class AgentsConfig:
     """Who cooperates: the ego and the CAVs within communication range."""
 
@@ -171,6 +192,7 @@ class AgentsConfig:
     # ego's capture time.
     sync: Literal["aligned", "random_phase"] = "aligned"
     age_s: float = quantity("duration", 0.0, lo=0.0, hi=2.0)
+    modality: ModalityConfig = ModalityConfig()
 
     @property
     def cav_slots(self) -> int:

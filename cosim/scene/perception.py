@@ -35,9 +35,12 @@ from cocmt.mapfusion import bev_maps, turned_to
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario, to_dict
 from cosim.core.arrayfile import read_arrays, write_arrays
+from cosim.core.errors import ConfigError
 from cosim.scene.capture import capture_offsets
 from cosim.scene.network import cache_root
-from cosim.scene.sensing import sense
+from cosim.scene.fleet import CAMERA, LIDAR, agent_modalities
+from cosim.scene.ground import ground_map
+from cosim.scene.sensing import photograph, sense
 from cosim.scene.traffic import Traffic
 from cosim.scene.truth import ground_truth
 from cosim.scene.world import invert_pose, transform_boxes
@@ -80,6 +83,9 @@ class AgentPerception:
     # it sends, made from its cloud turned to the ego's heading (the ego's: its own).
     bev: np.ndarray | None = None
     heat: np.ndarray | None = None
+    # Its sensor (cosim.scene.fleet): "lidar", or "camera" (its queries from CMT-C, and
+    # ``points`` 0: it has no LiDAR).
+    modality: str = "lidar"
 
     def captured(self, frame_time_s: float) -> float:
         return frame_time_s if self.capture_s is None else self.capture_s
@@ -113,14 +119,14 @@ class FramePerception:
         return transform_boxes(world, invert_pose(self.agents[0].pose))[0]
 
 
-def _not_computed(view, width: int) -> AgentPerception:
-    """An agent whose stage 1 runs in another process: only its pose is known here."""
+def _not_computed(view, width: int, modality: str = "lidar") -> AgentPerception:
+    """An agent whose stage 1 runs in another process: only its pose (and sensor) is known here."""
     return AgentPerception(
         vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
         queries=np.zeros((0, width), np.float32), centres=np.zeros((0, 3), np.float32),
         scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
         boxes=np.zeros((0, 7)), box_scores=np.zeros(0),
-        points=len(view.points))
+        points=len(view.points) if modality == "lidar" else 0, modality=modality)
 
 
 def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
@@ -133,6 +139,10 @@ def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
                                    ("traffic", "lane_change_duration_s", 0.0)):
         if content[section].get(name) == default:    # in the key only when set, so the
             content[section].pop(name)               # keys of runs without them stay valid
+    if scenario.agents.modality.default:
+        content["agents"].pop("modality")
+    else:                                            # camera agents: what their cameras are
+        content["camera"] = to_dict(scenario.camera)
     content.update(seed=seed, checkpoint=checkpoint_hash, format=CACHE_FORMAT)
     if scenario.model.device != "cpu":  # another device rounds differently
         content["device"] = scenario.model.device
@@ -160,6 +170,12 @@ class Perception:
         # but runs the detector only for its own.
         self.stage1_slots = stage1_slots
         use_cache = use_cache and stage1_slots is None
+        if not scenario.agents.modality.default and model.camera is None:
+            raise ConfigError("camera agents need a model with a camera detector (CMT-C)",
+                              source=scenario.source, path="agents.modality")
+        if not scenario.agents.modality.default and maps:
+            raise ConfigError("the feature-map methods send LiDAR BEV maps: every agent must "
+                              "carry a LiDAR", source=scenario.source, path="agents.modality")
         self.key = perception_key(scenario, seed, checkpoint_hash)
         self.directory = cache_root() / "perception" / f"{scenario.name}-{self.key}"
         self.use_cache = use_cache
@@ -187,6 +203,7 @@ class Perception:
         through the frames before ``start`` (the traffic is sequential); their scans are
         skipped, since every noise stream is keyed by its frame."""
         produced = 0
+        ground = None   # the road surface, painted once when some agent has cameras
         with Traffic(self.scenario, seed=self.seed) as traffic:
             t0 = time.perf_counter()
             for world in traffic.frames(count):
@@ -201,11 +218,21 @@ class Perception:
                 views = sense(world, self.scenario.lidar, self.seed,
                               offsets if offsets.any() else None)
                 timings["lidar_s"] = time.perf_counter() - t1
+                modalities = agent_modalities(world, self.scenario.agents.modality, self.seed)
+                cameras = None
+                if CAMERA in modalities:
+                    t1 = time.perf_counter()
+                    ground = ground or ground_map(traffic.scene.net)
+                    cameras = photograph(world, self.scenario.camera, ground, self.seed,
+                                         offsets if offsets.any() else None,
+                                         only={i for i, m in enumerate(modalities) if m == CAMERA
+                                               and (self.stage1_slots is None or i in self.stage1_slots)})
+                    timings["camera_s"] = time.perf_counter() - t1
                 truth = ground_truth(world, views[0].pose, [v.labels for v in views],
                                      self.scenario.evaluation)
                 t2 = time.perf_counter()
                 agents = [a if not lag else dataclasses.replace(a, capture_s=world.time_s - lag)
-                          for a, lag in zip(self._stage1(views), offsets)]
+                          for a, lag in zip(self._stage1(views, modalities, cameras), offsets)]
                 ego_points = views[0].points if self.maps else None
                 timings["stage1_s"] = time.perf_counter() - t2
                 frame = FramePerception(
@@ -223,31 +250,43 @@ class Perception:
             (self.directory / "end.json").write_text(json.dumps({"frames": produced}))
 
     @torch.inference_mode()  # no autograd state at all: faster than no_grad
-    def _stage1(self, views) -> list[AgentPerception]:
+    def _stage1(self, views, modalities=None, cameras=None) -> list[AgentPerception]:
         model = self.model
-        slots = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
-        det = model.detect([torch.from_numpy(views[i].points) for i in slots])  # one batched forward
-        det = dataclasses.replace(det, **{k: v.cpu() for k, v in vars(det).items() if torch.is_tensor(v)})
+        modalities = modalities or (LIDAR,) * len(views)
+        ours = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
+        slots = [i for i in ours if modalities[i] == LIDAR]
+        shots = [i for i in ours if modalities[i] == CAMERA]
+        det = _cpu(model.detect([torch.from_numpy(views[i].points) for i in slots])) if slots else None  # one batched forward
+        seen = _cpu(self._photographed(views, cameras, shots)) if shots else None
         if self.maps:
             bev, heat = self._maps(views, slots, det)
         agents = []
         for i, view in enumerate(views):
-            if i not in slots:
-                agents.append(_not_computed(view, model.config.width))
+            if i not in ours:
+                agents.append(_not_computed(view, model.config.width, modalities[i]))
                 continue
-            row = slots.index(i)
-            order = torch.argsort(det.scores[row], descending=True)
-            boxes, scores = model.single_boxes(det, row)
+            out, row = (det, slots.index(i)) if i in slots else (seen, shots.index(i))
+            order = torch.argsort(out.scores[row], descending=True)
+            boxes, scores = model.single_boxes(out, row)
             maps = {}
             if self.maps:
                 maps = dict(bev=bev[row].numpy(), heat=heat[row].numpy())
             agents.append(AgentPerception(
                 vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
-                queries=det.queries[row, order].numpy(), centres=det.centres[row, order].numpy(),
-                scores=det.scores[row, order].numpy(), codes=det.layer_codes[-1, row, order].numpy(),
+                queries=out.queries[row, order].numpy(), centres=out.centres[row, order].numpy(),
+                scores=out.scores[row, order].numpy(), codes=out.layer_codes[-1, row, order].numpy(),
                 boxes=boxes, box_scores=scores,
-                points=len(view.points), **maps))
+                points=len(view.points) if i in slots else 0, modality=modalities[i], **maps))
         return agents
+
+    def _photographed(self, views, cameras, shots: list[int]):
+        """CMT-C on the camera agents ``shots``, their outputs in their sensor frames."""
+        images = torch.from_numpy(np.stack([cameras[i].images for i in shots]))
+        intrinsics = torch.from_numpy(np.stack([np.broadcast_to(cameras[i].intrinsics, (len(cameras[i].poses), 3, 3))
+                                                for i in shots])).float()
+        to_sensor = torch.from_numpy(np.stack([invert_pose(views[i].pose) @ cameras[i].poses
+                                               for i in shots])).float()
+        return self.model.detect_images(images, intrinsics, to_sensor)
 
     def _maps(self, views, slots: list[int], det) -> tuple[torch.Tensor, torch.Tensor]:
         """Each computed agent's BEV map and centre logits as the feature-map methods send
@@ -302,6 +341,8 @@ class Perception:
             arrays[f"points_{i}"] = np.array(a.points)
             if a.capture_s is not None:
                 arrays[f"capture_s_{i}"] = np.array(a.capture_s)
+            if a.modality != LIDAR:   # entries of LiDAR-only runs stay as they were
+                arrays[f"modality_{i}"] = np.array(a.modality)
         arrays["entry_key"] = np.array(self._entry_key(frame.frame))
         arrays["check"] = np.array(check_value(arrays))
         write_arrays(self._path(frame.frame), arrays)
@@ -332,6 +373,10 @@ class Perception:
             log.warning("perception cache %s: %s; recomputing from frame %d", path, problem, i)
             return None
         return frame
+
+
+def _cpu(det):
+    return dataclasses.replace(det, **{k: v.cpu() for k, v in vars(det).items() if torch.is_tensor(v)})
 
 
 def check_value(arrays: dict[str, np.ndarray]) -> str:
@@ -371,7 +416,8 @@ def _frame(d: dict[str, np.ndarray]) -> FramePerception:
         codes=d[f"codes_{a}"],
         boxes=d[f"boxes_{a}"], box_scores=d[f"box_scores_{a}"],
         points=int(d[f"points_{a}"]),
-        capture_s=float(d[f"capture_s_{a}"]) if f"capture_s_{a}" in d else None)
+        capture_s=float(d[f"capture_s_{a}"]) if f"capture_s_{a}" in d else None,
+        modality=str(d[f"modality_{a}"]) if f"modality_{a}" in d else LIDAR)
         for a, vid in enumerate(d["agent_ids"])]
     return FramePerception(
         frame=int(d["frame"]), time_s=float(d["time_s"]), agents=agents,

@@ -74,9 +74,11 @@ class AgentCameras:
 
 
 def photograph(world: WorldState, cfg: CameraConfig, ground: GroundMap, seed: int,
-               offsets_s: np.ndarray | None = None) -> list[AgentCameras]:
+               offsets_s: np.ndarray | None = None,
+               only: set[int] | None = None) -> list[AgentCameras | None]:
     """Every agent's cameras (ego first), as :func:`sense` scans: the scene as it was at
-    each agent's capture; pixel noise keyed by (frame, vehicle id, camera)."""
+    each agent's capture; pixel noise keyed by (frame, vehicle id, camera). With ``only``
+    (agent positions), the others are None and cost nothing."""
     vehicles = len(world.vehicle_ids)
     colours = np.concatenate([camera.body_colours(world.vehicle_ids),
                               camera.facade_colours(len(world.building_boxes))])
@@ -84,6 +86,9 @@ def photograph(world: WorldState, cfg: CameraConfig, ground: GroundMap, seed: in
     out = []
     scenes: dict[float, np.ndarray] = {}    # the scene's boxes per capture offset, once each
     for i, agent in enumerate(world.agents):
+        if only is not None and i not in only:
+            out.append(None)
+            continue
         lag = 0.0 if offsets_s is None else float(offsets_s[i])
         if lag not in scenes:
             at = world_at(world, world.time_s - lag)

@@ -47,8 +47,8 @@ from cosim.link.transport import build_bus, transport_frame
 
 log = logging.getLogger(__name__)
 
-STAGES = ("sumo_s", "lidar_s", "stage1_s", "cache_s", "codec_s", "channel_s", "zenoh_s",
-          "fusion_s", "scoring_s")
+STAGES = ("sumo_s", "lidar_s", "camera_s", "stage1_s", "cache_s", "codec_s", "channel_s",
+          "zenoh_s", "fusion_s", "scoring_s")   # camera_s: camera agents' renders (0 without)
 
 
 @dataclass(frozen=True)
@@ -261,7 +261,7 @@ def _one_method(fp: FramePerception, method: Method, traffic: Traffic, timings: 
         n_items, precision = traffic.items.get(slot, NO_OFFER)
         fragments = offered.get(slot, [])
         rows.append({"frame": fp.frame, "method": method.name, "budget_bits": np.nan, "slot": slot,
-                     "vehicle": fp.agents[slot].vehicle_id,
+                     "vehicle": fp.agents[slot].vehicle_id, "sensor": fp.agents[slot].modality,
                      "distance_m": round(fate.link.distance_m, 6) if fate else np.nan,
                      "condition": fate.link.condition if fate else "",
                      "items": n_items, "precision": precision,

@@ -141,3 +141,35 @@ def test_maps_sit_beside_the_entries_and_come_back_as_computed(fresh, scenario, 
     plain = Perception(scenario, model, seed=0, checkpoint_hash="tiny")
     assert all(f.ego_points is None and f.agents[0].bev is None for f in plain.frames(FRAMES))
     assert plain.cache_hits == FRAMES
+
+
+@pytest.mark.sumo
+def test_camera_agents_send_cmt_c_queries_from_their_cameras(scenario, tmp_path, monkeypatch):
+    from cosim.core.errors import ConfigError
+    from cosim.scene.perception import perception_key
+
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path))
+    mixed = load_scenario(SCENARIO, {**FAST, "agents.modality.lidar": 0.0, "agents.modality.camera": 1.0,
+                                     "camera.width": 64, "camera.height": 32})
+    lidar_only = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16), 0).eval()
+    with pytest.raises(ConfigError, match="camera detector"):
+        Perception(mixed, lidar_only, seed=0, checkpoint_hash="tiny")
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, camera_detector=True), 0).eval()
+    p = Perception(mixed, model, seed=0, checkpoint_hash="tiny")
+    assert p.key != perception_key(scenario, 0, "tiny")
+    assert perception_key(load_scenario(SCENARIO, {**FAST, "camera.width": 64}), 0, "tiny") == \
+        perception_key(scenario, 0, "tiny")          # cameras off: the LiDAR keys stay
+    frames = list(p.frames(2))
+    ego, *cavs = frames[0].agents
+    assert ego.modality == "lidar" and ego.points > 0
+    assert cavs and all(a.modality == "camera" and a.points == 0 for a in cavs)
+    # A CAV's queries are CMT-C's on its own cameras, sorted by score.
+    assert all(len(a.queries) == model.config.num_queries and (np.diff(a.scores) <= 0).all() for a in cavs)
+    lidar_run = list(Perception(scenario, model, seed=0, checkpoint_hash="tiny").frames(1))[0]
+    assert not np.array_equal(lidar_run.agents[1].queries, cavs[0].queries)
+    # The ego's LiDAR as before, to the rounding of a smaller batch.
+    np.testing.assert_allclose(lidar_run.agents[0].queries, ego.queries, atol=1e-4)
+    again = Perception(mixed, model, seed=0, checkpoint_hash="tiny")
+    cached = list(again.frames(2))
+    assert again.cache_hits == 2 and [a.modality for a in cached[0].agents] == [a.modality for a in frames[0].agents]
+    assert _same(cached[0], frames[0])

@@ -485,3 +485,26 @@ def test_a_carried_queue_spends_the_next_frames_air_on_stale_fragments(model, ca
     assert (later.queued > 0).any() and (later.queue_dropped > 0).any()
     assert (later.queued + later.fragments - later.queue_dropped <= 20).all()   # the bound
     assert later.bits_delivered.sum() < f[f.frame > 0].bits_delivered.sum()
+
+
+@pytest.mark.sumo
+@pytest.mark.zenoh
+@pytest.mark.timeout(300)
+def test_a_mixed_fleet_runs_camera_cars_beside_lidar_cars(cache, tmp_path):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, score_threshold=0.0,
+                                         detection_threshold=0.0, cohead_residual=True,
+                                         camera_detector=True), 0).eval()
+    # A LiDAR ego among camera CAVs (V2V-H); the shares' draw is test_fleet.py's.
+    mixed = {"agents.modality.lidar": 0.0, "agents.modality.camera": 1.0,
+             "camera.width": 64, "camera.height": 32}
+    result = _run(model, tmp_path / "mixed", overrides=mixed, frames=3)
+    links = result.links
+    assert len(links) and set(links.sensor) == {"camera"}
+    assert set(_run(model, tmp_path / "lidar", frames=1).links.sensor) == {"lidar"}
+    cocmt = links[links.method == "cocmt"]
+    assert cocmt[cocmt.sensor == "camera"].bits_sent.sum() > 0  # camera cars send queries
+    for m in ("no_fusion", "late", "cocmt"):
+        assert 0.0 <= result.summary["methods"][m]["ap30"] <= 1.0
+    again = _run(model, tmp_path / "again", overrides=mixed, frames=3)
+    pd.testing.assert_frame_equal(again.links, links)            # from the cache, the same
