@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from cocmt.losses import centre_focal_loss
+
 NEAR_M = 0.5   # centres nearer the image plane than this are nobody's positive
 
 
@@ -72,12 +74,7 @@ def image_centre_loss(heat_logits: Tensor, place: Tensor, targets: ImageCentreTa
     """(heat, place) losses of one agent: CenterNet's penalty-reduced focal loss on the
     (C, h, w) logits, and the L1 of the (C, h, w, 3) offsets and log depth at the positives,
     each normalised by the positive count."""
-    heat = targets.heat.to(heat_logits.device)
-    p = heat_logits.sigmoid().clamp(1e-4, 1 - 1e-4)
-    peak = heat == 1.0
-    positives = max(int(peak.sum()), 1)
-    pos = -((1 - p) ** alpha * p.log())[peak].sum()
-    neg = -((1 - heat) ** beta * p ** alpha * (1 - p).log())[~peak].sum()
+    heat = centre_focal_loss(heat_logits, targets.heat.to(heat_logits.device), alpha=alpha, beta=beta)
     chosen = place[targets.camera, targets.row, targets.col]                        # (P, 3)
     wanted = torch.cat([targets.offset, targets.log_depth[:, None]], -1).to(place.device)
-    return (pos + neg) / positives, (chosen - wanted).abs().sum() / positives
+    return heat, (chosen - wanted).abs().sum() / max(int((targets.heat == 1.0).sum()), 1)

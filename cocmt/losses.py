@@ -330,6 +330,12 @@ def heatmap_loss(logits: Tensor, targets: Sequence[Tensor], *, range_xy_m: float
     """CenterNet's penalty-reduced focal loss on (B, side, side) centre logits."""
     b, side, _ = logits.shape
     heat = heatmap_targets(targets, side, range_xy_m).to(logits.device)
+    return centre_focal_loss(logits, heat, alpha=alpha, beta=beta)
+
+
+def centre_focal_loss(logits: Tensor, heat: Tensor, *, alpha: float = 2.0, beta: float = 4.0) -> Tensor:
+    """CenterNet's penalty-reduced focal loss of centre logits against Gaussian ``heat``
+    of the same shape (1 at each centre), normalised by the number of centres."""
     p = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
     peak = heat == 1.0
     pos = -((1 - p) ** alpha * p.log())[peak].sum()

@@ -16,6 +16,7 @@ import pandas as pd
 
 from cosim.core.errors import ConfigError
 from cosim.learn.dataset import load_frame
+from cosim.scene.sensing import camera_inputs
 from cosim.scene.world import invert_pose, pose_matrix, transform_boxes, transform_points
 
 FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
@@ -136,8 +137,7 @@ def camera_sample(frame: dict[str, np.ndarray], agent: int, range_m: float,
     images = frame[f"images_{agent}"].astype(np.float32) / 255.0
     if rng is not None:
         images = np.clip(images * rng.uniform(0.8, 1.2, (cams, 1, 1, 3)), 0.0, 1.0).astype(np.float32)
-    to_sensor = invert_pose(sensor) @ frame[f"cam_poses_{agent}"]            # (C, 4, 4)
-    intrinsics = np.broadcast_to(frame["cam_intrinsics"], (cams, 3, 3)).copy()
+    intrinsics, to_sensor = camera_inputs(frame["cam_intrinsics"], frame[f"cam_poses_{agent}"], sensor)
     return CameraSample(images=images, intrinsics=intrinsics, cam_to_sensor=to_sensor,
                         targets=boxes[keep], visible=seen[keep])
 

@@ -470,8 +470,7 @@ def _camera_step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.nd
         agent = int(rng.integers(store.agents[int(index)]))
         samples.append(camera_sample(store.camera_frame(int(index), agent), agent, range_m,
                                      rng if cfg.augment else None))
-    images, intrinsics, to_sensor = (torch.from_numpy(np.stack([getattr(x, name) for x in samples])).float()
-                                     for name in ("images", "intrinsics", "cam_to_sensor"))
+    images, intrinsics, to_sensor = _camera_batch(samples)
     targets = [torch.from_numpy(x.targets).float() for x in samples]
     with _autocast(cfg):
         out = _as_fp32(model.detect_images(images, intrinsics, to_sensor))
@@ -487,6 +486,12 @@ def _camera_step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.nd
     parts = {"cls": terms.cls[-1], "reg": terms.reg[-1], "heatmap": float(heat.detach()),
              "dense": float(place.detach())}
     return total, parts, len(samples)
+
+
+def _camera_batch(samples) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """CameraSamples -> CMT-C's (B, C, H, W, 3) images, (B, C, 3, 3) and (B, C, 4, 4)."""
+    return tuple(torch.from_numpy(np.stack([getattr(x, name) for x in samples])).float()
+                 for name in ("images", "intrinsics", "cam_to_sensor"))
 
 
 def stored_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool], cfg: TrainConfig,
@@ -552,8 +557,7 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
         sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents, targets="all")
         if modality == "camera":
             cams = camera_sample(frame, 0, model.config.range_xy_m)
-            det = model.detect_images(*(torch.from_numpy(getattr(cams, name)[None]).float()
-                                        for name in ("images", "intrinsics", "cam_to_sensor")))
+            det = model.detect_images(*_camera_batch([cams]))
             acc.add(*drop_own_box(*model.single_boxes(det, 0), sample.own_box), sample.targets)
             continue
         clouds = sample.clouds if stage == 2 else sample.clouds[:1]

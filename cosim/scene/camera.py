@@ -43,8 +43,7 @@ from cosim.scene.ground import GroundMap
 from cosim.scene.world import pose_matrix
 
 SKY = -3        # label of a pixel whose ray met nothing within range
-GROUND = -1
-BUILDING = -2   # in AgentCameras' labels (box indices past the vehicles)
+GROUND = -1     # as the LiDAR's; buildings keep their box index here (sensing labels them)
 
 NEAR_M = 0.05   # a box corner this close to the image plane or behind it: test every pixel
 HAZE_M = 250.0  # distance at which a colour is 1 - 1/e of the way to the haze colour

@@ -40,7 +40,7 @@ from cosim.scene.capture import capture_offsets
 from cosim.scene.network import cache_root
 from cosim.scene.fleet import CAMERA, LIDAR, agent_modalities
 from cosim.scene.ground import ground_map
-from cosim.scene.sensing import photograph, sense
+from cosim.scene.sensing import camera_inputs, photograph, sense
 from cosim.scene.traffic import Traffic
 from cosim.scene.truth import ground_truth
 from cosim.scene.world import invert_pose, transform_boxes
@@ -256,7 +256,8 @@ class Perception:
         ours = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
         slots = [i for i in ours if modalities[i] == LIDAR]
         shots = [i for i in ours if modalities[i] == CAMERA]
-        det = _cpu(model.detect([torch.from_numpy(views[i].points) for i in slots])) if slots else None  # one batched forward
+        # One batched forward per detector.
+        det = _cpu(model.detect([torch.from_numpy(views[i].points) for i in slots])) if slots else None
         seen = _cpu(self._photographed(views, cameras, shots)) if shots else None
         if self.maps:
             bev, heat = self._maps(views, slots, det)
@@ -282,10 +283,8 @@ class Perception:
     def _photographed(self, views, cameras, shots: list[int]):
         """CMT-C on the camera agents ``shots``, their outputs in their sensor frames."""
         images = torch.from_numpy(np.stack([cameras[i].images for i in shots]))
-        intrinsics = torch.from_numpy(np.stack([np.broadcast_to(cameras[i].intrinsics, (len(cameras[i].poses), 3, 3))
-                                                for i in shots])).float()
-        to_sensor = torch.from_numpy(np.stack([invert_pose(views[i].pose) @ cameras[i].poses
-                                               for i in shots])).float()
+        calibration = [camera_inputs(cameras[i].intrinsics, cameras[i].poses, views[i].pose) for i in shots]
+        intrinsics, to_sensor = (torch.from_numpy(np.stack(part)).float() for part in zip(*calibration))
         return self.model.detect_images(images, intrinsics, to_sensor)
 
     def _maps(self, views, slots: list[int], det) -> tuple[torch.Tensor, torch.Tensor]:

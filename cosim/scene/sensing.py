@@ -11,7 +11,7 @@ from cosim.core.config import CameraConfig, LidarConfig
 from cosim.core.seeding import stream
 from cosim.scene.capture import world_at
 from cosim.scene.ground import GroundMap
-from cosim.scene.world import WorldState
+from cosim.scene.world import WorldState, invert_pose
 
 GROUND = -1     # label of a ground return
 BUILDING = -2   # label of a building return
@@ -71,6 +71,16 @@ class AgentCameras:
     labels: np.ndarray
     poses: np.ndarray
     intrinsics: np.ndarray
+
+
+def camera_inputs(intrinsics: np.ndarray, cam_poses: np.ndarray,
+                  sensor_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CMT-C's calibration of one agent: (C, 3, 3) intrinsics and (C, 4, 4) camera ->
+    sensor transforms, from its cameras' (3, 3) pinhole matrix, (C, 4, 4) camera -> world
+    poses and its sensor -> world pose."""
+    count = len(cam_poses)
+    return (np.broadcast_to(intrinsics, (count, 3, 3)).copy(),
+            invert_pose(sensor_pose) @ cam_poses)
 
 
 def photograph(world: WorldState, cfg: CameraConfig, ground: GroundMap, seed: int,
