@@ -32,6 +32,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--figures", action="store_true", help="every run draws its figures too")
+    parser.add_argument("--camera-share", type=float, default=0.5,
+                        help="the mixed fleet's share of camera agents (0: no mixed run)")
     args = parser.parse_args()
     import torch
 
@@ -57,6 +59,17 @@ def main() -> None:
                     figures_s = time.perf_counter() - t0
                 tables[name] = result.timings
                 senders = float(result.frames.agents.mean()) - 1
+        if args.camera_share:
+            os.environ["COSIM_CACHE"] = str(Path(tmp) / "cache-mixed")
+            share = args.camera_share
+            scenario = load_scenario(SCENARIO, {"agents.modality.camera": share,
+                                                "agents.modality.lidar": 1.0 - share,
+                                                "agents.modality.ego": "fleet"})
+            t0 = time.perf_counter()
+            result = run(scenario, out=Path(tmp) / "mixed", budget_bits=0.5e6, frames=args.frames,
+                         figures=args.figures)
+            walls["mixed single"] = time.perf_counter() - t0
+            tables["mixed single"] = result.timings
         frames = len(tables["cold single"])
     budgets = len(scenario.run.ladder)
     print(f"intersection, {frames} frames, the ego and {senders:.1f} CAVs in range a frame, "
@@ -79,6 +92,13 @@ def main() -> None:
              for label in ("cold", "cached")}
     print(f"each of the ladder's {budgets - 1} extra budgets costs, of a single-budget run: "
           f"cold {extra['cold']:.0%}, cached {extra['cached']:.0%}")
+    if args.camera_share:
+        mixed = tables["mixed single"]
+        print(f"mixed fleet ({args.camera_share:.0%} on cameras): render "
+              f"{mixed['camera_s'].mean() * 1e3:.1f} ms/frame, "
+              f"stage 1 {mixed['stage1_s'].mean() * 1e3:.1f} ms/frame against "
+              f"{tables['cold single']['stage1_s'].mean() * 1e3:.1f} all on LiDAR; wall "
+              f"{walls['mixed single'] / walls['cold single']:.2f}x the all-LiDAR cold run")
 
 if __name__ == "__main__":
     main()

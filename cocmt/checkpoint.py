@@ -11,7 +11,9 @@ whose detector it was trained with (``base``), and onto no other. The two models
 share stage 1, so their queries (and a run's perception cache) are the same. A maps
 checkpoint (``part="maps"``, the feature-map baselines' detection layers and
 compressors, :mod:`cocmt.mapfusion`) is the same kind of file: it takes the base's
-detector and fusion, and its maps come from that detector's BEV stage.
+detector and fusion, and its maps come from that detector's BEV stage. So is a camera
+checkpoint (``part="camera"``, CMT-C, :mod:`cocmt.camera_detector`): it takes the base's
+LiDAR detector and fusion, which its queries enter as a LiDAR agent's do.
 """
 
 from __future__ import annotations
@@ -43,7 +45,11 @@ class Checkpoint:
     metadata: dict[str, Any]
 
 
-PARTS = ("fusion", "maps")
+PARTS = ("fusion", "maps", "camera")
+# The config fields each part brings to its base's config (the fusion brings them all).
+_PART_FIELDS = {"maps": ("map_fusion", "map_ratios"),
+                "camera": ("camera_detector", "camera_channels", "camera_layers", "depth_bins",
+                           "depth_max_m")}
 
 
 def detector_digest(model: CoCMT) -> str:
@@ -62,9 +68,9 @@ def save_checkpoint(path: str | os.PathLike, model: CoCMT, metadata: dict[str, A
     """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
 
     ``half`` stores floating-point weights as float16 (half the size, for shipping);
-    loading always gives float32 weights. ``part="fusion"`` (``"maps"``) writes the
-    fusion's (the map detection's) weights only, with the digest of the detector they
-    were trained on.
+    loading always gives float32 weights. ``part="fusion"`` (``"maps"``, ``"camera"``)
+    writes the fusion's (the map detection's, the camera detector's) weights only, with
+    the digest of the LiDAR detector they were trained beside.
     """
     path = Path(path)
     if part is not None and part not in PARTS:
@@ -125,13 +131,13 @@ def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Check
                               f"{detector_digest(base)[:12]})")
     try:
         config = ModelConfig.from_dict(payload["config"])
-        if part == "maps":  # the base's model, its fusion included, with the file's maps
-            config = replace(base.config, map_fusion=config.map_fusion, map_ratios=config.map_ratios)
+        if part in _PART_FIELDS:  # the base's model, its fusion included, with the file's part
+            config = replace(base.config, **{f: getattr(config, f) for f in _PART_FIELDS[part]})
         model = build_model(config)
         state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         if part is not None:
             kept = {k: v for k, v in base.state_dict().items()
-                    if not k.startswith(part + ".") and (part == "maps" or k.startswith("detector."))}
+                    if not k.startswith(part + ".") and (part in _PART_FIELDS or k.startswith("detector."))}
             state = {**kept, **state}
         model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])

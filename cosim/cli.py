@@ -353,10 +353,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("stages", nargs="+", metavar="NAME=MODEL.pt",
                    help="each stage's model.pt in training order; the last one's weights ship")
     p.add_argument("--out", required=True, help="the checkpoint to write")
-    p.add_argument("--part", choices=["fusion", "maps"], default=None,
+    p.add_argument("--part", choices=["fusion", "maps", "camera"], default=None,
                    help="ship one part's weights only, bound to the detector they were "
-                        "trained on: the fusion (model.compensated_checkpoint) or the "
-                        "feature-map baselines' (model.maps_checkpoint)")
+                        "trained on: the fusion (model.compensated_checkpoint), the "
+                        "feature-map baselines' (model.maps_checkpoint) or the camera "
+                        "detector (model.camera_checkpoint)")
     p.set_defaults(func=_ship)
     return parser
 

@@ -525,6 +525,10 @@ class ModelSettings:
     # The feature-map baselines' detection layers and compressors (a maps checkpoint on
     # ``checkpoint``'s detector; read only when a map method is named).
     maps_checkpoint: str = "../checkpoints/cocmt-cpu-maps.pt"
+    # The camera agents' detector, CMT-C (a camera checkpoint beside ``checkpoint``'s
+    # detector and fusion; read only when agents.modality puts cameras on some agent and
+    # ``checkpoint`` holds no camera detector of its own).
+    camera_checkpoint: str = "../checkpoints/cocmt-cpu-camera.pt"
     k_max: int = bounded(64, lo=0, hi=1024)          # at most this many queries per message
     use_validity_mask: bool = True
     use_proximity_mask: bool = True

@@ -4,7 +4,8 @@
 ``model.compensated_checkpoint`` is a fusion of its own, fine-tuned on that detector
 with stale messages and pose error, which ``cocmt_compensated`` fuses with;
 ``model.maps_checkpoint`` holds the feature-map baselines' detection layers and
-compressors on that detector. Each gets the scenario's inference-time switches (masks,
+compressors on that detector; ``model.camera_checkpoint`` the camera agents' CMT-C,
+trained beside that detector and loaded onto it where a fleet carries cameras. Each gets the scenario's inference-time switches (masks,
 thresholds, merging NMS, device), and each is refused where the scenario asks more
 than the model was built for. :func:`method_models` reads those the run's methods name.
 """
@@ -26,14 +27,25 @@ from cosim.scene.perception import file_hash
 
 
 def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
-    """The scenario's checkpoint with its inference-time switches; (model, weights hash)."""
+    """The scenario's checkpoint with its inference-time switches; (model, weights hash).
+
+    A fleet with camera agents takes CMT-C from ``model.camera_checkpoint`` where the
+    checkpoint holds none; the hash then covers both files."""
     path = _checkpoint_path(scenario, scenario.model.checkpoint)
     try:
         checkpoint = load_checkpoint(path)
     except CheckpointError as exc:
         raise ModelLoadError(f"model.checkpoint: {exc}") from None
     check_fits(scenario, checkpoint.config, path)
-    return _switched(scenario, checkpoint.model), file_hash(path)
+    model, digest = checkpoint.model, file_hash(path)
+    if not scenario.agents.modality.default and model.camera is None:
+        camera = _checkpoint_path(scenario, scenario.model.camera_checkpoint)
+        try:
+            model = load_checkpoint(camera, base=model).model
+        except CheckpointError as exc:
+            raise ModelLoadError(f"model.camera_checkpoint: {exc}") from None
+        digest = f"{digest}+{file_hash(camera)}"
+    return _switched(scenario, model), digest
 
 
 def load_compensated(scenario: Scenario, model: CoCMT) -> CoCMT:

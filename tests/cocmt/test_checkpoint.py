@@ -117,3 +117,22 @@ def test_a_maps_checkpoint_takes_the_bases_fusion_whatever_fusion_it_was_saved_b
     state = ck.model.state_dict()
     assert all(torch.equal(state[k], v) for k, v in base.state_dict().items())   # its fusion too
     assert all(torch.equal(state[k], v) for k, v in old.state_dict().items() if k.startswith("maps."))
+
+
+def test_a_camera_checkpoint_adds_cmt_c_to_the_bases_detector_and_fusion(tmp_path):
+    import dataclasses
+
+    cfg = ModelConfig.tiny(cohead_residual=True)
+    trained = build_model(dataclasses.replace(cfg, camera_detector=True, depth_bins=8), 3).eval()
+    path = tmp_path / "camera.pt"
+    save_checkpoint(path, trained, {"stage": "camera"}, part="camera")
+    base = build_model(dataclasses.replace(cfg, quality_head=True), 5).eval()   # a newer fusion
+    base.detector.load_state_dict(trained.detector.state_dict())
+    ck = load_checkpoint(path, base=base)
+    assert ck.config.camera_detector and ck.config.depth_bins == 8 and ck.config.quality_head
+    state = ck.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in base.state_dict().items())   # its fusion too
+    camera = {k: v for k, v in trained.state_dict().items() if k.startswith("camera.")}
+    assert camera and all(torch.equal(state[k], v) for k, v in camera.items())
+    with pytest.raises(CheckpointError, match="trained on another detector"):
+        load_checkpoint(path, base=build_model(cfg, 4))

@@ -92,3 +92,27 @@ def test_the_compensated_fusion_loads_onto_its_detector_with_the_scenarios_switc
         bad = load_scenario(SCENARIO, {**checkpoint, "model.compensated_checkpoint": str(path)})
         with pytest.raises(ModelLoadError, match=f"model.compensated_checkpoint: .*{fragment}"):
             load_compensated(bad, model)
+
+
+def test_a_camera_fleet_takes_cmt_c_from_the_camera_checkpoint(checkpoint, tmp_path):
+    import dataclasses
+
+    from cocmt.checkpoint import load_checkpoint
+    from cosim.core.errors import ModelLoadError
+
+    base = load_checkpoint(checkpoint["model.checkpoint"]).model
+    cameras = build_model(dataclasses.replace(base.config, camera_detector=True), 7)
+    cameras.detector.load_state_dict(base.detector.state_dict())
+    path = tmp_path / "camera.pt"
+    save_checkpoint(path, cameras, part="camera")
+    fleet = {**checkpoint, "model.camera_checkpoint": str(path), "agents.modality.lidar": 0.5,
+             "agents.modality.camera": 0.5}
+    lidar_only, lidar_hash = load_model(load_scenario(SCENARIO, {**checkpoint, "model.camera_checkpoint": str(path)}))
+    assert lidar_only.camera is None             # an all-LiDAR fleet never reads the file
+    model, digest = load_model(load_scenario(SCENARIO, fleet))
+    a, b = model.state_dict(), cameras.state_dict()
+    assert model.camera is not None and all(torch.equal(a[k], b[k]) for k in b if k.startswith("camera."))
+    assert digest.startswith(lidar_hash) and digest != lidar_hash   # its stage 1 caches apart
+    missing = load_scenario(SCENARIO, {**fleet, "model.camera_checkpoint": str(tmp_path / "none.pt")})
+    with pytest.raises(ModelLoadError, match="model.camera_checkpoint: .*no such checkpoint"):
+        load_model(missing)
