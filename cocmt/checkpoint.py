@@ -53,9 +53,14 @@ _PART_FIELDS = {"maps": ("map_fusion", "map_ratios"),
 
 
 def detector_digest(model: CoCMT) -> str:
-    """SHA-256 of the detector's weights and buffers (names, dtypes, shapes, float32 bytes)."""
+    """SHA-256 of the LiDAR detector's weights and buffers (:func:`weights_digest`)."""
+    return weights_digest(model.detector)
+
+
+def weights_digest(module: torch.nn.Module) -> str:
+    """SHA-256 of a module's weights and buffers (names, dtypes, shapes, float32 bytes)."""
     h = hashlib.sha256()
-    for name, value in sorted(model.detector.state_dict().items()):
+    for name, value in sorted(module.state_dict().items()):
         v = value.detach().cpu()
         v = v.float() if v.is_floating_point() else v
         h.update(f"{name}:{v.dtype}:{tuple(v.shape)};".encode())

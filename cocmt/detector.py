@@ -55,6 +55,22 @@ class DetectorOutput:
         return self.queries.shape[0]
 
 
+def joined_outputs(a: DetectorOutput, row_a: int, b: DetectorOutput, row_b: int) -> DetectorOutput:
+    """One agent's two detectors' last-layer predictions as one set of queries (B = 1):
+    row ``row_a`` of ``a`` followed by row ``row_b`` of ``b``, in one sensor frame and one
+    query space (CMT-L's and CMT-C's), so a top-k or an NMS ranks them together. Only the
+    last decoder layer is kept (the detectors' depths may differ)."""
+    def cat(x: Tensor, y: Tensor, dim: int) -> Tensor:
+        return torch.cat([x, y], dim=dim)
+
+    return DetectorOutput(
+        layer_codes=cat(a.layer_codes[-1:, row_a:row_a + 1], b.layer_codes[-1:, row_b:row_b + 1], 2),
+        layer_logits=cat(a.layer_logits[-1:, row_a:row_a + 1], b.layer_logits[-1:, row_b:row_b + 1], 2),
+        queries=cat(a.queries[row_a:row_a + 1], b.queries[row_b:row_b + 1], 1),
+        centres=cat(a.centres[row_a:row_a + 1], b.centres[row_b:row_b + 1], 1),
+        scores=cat(a.scores[row_a:row_a + 1], b.scores[row_b:row_b + 1], 1))
+
+
 class CMTDetector(nn.Module):
     def __init__(self, *, range_xy_m: float, z_min_m: float, z_max_m: float, pillar_m: float,
                  pillar_channels: int, backbone_layers: tuple[int, int, int],

@@ -147,22 +147,30 @@ def parse_pose_noise(text: str, *, what: str = "--pose-noise") -> tuple[float, f
 @dataclass(frozen=True)
 class ModalityConfig:
     """Which sensor each agent carries (``cosim/scene/fleet.py``): the shares of the
-    connected fleet with a roof LiDAR and with four cameras (the ``camera`` section), drawn
-    per vehicle from the seed; the ego takes ``ego`` ("fleet": drawn as any other)."""
+    connected fleet with a roof LiDAR, with four cameras (the ``camera`` section) and with
+    both, drawn per vehicle from the seed; the ego takes ``ego`` ("fleet": drawn as any
+    other)."""
 
     lidar: float = bounded(1.0, lo=0.0, hi=1.0)
     camera: float = bounded(0.0, lo=0.0, hi=1.0)
-    ego: Literal["lidar", "camera", "fleet"] = "lidar"
+    both: float = bounded(0.0, lo=0.0, hi=1.0)
+    ego: Literal["lidar", "camera", "both", "fleet"] = "lidar"
 
     def problem(self) -> tuple[str, str] | None:
-        if abs(self.lidar + self.camera - 1.0) > 1e-9:
-            return "camera", f"the shares must add up to 1 (lidar {self.lidar:g} + camera {self.camera:g})"
+        if abs(self.lidar + self.camera + self.both - 1.0) > 1e-9:
+            return "camera", (f"the shares must add up to 1 (lidar {self.lidar:g} + camera "
+                              f"{self.camera:g} + both {self.both:g})")
         return None
 
     @property
     def default(self) -> bool:
-        """Every agent on LiDAR, as before there were cameras."""
-        return self.camera == 0.0 and self.ego == "lidar"
+        """Every agent on LiDAR alone, as before there were cameras."""
+        return self.camera == 0.0 and self.both == 0.0 and self.ego == "lidar"
+
+    @property
+    def all_lidar(self) -> bool:
+        """Every agent carries a LiDAR (some may carry cameras too)."""
+        return self.camera == 0.0 and self.ego != "camera"
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from cosim.scene.sensing import camera_inputs
 from cosim.scene.world import invert_pose, pose_matrix, transform_boxes, transform_points
 
 FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
+FLIP_X = np.diag([-1.0, 1.0, 1.0, 1.0])   # a camera's x (image right) mirrored
 
 
 class FrameStore:
@@ -188,7 +189,9 @@ def flip_frame(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
     Each agent's cloud flips y in its own frame and its pose becomes M T F (M the
     mirror in the world, F = diag(1, -1, 1)), so world points stay consistent:
-    T' p' = M T F F p = M T p.
+    T' p' = M T F F p = M T p. Images (a dataset with cameras) flip left to right, each
+    camera's pose becoming M C X (X mirroring its x, image right) and the principal point
+    cx becoming W - cx, so a world point still lands on its own pixel.
     """
     ego = frame["poses"][0]
     mirror = ego @ FLIP_Y @ invert_pose(ego)
@@ -199,6 +202,17 @@ def flip_frame(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         pts[:, 1] *= -1
         out[f"points_{a}"] = pts
     out["poses"] = np.stack([mirror @ frame["poses"][a] @ FLIP_Y for a in range(agents)])
+    for a in range(agents):
+        if f"images_{a}" in frame:
+            out[f"images_{a}"] = frame[f"images_{a}"][:, :, ::-1].copy()
+            out[f"cam_labels_{a}"] = frame[f"cam_labels_{a}"][:, :, ::-1].copy()
+            out[f"cam_poses_{a}"] = mirror @ frame[f"cam_poses_{a}"] @ FLIP_X
+            if f"depth_{a}" in frame:
+                out[f"depth_{a}"] = frame[f"depth_{a}"][:, :, ::-1].copy()
+    if "cam_intrinsics" in frame:
+        k = frame["cam_intrinsics"].copy()
+        k[0, 2] = frame["images_0"].shape[2] - k[0, 2]
+        out["cam_intrinsics"] = k
     gt = frame["gt_boxes"].copy()
     gt[:, 1] *= -1
     gt[:, 6] *= -1

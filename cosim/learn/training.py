@@ -26,6 +26,7 @@ stage-1 weights (:mod:`cosim.learn.mapstage`).
 from __future__ import annotations
 
 import csv
+import hashlib
 import logging
 import math
 import time
@@ -38,7 +39,7 @@ import pandas as pd
 import torch
 
 from cocmt.checkpoint import CheckpointError
-from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint
+from cocmt.checkpoint import detector_digest, load_checkpoint, save_checkpoint, weights_digest
 from cocmt.config import PRESETS, ModelConfig
 from cocmt.evaluate import APAccumulator
 from cocmt.image_backbone import STRIDE as IMAGE_STRIDE
@@ -135,6 +136,11 @@ class TrainConfig:
     # objects the kept agents' LiDARs hit. 0: every CAV, every query.
     cav_dropout: float = bounded(0.0, lo=0.0, hi=1.0)
     cav_k_min: int = bounded(0, lo=0, hi=4096)
+    # Stage 2 on a mixed fleet (V2V-H): the share of agents, the ego included, whose
+    # message comes from their cameras through CMT-C (a model with a camera detector, on
+    # datasets written with cameras), drawn per frame and agent from ``seed``, so a
+    # frame's fleet is the same every pass and its messages can be kept. 0: all LiDAR.
+    camera_share: float = bounded(0.0, lo=0.0, hi=1.0)
     # Stage 2: the fusion (MLN, EQFormer, co-heads) starts from the seeded initialisation
     # instead of --init's, which then lends only its detector: one fresh model per
     # ablation row, each from the same detector.
@@ -175,7 +181,7 @@ class TrainConfig:
             raise ConfigError(f"--option cohead_init={self.cohead_init!r}: accepted random, detector")
         for name in ("quality_assign", "bag_assign", "own_box_target", "pose_noise_xy",
                      "pose_noise_yaw_deg", "fresh_fusion", "detections_dir", "cav_dropout",
-                     "cav_k_min", "quality_only"):
+                     "cav_k_min", "quality_only", "camera_share"):
             if getattr(self, name) and self.stage != 2:
                 raise ConfigError(f"--option {name}: only stage 2 has fused slots")
         if self.modality not in ("lidar", "camera"):
@@ -187,6 +193,9 @@ class TrainConfig:
             raise ConfigError(f"--option map_part={self.map_part!r}: accepted detection, compressors")
         if self.bag_assign and self.quality_assign:
             raise ConfigError("--option bag_assign and quality_assign exclude each other")
+        if self.camera_share and not self.freeze_detector:
+            raise ConfigError("--option camera_share fine-tunes the fusion on a mixed fleet: it "
+                              "needs the detectors frozen")
         if self.quality_only and not self.freeze_detector:
             raise ConfigError("--option quality_only trains the quality head alone: it needs the "
                               "detector frozen")
@@ -255,7 +264,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
     cache = {} if cfg.stage == 2 and cfg.freeze_detector and cfg.cache_detector else None
     disk = None
     if cache is not None and cfg.detections_dir:
-        disk = DetectionStore(writable_directory(Path(cfg.detections_dir)), detector_digest(model))
+        disk = DetectionStore(writable_directory(Path(cfg.detections_dir)), detections_digest(model, cfg))
     val_names = {t: f"val_ap{int(t * 100)}" for t in APAccumulator().thresholds}
     val_columns = tuple(val_names.values()) if val_store is not None and cfg.val_every else ()
     while step < cfg.steps:
@@ -264,6 +273,8 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         model.train()
         if cfg.stage == 2 and cfg.freeze_detector:
             model.detector.eval()  # frozen: no dropout noise in the shared queries
+            if model.camera is not None:
+                model.camera.eval()
         if cfg.stage == 2 and cfg.quality_only:
             model.fusion.eval()    # the head reads the features inference gives it
             model.fusion.quality.train()
@@ -288,7 +299,7 @@ def train(cfg: TrainConfig, data: list[Path], out: Path, *, val: list[Path] | No
         if val_store is not None and cfg.val_every and step % cfg.val_every == 0:
             aps = (validate_maps(model, val_store, cfg.val_frames) if cfg.stage == 3 else
                    validate(model, val_store, cfg.stage, cfg.val_frames, cfg.cav_k, cfg.cav_boxes,
-                            cfg.modality))
+                            cfg.modality, cfg.camera_share, cfg.seed))
             row.update({val_names[t]: v for t, v in aps.items()})
         log_rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.1f}")
@@ -508,18 +519,51 @@ def stored_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool], cf
     return sample
 
 
+def detections_digest(model: CoCMT, cfg: TrainConfig) -> str:
+    """What a stage-2 sample's messages depend on besides the frame: the LiDAR detector,
+    and on a mixed fleet the camera detector and the fleet's draw."""
+    digest = detector_digest(model)
+    if not cfg.camera_share:
+        return digest
+    key = f"{digest}|camera {weights_digest(model.camera)}|share {cfg.camera_share!r}|seed {cfg.seed}"
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def camera_agents(cfg: TrainConfig, index: int, agents: int) -> np.ndarray:
+    """(agents,) bool: which of frame ``index``'s agents carry cameras, the same every pass."""
+    if not cfg.camera_share:
+        return np.zeros(agents, bool)
+    return np.random.default_rng([cfg.seed, index]).random(agents) < cfg.camera_share
+
+
 def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
                        cfg: TrainConfig) -> _Detections:
     """One frame (mirrored when ``key[1]``) through stage 1, batched over its agents only,
-    so a cached sample and a recomputed one are the same numbers."""
+    so a cached sample and a recomputed one are the same numbers. On a mixed fleet the
+    camera agents' messages come from CMT-C, batched over them."""
     frame = store.frame(key[0])
     if key[1]:
         frame = flip_frame(frame)
-    sample = stage2_sample(frame, model.config.range_xy_m, model.config.max_agents)
+    range_m = model.config.range_xy_m
+    sample = stage2_sample(frame, range_m, model.config.max_agents)
+    cameras = camera_agents(cfg, key[0], len(sample.clouds))
+    if cameras.any() and model.camera is None:
+        raise ConfigError("--option camera_share needs a model with a camera detector "
+                          "(--init a checkpoint with CMT-C)")
+    lidar = np.flatnonzero(~cameras)
     with torch.set_grad_enabled(not cfg.freeze_detector), _autocast(cfg):
-        det = _as_fp32(model.detect([torch.from_numpy(p) for p in sample.clouds]))
-    messages = _messages(model, det, sample.poses, cfg.cav_k, cfg.cav_boxes, sample.ages)
-    return _Detections(messages, det.layer_codes[:, 0], det.layer_logits[:, 0],
+        det = (_as_fp32(model.detect([torch.from_numpy(sample.clouds[a]) for a in lidar]))
+               if len(lidar) else None)
+        cam = (_as_fp32(model.detect_images(*_camera_batch(
+            [camera_sample(frame, int(a), range_m) for a in np.flatnonzero(cameras)])))
+               if cameras.any() else None)
+    # each agent's (detector output, its row in that output)
+    rows = np.cumsum(~cameras) - 1, np.cumsum(cameras) - 1
+    sources = [(cam, int(rows[1][a])) if cameras[a] else (det, int(rows[0][a]))
+               for a in range(len(cameras))]
+    messages = _messages(model, sources, sample.poses, cfg.cav_k, cfg.cav_boxes, sample.ages)
+    ego, row = sources[0]
+    return _Detections(messages, ego.layer_codes[:, row], ego.layer_logits[:, row],
                        torch.from_numpy(sample.targets).float(),
                        torch.from_numpy(sample.own_box).float(), torch.from_numpy(sample.seen))
 
@@ -527,11 +571,13 @@ def _stage2_detections(model: CoCMT, store: FrameStore, key: tuple[int, bool],
 def _messages(model: CoCMT, det, poses: list[np.ndarray], cav_k: int,
               cav_boxes: bool, ages: list[float] | None = None) -> list[QueryMessage]:
     """Every agent's message of one frame, the ego's first, each with its capture's age;
-    without ``cav_boxes`` the CAVs' lack their boxes, as the paper's message does."""
+    without ``cav_boxes`` the CAVs' lack their boxes, as the paper's message does.
+    ``det`` is one detector output with a row per agent, or per agent (output, row)."""
     ages = ages or [0.0] * len(poses)
-    messages = [replace(model.message(det, a, k=_message_k(model, a, cav_k), pose=poses[a],
+    sources = det if isinstance(det, list) else [(det, a) for a in range(len(poses))]
+    messages = [replace(model.message(out, row, k=_message_k(model, a, cav_k), pose=poses[a],
                                       agent_id=a, frame=0), age_s=ages[a])
-                for a in range(len(poses))]
+                for a, (out, row) in enumerate(sources)]
     if not cav_boxes:
         messages[1:] = [replace(m, codes=None) for m in messages[1:]]
     return messages
@@ -545,10 +591,14 @@ def _message_k(model: CoCMT, agent: int, cav_k: int) -> int:
 
 @torch.no_grad()
 def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
-             cav_k: int = 0, cav_boxes: bool = True, modality: str = "lidar") -> dict[float, float]:
+             cav_k: int = 0, cav_boxes: bool = True, modality: str = "lidar",
+             camera_share: float = 0.0, seed: int = 0) -> dict[float, float]:
     """AP of the ego's detections (stage 1: alone, from its LiDAR or, ``modality`` camera,
     its cameras; stage 2: fused with every CAV, sending ``cav_k`` queries each, 0 for the
-    fusion's N), its own box dropped as a run drops it."""
+    fusion's N, on the mixed fleet ``camera_share`` and ``seed`` draw), its own box
+    dropped as a run drops it."""
+    fleet = TrainConfig(stage=2, cav_k=cav_k, cav_boxes=cav_boxes, camera_share=camera_share,
+                        seed=seed) if stage == 2 and camera_share else None
     model.eval()
     acc = APAccumulator()
     count = min(frames, len(store))
@@ -559,6 +609,11 @@ def validate(model: CoCMT, store: FrameStore, stage: int, frames: int,
             cams = camera_sample(frame, 0, model.config.range_xy_m)
             det = model.detect_images(*_camera_batch([cams]))
             acc.add(*drop_own_box(*model.single_boxes(det, 0), sample.own_box), sample.targets)
+            continue
+        if fleet is not None:
+            messages = _stage2_detections(model, store, (int(index), False), fleet).messages
+            boxes, scores = model.boxes(model.fuse(messages[0], messages[1:]))
+            acc.add(*drop_own_box(boxes, scores, sample.own_box), sample.targets)
             continue
         clouds = sample.clouds if stage == 2 else sample.clouds[:1]
         det = model.detect([torch.from_numpy(p) for p in clouds])

@@ -1,9 +1,10 @@
-"""Which sensor each agent carries: LiDAR or cameras, as shares of the connected fleet.
+"""Which sensor each agent carries: LiDAR, cameras or both, as shares of the connected fleet.
 
 A vehicle's modality is a pure function of (seed, vehicle id): one uniform draw from the
-named stream ("modality", id) against the camera share, so every process of a run, and
-every frame of a vehicle's drive, agree on it. The ego's is set apart (``ego``), or drawn
-the same way ("fleet").
+named stream ("modality", id) against the shares (below the camera share: cameras; then
+up to camera + both: both; else LiDAR), so every process of a run, and every frame of a
+vehicle's drive, agree on it. The ego's is set apart (``ego``), or drawn the same way
+("fleet").
 """
 
 from __future__ import annotations
@@ -14,11 +15,13 @@ from cosim.scene.world import WorldState
 
 LIDAR = "lidar"
 CAMERA = "camera"
+BOTH = "both"
 
 
 def vehicle_modality(vehicle_id: str, cfg: ModalityConfig, seed: int) -> str:
     """The sensor of one connected vehicle."""
-    return CAMERA if stream(seed, "modality", vehicle_id).random() < cfg.camera else LIDAR
+    u = stream(seed, "modality", vehicle_id).random()
+    return CAMERA if u < cfg.camera else BOTH if u < cfg.camera + cfg.both else LIDAR
 
 
 def agent_modalities(world: WorldState, cfg: ModalityConfig, seed: int) -> tuple[str, ...]:

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import xxhash
 
+from cocmt.detector import joined_outputs
 from cocmt.mapfusion import bev_maps, turned_to
 from cocmt.model import CoCMT
 from cosim.core.config import Scenario, to_dict
@@ -38,7 +39,7 @@ from cosim.core.arrayfile import read_arrays, write_arrays
 from cosim.core.errors import ConfigError
 from cosim.scene.capture import capture_offsets
 from cosim.scene.network import cache_root
-from cosim.scene.fleet import CAMERA, LIDAR, agent_modalities
+from cosim.scene.fleet import BOTH, CAMERA, LIDAR, agent_modalities
 from cosim.scene.ground import ground_map
 from cosim.scene.sensing import camera_inputs, photograph, sense
 from cosim.scene.traffic import Traffic
@@ -83,8 +84,8 @@ class AgentPerception:
     # it sends, made from its cloud turned to the ego's heading (the ego's: its own).
     bev: np.ndarray | None = None
     heat: np.ndarray | None = None
-    # Its sensor (cosim.scene.fleet): "lidar", or "camera" (its queries from CMT-C, and
-    # ``points`` 0: it has no LiDAR).
+    # Its sensor (cosim.scene.fleet): "lidar", "camera" (its queries from CMT-C, and
+    # ``points`` 0: it has no LiDAR) or "both" (CMT-L's queries and CMT-C's in one set).
     modality: str = "lidar"
 
     def captured(self, frame_time_s: float) -> float:
@@ -126,7 +127,7 @@ def _not_computed(view, width: int, modality: str = "lidar") -> AgentPerception:
         queries=np.zeros((0, width), np.float32), centres=np.zeros((0, 3), np.float32),
         scores=np.zeros(0, np.float32), codes=np.zeros((0, 8), np.float32),
         boxes=np.zeros((0, 7)), box_scores=np.zeros(0),
-        points=len(view.points) if modality == "lidar" else 0, modality=modality)
+        points=len(view.points) if modality != CAMERA else 0, modality=modality)
 
 
 def perception_key(scenario: Scenario, seed: int, checkpoint_hash: str) -> str:
@@ -173,7 +174,7 @@ class Perception:
         if not scenario.agents.modality.default and model.camera is None:
             raise ConfigError("camera agents need a model with a camera detector (CMT-C)",
                               source=scenario.source, path="agents.modality")
-        if not scenario.agents.modality.default and maps:
+        if not scenario.agents.modality.all_lidar and maps:
             raise ConfigError("the feature-map methods send LiDAR BEV maps: every agent must "
                               "carry a LiDAR", source=scenario.source, path="agents.modality")
         self.key = perception_key(scenario, seed, checkpoint_hash)
@@ -220,12 +221,12 @@ class Perception:
                 timings["lidar_s"] = time.perf_counter() - t1
                 modalities = agent_modalities(world, self.scenario.agents.modality, self.seed)
                 cameras = None
-                if CAMERA in modalities:
+                if CAMERA in modalities or BOTH in modalities:
                     t1 = time.perf_counter()
                     ground = ground or ground_map(traffic.scene.net)
                     cameras = photograph(world, self.scenario.camera, ground, self.seed,
                                          offsets if offsets.any() else None,
-                                         only={i for i, m in enumerate(modalities) if m == CAMERA
+                                         only={i for i, m in enumerate(modalities) if m != LIDAR
                                                and (self.stage1_slots is None or i in self.stage1_slots)})
                     timings["camera_s"] = time.perf_counter() - t1
                 truth = ground_truth(world, views[0].pose, [v.labels for v in views],
@@ -254,8 +255,8 @@ class Perception:
         model = self.model
         modalities = modalities or (LIDAR,) * len(views)
         ours = [i for i in range(len(views)) if self.stage1_slots is None or i in self.stage1_slots]
-        slots = [i for i in ours if modalities[i] == LIDAR]
-        shots = [i for i in ours if modalities[i] == CAMERA]
+        slots = [i for i in ours if modalities[i] != CAMERA]   # a LiDAR
+        shots = [i for i in ours if modalities[i] != LIDAR]    # cameras
         # One batched forward per detector.
         det = _cpu(model.detect([torch.from_numpy(views[i].points) for i in slots])) if slots else None
         seen = _cpu(self._photographed(views, cameras, shots)) if shots else None
@@ -266,12 +267,16 @@ class Perception:
             if i not in ours:
                 agents.append(_not_computed(view, model.config.width, modalities[i]))
                 continue
-            out, row = (det, slots.index(i)) if i in slots else (seen, shots.index(i))
+            if modalities[i] == BOTH:   # one set: CMT-L's queries and CMT-C's, ranked together
+                out, row = joined_outputs(det, slots.index(i), seen, shots.index(i)), 0
+            else:
+                out, row = (det, slots.index(i)) if i in slots else (seen, shots.index(i))
             order = torch.argsort(out.scores[row], descending=True)
             boxes, scores = model.single_boxes(out, row)
             maps = {}
             if self.maps:
-                maps = dict(bev=bev[row].numpy(), heat=heat[row].numpy())
+                slot = slots.index(i)
+                maps = dict(bev=bev[slot].numpy(), heat=heat[slot].numpy())
             agents.append(AgentPerception(
                 vehicle_id=view.vehicle_id, pose=view.pose, position_m=view.pose[:3, 3].copy(),
                 queries=out.queries[row, order].numpy(), centres=out.centres[row, order].numpy(),

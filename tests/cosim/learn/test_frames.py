@@ -85,3 +85,37 @@ def test_stage2_own_box_is_the_ego_vehicle_in_its_frame_flipped_or_not():
     flipped = stage2_sample(flip_frame(frame), 51.2, 5).own_box
     assert stage2_sample(frame, 51.2, 5).own_box[6] == pytest.approx(0.2)
     assert flipped[6] == pytest.approx(-0.2) and flipped[1] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_flip_mirrors_each_cameras_image_and_pose_so_a_world_point_keeps_its_pixel():
+    frame = _frame()
+    rng = np.random.default_rng(1)
+    width, height = 16, 8
+    cam_from = np.eye(4)
+    cam_from[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]   # camera (right, down, forward) -> sensor
+    cam_from[:3, 3] = [0.5, 0.2, 0.3]
+    k = np.array([[8.0, 0, 7.0], [0, 8.0, 4.0], [0, 0, 1]])  # cx off centre: the flip moves it
+    for a in range(2):
+        frame[f"images_{a}"] = rng.integers(0, 255, (1, height, width, 3), dtype=np.uint8)
+        frame[f"cam_labels_{a}"] = rng.integers(-3, 4, (1, height, width)).astype(np.int16)
+        frame[f"cam_poses_{a}"] = (frame["poses"][a] @ cam_from)[None]
+    frame["cam_intrinsics"] = k
+    flipped = flip_frame(frame)
+    ego = frame["poses"][0]
+    mirror = ego @ np.diag([1.0, -1, 1, 1]) @ np.linalg.inv(ego)
+    world = np.array([[12.0, 1.0, 1.0], [9.0, -3.0, 0.5]])
+    for a in range(2):
+        def pixels(f, points):
+            cam = transform_points(points, np.linalg.inv(f[f"cam_poses_{a}"][0]))[:, :3]
+            uv = (f["cam_intrinsics"] @ (cam / cam[:, 2:]).T).T[:, :2]
+            return uv, cam[:, 2]
+        uv, depth = pixels(frame, world)
+        uv_f, depth_f = pixels(flipped, transform_points(world, mirror)[:, :3])
+        np.testing.assert_allclose(uv_f[:, 0], width - uv[:, 0], atol=1e-9)   # mirrored left-right
+        np.testing.assert_allclose(uv_f[:, 1], uv[:, 1], atol=1e-9)
+        np.testing.assert_allclose(depth_f, depth, atol=1e-9)
+        assert np.linalg.det(flipped[f"cam_poses_{a}"][0][:3, :3]) == pytest.approx(1.0)   # a rotation still
+        for u, v in ((0, 0), (3, 5), (15, 7)):   # pixel (u, v) is pixel (W-1-u, v) of the flip
+            assert (flipped[f"images_{a}"][0, v, width - 1 - u] == frame[f"images_{a}"][0, v, u]).all()
+            assert flipped[f"cam_labels_{a}"][0, v, width - 1 - u] == frame[f"cam_labels_{a}"][0, v, u]
+    assert frame["cam_intrinsics"][0, 2] == 7.0      # the input is not modified

@@ -1,5 +1,6 @@
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -610,3 +611,39 @@ def test_the_camera_detector_trains_alone_on_camera_frames_and_learns(camera_dat
         train(cfg, [data], tmp_path / "lidar-only")
     with pytest.raises(Exception, match="camera detector"):
         train(_cfg(modality="camera"), [camera_data], tmp_path / "no-camera")
+
+
+@pytest.mark.sumo            # the fixture exports a SUMO run with cameras
+def test_a_mixed_fleet_fine_tune_sends_the_camera_agents_cmt_c_queries(camera_data, tmp_path):
+    from cocmt.checkpoint import detector_digest
+    from cosim.learn.frames import FrameStore, camera_sample
+    from cosim.learn.training import (_camera_batch, _stage2_detections, camera_agents,
+                                      detections_digest)
+
+    init = train(_cfg(modality="camera", model={**TINY, "camera_detector": True}, steps=0),
+                 [camera_data], tmp_path / "init")
+    model, store = load_checkpoint(init).model, FrameStore([camera_data])
+    lidar = _stage2_detections(model, store, (1, False), _cfg(stage=2))
+    cameras = _stage2_detections(model, store, (1, False), _cfg(stage=2, camera_share=1.0))
+    agents = len(lidar.messages)
+    assert agents >= 2 and camera_agents(_cfg(stage=2, camera_share=1.0), 1, agents).all()
+    with torch.no_grad():
+        own = model.detect_images(*_camera_batch([camera_sample(store.frame(1), 1, 25.6)]))
+    want = model.message(own, 0, k=len(cameras.messages[1].queries), pose=lidar.messages[1].pose_matrix(),
+                         agent_id=1, frame=0)
+    assert torch.allclose(cameras.messages[1].queries, want.queries, atol=1e-5)   # CMT-C's, not CMT-L's
+    assert not torch.allclose(cameras.messages[1].queries, lidar.messages[1].queries)
+    assert all((c.pose_matrix() == l.pose_matrix()).all() for c, l in zip(cameras.messages, lidar.messages))
+    assert torch.equal(cameras.targets, lidar.targets)
+    half = _cfg(stage=2, camera_share=0.5)
+    draws = [camera_agents(half, i, 5) for i in range(40)]
+    assert all((d == camera_agents(half, i, 5)).all() for i, d in enumerate(draws))   # the same each pass
+    assert 0.35 < np.mean(draws) < 0.65
+    assert detections_digest(model, half) != detections_digest(model, _cfg(stage=2)) == detector_digest(model)
+    tuned = train(_cfg(stage=2, steps=2, camera_share=0.5, augment=True, val_every=2, val_frames=2),
+                  [camera_data], tmp_path / "mixed", init=init, val=[camera_data])
+    before, after = model.state_dict(), load_checkpoint(tuned).model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("fusion."))
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("fusion."))
+    with pytest.raises(Exception, match="camera_share.*frozen"):
+        _cfg(stage=2, camera_share=0.5, freeze_detector=False)

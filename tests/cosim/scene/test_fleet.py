@@ -28,3 +28,19 @@ def test_the_ego_takes_its_own_setting_unless_drawn_with_the_fleet():
     assert agent_modalities(World(), cameras, 0) == (LIDAR, CAMERA, CAMERA)
     assert agent_modalities(World(), ModalityConfig(lidar=0.0, camera=1.0, ego="fleet"), 0) == (CAMERA,) * 3
     assert agent_modalities(World(), ModalityConfig(ego="camera"), 0) == (CAMERA, LIDAR, LIDAR)
+
+
+def test_a_share_with_both_sensors_comes_between_cameras_and_lidar():
+    from cosim.scene.fleet import BOTH
+
+    ids = [f"flow.{i}" for i in range(4000)]
+    cfg = ModalityConfig(lidar=0.5, camera=0.3, both=0.2)
+    drawn = [vehicle_modality(v, cfg, seed=3) for v in ids]
+    shares = {m: np.mean([d == m for d in drawn]) for m in (LIDAR, CAMERA, BOTH)}
+    assert abs(shares[BOTH] - 0.2) < 0.03 and abs(shares[CAMERA] - 0.3) < 0.03
+    # adding a both share leaves every camera car a camera car
+    cameras_only = [vehicle_modality(v, ModalityConfig(lidar=0.7, camera=0.3), seed=3) for v in ids]
+    assert [d == CAMERA for d in drawn] == [d == CAMERA for d in cameras_only]
+    assert ModalityConfig(lidar=0.5, both=0.5).all_lidar and not ModalityConfig(lidar=0.5, both=0.5).default
+    assert not ModalityConfig(lidar=0.0, both=1.0, ego="camera").all_lidar
+    assert ModalityConfig(lidar=0.5, camera=0.2, both=0.2).problem()[1].startswith("the shares must add up to 1")

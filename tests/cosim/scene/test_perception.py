@@ -173,3 +173,24 @@ def test_camera_agents_send_cmt_c_queries_from_their_cameras(scenario, tmp_path,
     cached = list(again.frames(2))
     assert again.cache_hits == 2 and [a.modality for a in cached[0].agents] == [a.modality for a in frames[0].agents]
     assert _same(cached[0], frames[0])
+
+
+@pytest.mark.sumo
+def test_an_agent_with_both_sensors_ranks_cmt_l_and_cmt_c_queries_together(scenario, tmp_path, monkeypatch):
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path))
+    model = build_model(ModelConfig.tiny(max_agents=5, fusion_queries=16, camera_detector=True), 0).eval()
+    fleets = {name: load_scenario(SCENARIO, {**FAST, "agents.modality.lidar": 0.0,
+                                             f"agents.modality.{name}": 1.0, "agents.modality.ego": name,
+                                             "camera.width": 64, "camera.height": 32})
+              for name in ("camera", "both")}
+    cameras = list(Perception(fleets["camera"], model, seed=0, checkpoint_hash="tiny").frames(1))[0]
+    both = list(Perception(fleets["both"], model, seed=0, checkpoint_hash="tiny").frames(1))[0]
+    lidar = list(Perception(scenario, model, seed=0, checkpoint_hash="tiny").frames(1))[0]
+    n = model.config.num_queries
+    for a, (l, c, b) in enumerate(zip(lidar.agents, cameras.agents, both.agents, strict=True)):
+        assert b.modality == "both" and b.points == l.points > 0
+        assert len(b.queries) == 2 * n and (np.diff(b.scores) <= 0).all()
+        # the union of the agent's two query sets, each as its own detector gives it
+        np.testing.assert_allclose(np.sort(b.scores), np.sort(np.concatenate([l.scores, c.scores])), atol=1e-4)
+        top = b.queries[0]
+        assert min(np.abs(np.concatenate([l.queries, c.queries]) - top).max(1)) < 1e-3
