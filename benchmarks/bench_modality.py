@@ -7,7 +7,7 @@
   drawn as any other (``agents.modality``). As the paper builds V2V-H, the fusion is
   V2V-L's and the camera agents' detector is CMT-C's single-agent stage.
 
-Each table gives no fusion, late fusion (plain and merging NMS) and CoCMT, AP@0.5/0.7
+Each table gives no fusion, late fusion (plain and merging NMS) and CoCMT, AP@0.3/0.5/0.7
 pooled over the test seeds' frames, and the Mb each sends per CAV message. No fusion in
 V2V-L and V2V-C is the single-agent AP of CMT-L and CMT-C on the same frames.
 
@@ -24,6 +24,7 @@ from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 from cosim.core.config import load_scenario, parse_override
 
 METHODS = ("no_fusion", "late", "late_merged", "cocmt")
+KEYS = ("ap30", "ap50", "ap70")
 FLEETS = {
     "L": ("V2V-L", {"agents.modality.lidar": 1.0, "agents.modality.camera": 0.0,
                     "agents.modality.ego": "lidar"}),
@@ -56,23 +57,27 @@ def main() -> None:
         summary, per_seed = run_seeds(scenario, args.seeds, args.frames, progress=True)
         tables[name] = summary["methods"]
         print(f"\n{name}: {summary['frames']} frames, seeds {summary['seed']}, k = {args.k}")
-        print(f"{'method':<13}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb/message':>12}")
+        print(f"{'method':<13}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb/message':>12}")
         for method, m in summary["methods"].items():
-            print(f"{method:<13}{m['ap50']:>8.3f}{m['ap70']:>8.3f}{m['mb_sent_per_message']:>12.3f}")
+            print(f"{method:<13}" + "".join(f"{m[key]:>8.3f}" for key in KEYS)
+                  + f"{m['mb_sent_per_message']:>12.3f}")
         print("per seed AP@0.7: " + ", ".join(
             f"{seed} " + "/".join(f"{s['methods'][m]['ap70']:.3f}" for m in METHODS)
             for seed, s in per_seed.items()) + f" ({'/'.join(METHODS)})")
-    print(f"\n{'fleet':<7}" + "".join(f"{m + ' AP@.5/.7':>22}" for m in METHODS))
+    print(f"\n{'fleet':<7}" + "".join(f"{m + ' AP@.3/.5/.7':>24}" for m in METHODS))
     for name, methods in tables.items():
-        print(f"{name:<7}" + "".join(f"{methods[m]['ap50']:>16.3f}/{methods[m]['ap70']:.3f}"
-                                     for m in METHODS))
+        print(f"{name:<7}" + "".join(f"{_triple(methods[m]):>24}" for m in METHODS))
     for name, methods in tables.items():
-        c, late = methods["cocmt"]["ap70"], methods["late"]["ap70"]
-        print(f"{name}: AP@0.7 CoCMT > late fusion: {c:.3f} > {late:.3f}: {c > late}")
+        for key, label in zip(KEYS, ("0.3", "0.5", "0.7")):
+            c, late = methods["cocmt"][key], methods["late"][key]
+            print(f"{name}: AP@{label} CoCMT > late fusion: {c:.3f} > {late:.3f}: {c > late}")
     if "V2V-L" in tables and "V2V-C" in tables:
         lid, cam = tables["V2V-L"]["no_fusion"], tables["V2V-C"]["no_fusion"]
-        print(f"single agent AP@0.5/0.7: CMT-L {lid['ap50']:.3f}/{lid['ap70']:.3f}, "
-              f"CMT-C {cam['ap50']:.3f}/{cam['ap70']:.3f}")
+        print(f"single agent AP@0.3/0.5/0.7: CMT-L {_triple(lid)}, CMT-C {_triple(cam)}")
+
+
+def _triple(m: dict) -> str:
+    return "/".join(f"{m[key]:.3f}" for key in KEYS)
 
 
 if __name__ == "__main__":
