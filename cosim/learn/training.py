@@ -395,8 +395,11 @@ def _step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.ndarray, 
                 fused.quality_logits, fused.layer_codes[-1], fused_targets, fused.valid)
         if cfg.quality_only:  # nothing else trains: the set losses would only cost time
             return quality, {"quality": float(quality.detach())}, len(samples)
-    ego_codes = torch.stack([s.ego_codes for s in samples], dim=1)     # (layers, B, Q, 8)
-    ego_logits = torch.stack([s.ego_logits for s in samples], dim=1)   # (layers, B, Q, C)
+    # On a mixed fleet a batch's egos may run CMT-L or CMT-C, whose decoders output
+    # different numbers of layers: the single-agent half takes the deepest layers all have.
+    depth = min(len(s.ego_codes) for s in samples)
+    ego_codes = torch.stack([s.ego_codes[-depth:] for s in samples], dim=1)     # (layers, B, Q, 8)
+    ego_logits = torch.stack([s.ego_logits[-depth:] for s in samples], dim=1)   # (layers, B, Q, C)
     fused_codes, fused_logits = fused.layer_codes, fused.layer_logits
     if not cfg.deep_supervision:  # the last layer of each half alone
         ego_codes, ego_logits = ego_codes[-1:], ego_logits[-1:]

@@ -617,11 +617,13 @@ def test_the_camera_detector_trains_alone_on_camera_frames_and_learns(camera_dat
 def test_a_mixed_fleet_fine_tune_sends_the_camera_agents_cmt_c_queries(camera_data, tmp_path):
     from cocmt.checkpoint import detector_digest
     from cosim.learn.frames import FrameStore, camera_sample
-    from cosim.learn.training import (_camera_batch, _stage2_detections, camera_agents,
+    from cocmt.losses import SetLoss
+    from cosim.learn.training import (_camera_batch, _stage2_detections, _step, camera_agents,
                                       detections_digest)
 
-    init = train(_cfg(modality="camera", model={**TINY, "camera_detector": True}, steps=0),
-                 [camera_data], tmp_path / "init")
+    # a point refiner, as the shipped CMT-L has: its decoder outputs more layers than CMT-C's
+    init = train(_cfg(modality="camera", model={**TINY, "camera_detector": True, "refine_points": 8},
+                      steps=0), [camera_data], tmp_path / "init")
     model, store = load_checkpoint(init).model, FrameStore([camera_data])
     lidar = _stage2_detections(model, store, (1, False), _cfg(stage=2))
     cameras = _stage2_detections(model, store, (1, False), _cfg(stage=2, camera_share=1.0))
@@ -640,6 +642,16 @@ def test_a_mixed_fleet_fine_tune_sends_the_camera_agents_cmt_c_queries(camera_da
     assert all((d == camera_agents(half, i, 5)).all() for i, d in enumerate(draws))   # the same each pass
     assert 0.35 < np.mean(draws) < 0.65
     assert detections_digest(model, half) != detections_digest(model, _cfg(stage=2)) == detector_digest(model)
+    # one batch, one ego on cameras and one on LiDAR: the single-agent half takes the layers both have
+    def egos_on_cameras(cfg):
+        return [bool(camera_agents(cfg, i, 1)[0]) for i in range(len(store))]
+    mixed = next(c for c in (_cfg(stage=2, camera_share=0.5, seed=s) for s in range(100))
+                 if len(set(egos_on_cameras(c))) == 2)
+    pair = np.array([egos_on_cameras(mixed).index(True), egos_on_cameras(mixed).index(False)])
+    assert len(lidar.ego_codes) > len(cameras.ego_codes)
+    loss, _, samples = _step(model, SetLoss(classification=model.config.classification), store, pair,
+                             mixed, torch.Generator().manual_seed(0))
+    assert samples == 2 and torch.isfinite(loss)
     tuned = train(_cfg(stage=2, steps=2, camera_share=0.5, augment=True, val_every=2, val_frames=2),
                   [camera_data], tmp_path / "mixed", init=init, val=[camera_data])
     before, after = model.state_dict(), load_checkpoint(tuned).model.state_dict()
