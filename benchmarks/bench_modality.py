@@ -24,7 +24,7 @@ from common import IDEAL_CHANNEL, SCENARIO, TEST_SEEDS, parse_seeds, run_seeds
 from cosim.core.config import load_scenario, parse_override
 
 METHODS = ("no_fusion", "late", "late_merged", "cocmt")
-KEYS = ("ap30", "ap50", "ap70")
+KEYS = {"ap30": "0.3", "ap50": "0.5", "ap70": "0.7"}   # summary key -> IoU threshold
 FLEETS = {
     "L": ("V2V-L", {"agents.modality.lidar": 1.0, "agents.modality.camera": 0.0,
                     "agents.modality.ego": "lidar"}),
@@ -57,7 +57,7 @@ def main() -> None:
         summary, per_seed = run_seeds(scenario, args.seeds, args.frames, progress=True)
         tables[name] = summary["methods"]
         print(f"\n{name}: {summary['frames']} frames, seeds {summary['seed']}, k = {args.k}")
-        print(f"{'method':<13}{'AP@0.3':>8}{'AP@0.5':>8}{'AP@0.7':>8}{'Mb/message':>12}")
+        print(f"{'method':<13}" + "".join(f"{'AP@' + t:>8}" for t in KEYS.values()) + f"{'Mb/message':>12}")
         for method, m in summary["methods"].items():
             print(f"{method:<13}" + "".join(f"{m[key]:>8.3f}" for key in KEYS)
                   + f"{m['mb_sent_per_message']:>12.3f}")
@@ -68,7 +68,7 @@ def main() -> None:
     for name, methods in tables.items():
         print(f"{name:<7}" + "".join(f"{_triple(methods[m]):>24}" for m in METHODS))
     for name, methods in tables.items():
-        for key, label in zip(KEYS, ("0.3", "0.5", "0.7")):
+        for key, label in KEYS.items():
             c, late = methods["cocmt"][key], methods["late"][key]
             print(f"{name}: AP@{label} CoCMT > late fusion: {c:.3f} > {late:.3f}: {c > late}")
     if "V2V-L" in tables and "V2V-C" in tables:

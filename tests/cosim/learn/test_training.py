@@ -647,7 +647,8 @@ def test_a_mixed_fleet_fine_tune_sends_the_camera_agents_cmt_c_queries(camera_da
         return [bool(camera_agents(cfg, i, 1)[0]) for i in range(len(store))]
     mixed = next(c for c in (_cfg(stage=2, camera_share=0.5, seed=s) for s in range(100))
                  if len(set(egos_on_cameras(c))) == 2)
-    pair = np.array([egos_on_cameras(mixed).index(True), egos_on_cameras(mixed).index(False)])
+    egos = egos_on_cameras(mixed)
+    pair = np.array([egos.index(True), egos.index(False)])
     assert len(lidar.ego_codes) > len(cameras.ego_codes)
     loss, _, samples = _step(model, SetLoss(classification=model.config.classification), store, pair,
                              mixed, torch.Generator().manual_seed(0))
