@@ -38,22 +38,29 @@ DEPTH_PRIOR_M = 20.0   # where a token's depth starts: a typical vehicle distanc
 
 
 class ImageCentreHead(nn.Module):
-    """Tokens (B, T, D) -> centre logits (B, T) and (B, T, 3): the centre's offset within
-    the token (in tokens, x then y) and its log depth (metres along the optical axis)."""
+    """Tokens (B, T, D) and their ray codes (B, T, D) -> centre logits (B, T) and (B, T, 3):
+    the centre's offset from the token (in tokens, x then y) and its log depth (metres along
+    the optical axis). The ray code enters through a linear map that starts at zero: a
+    convolution cannot tell which image row it is on, and on flat ground the row of a car's
+    wheels is most of what says how far it is."""
 
     def __init__(self, *, width: int, hidden: int):
         super().__init__()
+        self.ray = nn.Linear(width, width)
         self.heat = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
         self.place = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
 
     def reset_extra_parameters(self, generator: torch.Generator) -> None:
         with torch.no_grad():
             self.heat[-1].bias.fill_(CLASS_BIAS_INIT)
+            self.ray.weight.zero_()
+            self.ray.bias.zero_()
             self.place[-1].weight.zero_()
             self.place[-1].bias.copy_(torch.tensor([0.0, 0.0, math.log(DEPTH_PRIOR_M)]))
 
-    def forward(self, memory: Tensor) -> tuple[Tensor, Tensor]:
-        return self.heat(memory)[..., 0], self.place(memory)
+    def forward(self, memory: Tensor, rays: Tensor) -> tuple[Tensor, Tensor]:
+        x = memory + self.ray(rays)
+        return self.heat(x)[..., 0], self.place(x)
 
 
 class CMTCamera(nn.Module):
@@ -97,7 +104,7 @@ class CMTCamera(nn.Module):
         cam_to_sensor = cam_to_sensor.to(device, torch.float32)
         pixels = token_pixels(hp, wp, STRIDE, device)                           # (h', w', 2)
         memory_pos = self.key_position(pixels, intrinsics, cam_to_sensor)       # (B, T, D)
-        heat, place = self.centre(memory)                                       # (B, T), (B, T, 3)
+        heat, place = self.centre(memory, memory_pos)                           # (B, T), (B, T, 3)
         q = min(self.num_queries, heat.shape[1])
         with torch.no_grad():
             top = heat.topk(q, dim=1).indices                                   # (B, Q) token indices

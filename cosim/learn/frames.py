@@ -113,13 +113,15 @@ MIN_PIXELS = 4   # a vehicle covering fewer pixels of a camera is not one it see
 class CameraSample:
     """One camera agent's input and targets: ``images`` (C, H, W, 3) float32 in [0, 1],
     ``intrinsics`` (C, 3, 3), ``cam_to_sensor`` (C, 4, 4), ``targets`` (M, 7) in its sensor
-    frame (the vehicles some camera sees within the range), ``visible`` (M, C) bool."""
+    frame (the vehicles some camera sees within the range), ``visible`` (M, C) bool,
+    ``owners`` (C, H, W) int: the target each pixel shows, -1 for none."""
 
     images: np.ndarray
     intrinsics: np.ndarray
     cam_to_sensor: np.ndarray
     targets: np.ndarray
     visible: np.ndarray
+    owners: np.ndarray
 
 
 def camera_sample(frame: dict[str, np.ndarray], agent: int, range_m: float,
@@ -139,8 +141,11 @@ def camera_sample(frame: dict[str, np.ndarray], agent: int, range_m: float,
     if rng is not None:
         images = np.clip(images * rng.uniform(0.8, 1.2, (cams, 1, 1, 3)), 0.0, 1.0).astype(np.float32)
     intrinsics, to_sensor = camera_inputs(frame["cam_intrinsics"], frame[f"cam_poses_{agent}"], sensor)
+    target_of = np.full(vehicles + 1, -1, np.int64)                          # world vehicle -> target
+    target_of[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
+    owners = target_of[np.where((labels >= 0) & (labels < vehicles), labels, vehicles)]
     return CameraSample(images=images, intrinsics=intrinsics, cam_to_sensor=to_sensor,
-                        targets=boxes[keep], visible=seen[keep])
+                        targets=boxes[keep], visible=seen[keep], owners=owners)
 
 
 @dataclass(frozen=True)

@@ -493,7 +493,8 @@ def _camera_step(model: CoCMT, loss_fn: SetLoss, store: FrameStore, order: np.nd
     _, _, hp, wp = out.image_heat.shape
     for b, x in enumerate(samples):
         wanted = image_centre_targets(targets[b][:, :3], torch.from_numpy(x.visible), intrinsics[b],
-                                      to_sensor[b], height=hp, width=wp, stride=IMAGE_STRIDE)
+                                      to_sensor[b], height=hp, width=wp, stride=IMAGE_STRIDE,
+                                      owners=torch.from_numpy(x.owners))
         h, p = image_centre_loss(out.image_heat[b], out.image_place[b], wanted)
         heat, place = heat + h / len(samples), place + p / len(samples)
     total = terms.total + model.config.heatmap_weight * heat + loss_fn.reg_weight * place

@@ -172,3 +172,39 @@ def test_image_centre_targets_lift_back_to_the_vehicles_the_cameras_see():
     assert float(place_loss) == 0.0 and float(heat_loss) < 0.05
     worse, _ = image_centre_loss(torch.zeros_like(logits), place, t)
     assert float(worse) > 10 * float(heat_loss)
+
+
+def test_every_token_a_vehicle_covers_points_to_its_centre():
+    from cocmt.image_centres import image_centre_loss, image_centre_targets
+
+    intrinsics, poses = four_cameras(1)
+    intrinsics, poses = intrinsics[0], poses[0]
+    centres = torch.tensor([[12.0, 1.5, -1.0], [20.0, -3.0, -1.0]])   # both ahead, in the front camera
+    visible = torch.tensor([[True, False, False, False], [True, False, False, False]])
+    owners = torch.full((4, 32, 64), -1)
+    owners[0, 8:24, 8:24] = 0          # vehicle 0 covers 2 x 2 tokens whole
+    owners[0, 8:10, 40:47] = 1         # vehicle 1: 14 of token (1, 5)'s 64 pixels, under a quarter
+    owners[0, 16:32, 48:56] = 1        # and tokens (2, 6), (3, 6) whole
+    t = image_centre_targets(centres, visible, intrinsics, poses, height=4, width=8, stride=STRIDE,
+                             owners=owners)
+    assert sorted(map(tuple, t.dense.tolist())) == [(0, 1, 1), (0, 1, 2), (0, 2, 1), (0, 2, 2),
+                                                     (0, 2, 6), (0, 3, 6)]
+    pixels = token_pixels(4, 8, STRIDE)
+    d = t.dense
+    back = lift(pixels[d[:, 1], d[:, 2]] + t.dense_place[:, :2] * STRIDE, t.dense_place[:, 2].exp(),
+                intrinsics[d[:, 0]], poses[d[:, 0]])
+    owner = (d[:, 2] > 4).long()       # vehicle 1's tokens lie right of column 4
+    torch.testing.assert_close(back, centres[owner], atol=1e-4, rtol=1e-4)
+    # Each vehicle weighs half, however many tokens it covers.
+    torch.testing.assert_close(t.dense_weight[owner == 0].sum(), torch.tensor(0.5))
+    torch.testing.assert_close(t.dense_weight[owner == 1].sum(), torch.tensor(0.5))
+    # The dense tokens add their error to the placement loss; the centres alone pay none.
+    logits = torch.where(t.heat == 1.0, torch.tensor(8.0), torch.tensor(-8.0))
+    place = torch.zeros(4, 4, 8, 3)
+    place[t.camera, t.row, t.col] = torch.cat([t.offset, t.log_depth[:, None]], -1)
+    _, loss = image_centre_loss(logits, place, t)
+    expected = ((place[d[:, 0], d[:, 1], d[:, 2]] - t.dense_place).abs().sum(-1) * t.dense_weight).sum()
+    assert float(expected) > 0.1
+    torch.testing.assert_close(loss, expected)
+    place[d[:, 0], d[:, 1], d[:, 2]] = t.dense_place
+    assert float(image_centre_loss(logits, place, t)[1]) == 0.0

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cosim.learn.frames import agent_targets, flip_frame, stage1_sample, stage2_sample
+from cosim.learn.frames import MIN_PIXELS, agent_targets, camera_sample, flip_frame, stage1_sample, stage2_sample
 from cosim.scene.world import pose_matrix, transform_points
 
 
@@ -119,3 +119,26 @@ def test_flip_mirrors_each_cameras_image_and_pose_so_a_world_point_keeps_its_pix
             assert (flipped[f"images_{a}"][0, v, width - 1 - u] == frame[f"images_{a}"][0, v, u]).all()
             assert flipped[f"cam_labels_{a}"][0, v, width - 1 - u] == frame[f"cam_labels_{a}"][0, v, u]
     assert frame["cam_intrinsics"][0, 2] == 7.0      # the input is not modified
+
+
+def test_each_pixel_of_a_camera_sample_names_the_target_it_shows():
+    frame = _frame()
+    labels = np.full((1, 8, 16), -1, np.int16)      # ground
+    labels[0, :2] = -3                              # sky
+    labels[0, 2:5, 2:6] = 2                         # vehicle 2: 12 pixels, a target
+    labels[0, 5:7, 9:14] = 1                        # vehicle 1: 10 pixels, a target
+    labels[0, 7, 0:MIN_PIXELS - 1] = 0              # vehicle 0: too few pixels to be seen
+    labels[0, 3:6, 14:16] = 3                       # vehicle 3: seen but out of range
+    cam_from = np.eye(4)
+    cam_from[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    frame.update({"images_0": np.zeros((1, 8, 16, 3), np.uint8), "cam_labels_0": labels,
+                  "cam_poses_0": (frame["poses"][0] @ cam_from)[None],
+                  "cam_intrinsics": np.array([[8.0, 0, 8.0], [0, 8.0, 4.0], [0, 0, 1]])})
+    sample = camera_sample(frame, 0, 51.2)
+    assert len(sample.targets) == 2 and sample.owners.shape == labels.shape
+    boxes = transform_points(frame["world_boxes"][:, :3], np.linalg.inv(frame["poses"][0]))[:, :3]
+    for vehicle in (1, 2):
+        owner = np.unique(sample.owners[labels == vehicle])
+        assert len(owner) == 1 and owner[0] >= 0
+        np.testing.assert_allclose(sample.targets[owner[0], :3], boxes[vehicle], atol=1e-9)
+    assert (sample.owners[(labels != 1) & (labels != 2)] == -1).all()
