@@ -106,12 +106,15 @@ def _unreadable(path: Path, exc: Exception) -> str:
     return f"{type(exc).__name__}: {lines[-1] if lines else 'unreadable'}"
 
 
-def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Checkpoint:
+def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None,
+                    fresh: tuple[str, ...] = ()) -> Checkpoint:
     """Rebuild the model from the stored config and load its weights (eval mode).
 
     A fusion or maps checkpoint needs ``base``, the model whose detector it was trained
     on: the result is ``base`` with the file's part in place of (or beside) its own. A
-    whole checkpoint ignores ``base``.
+    whole checkpoint ignores ``base``. Parameters the file lacks whose names start with one
+    of ``fresh`` keep the values the model is built with (a file from before they existed,
+    continued in training); any other missing name is an inconsistent checkpoint.
     """
     path = Path(path)
     if not path.is_file():
@@ -144,6 +147,9 @@ def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None) -> Check
             kept = {k: v for k, v in base.state_dict().items()
                     if not k.startswith(part + ".") and (part in _PART_FIELDS or k.startswith("detector."))}
             state = {**kept, **state}
+        if fresh:
+            built = model.state_dict()
+            state = {**{k: v for k, v in built.items() if k.startswith(fresh)}, **state}
         model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

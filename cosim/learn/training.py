@@ -684,20 +684,20 @@ def _fresh_fusion_model(cfg: TrainConfig, init: Path) -> CoCMT:
     return model
 
 
-def _rebuilt(cfg: TrainConfig, init: Path):
+def _rebuilt(cfg: TrainConfig, init: Path, fresh: tuple[str, ...] = ()):
     """(--init's checkpoint, a model of its config with the ``cfg.model`` settings, drawn
-    from ``cfg.seed``)."""
-    trained = _load_init(init)
+    from ``cfg.seed``); names under ``fresh`` the file lacks start as built."""
+    trained = _load_init(init, fresh)
     try:
         return trained, build_model(replace(trained.config, **cfg.model), generator=cfg.seed)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"model settings: {exc}") from None
 
 
-def _load_init(init: Path):
+def _load_init(init: Path, fresh: tuple[str, ...] = ()):
     """The ``--init`` checkpoint; an unreadable one is the simulator's ModelLoadError."""
     try:
-        return load_checkpoint(init)
+        return load_checkpoint(init, fresh=fresh)
     except CheckpointError as exc:
         raise ModelLoadError(str(exc)) from None
 
@@ -706,7 +706,7 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: tuple[str, ...]) -> CoC
     """A trained model with the ``cfg.model`` settings changed: its weights, and only the
     parameters those settings add (names starting with one of ``fresh``: the point refiner
     in stage 1, the co-heads' prior head or MLN's age input in stage 2) start fresh."""
-    trained, model = _rebuilt(cfg, init)
+    trained, model = _rebuilt(cfg, init, fresh)
     try:
         missing, unexpected = model.load_state_dict(trained.model.state_dict(), strict=False)
     except RuntimeError as exc:  # a changed shape

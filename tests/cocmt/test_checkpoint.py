@@ -136,3 +136,19 @@ def test_a_camera_checkpoint_adds_cmt_c_to_the_bases_detector_and_fusion(tmp_pat
     assert camera and all(torch.equal(state[k], v) for k, v in camera.items())
     with pytest.raises(CheckpointError, match="trained on another detector"):
         load_checkpoint(path, base=build_model(cfg, 4))
+
+
+def test_a_file_from_before_a_parameter_existed_loads_only_where_it_may_start_as_built(tmp_path):
+    model = build_model(ModelConfig.tiny(camera_detector=True), 3).eval()
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, model)
+    payload = torch.load(path, weights_only=True)
+    del payload["state_dict"]["camera.placed_gain"]          # as a file written before it was added
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="camera.placed_gain"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="camera.placed_gain"):
+        load_checkpoint(path, fresh=("detector.",))
+    loaded = load_checkpoint(path, fresh=("camera.",)).model
+    assert float(loaded.camera.placed_gain.detach()) == 0.0  # as built
+    torch.testing.assert_close(loaded.camera.backbone.stem[0].weight, model.camera.backbone.stem[0].weight)
