@@ -26,6 +26,7 @@ car where the query is then share one code.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import torch
 from torch import Tensor, nn
@@ -75,9 +76,10 @@ class CMTCamera(nn.Module):
                  channels: tuple[int, int, int, int], layers: tuple[int, int, int], width: int,
                  num_queries: int, decoder_layers: int, heads: int, ffn_dim: int, dropout: float,
                  attention_dropout: float, head_hidden: int, num_logits: int, classification: str,
-                 depth_bins: int, depth_max_m: float):
+                 depth_bins: int, depth_max_m: float, score: str = "decoder"):
         super().__init__()
         self.classification = classification
+        self.score = score
         self.num_queries = num_queries
         self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         self.backbone = ImageBackbone(channels=channels, layers=layers, out_channels=width)
@@ -126,8 +128,11 @@ class CMTCamera(nn.Module):
             reference = torch.gather(placed, 1, top[..., None].expand(-1, -1, 3))   # (B, Q, 3) in [0, 1]
         content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))     # (B, Q, D)
         query_pos = self.query_position(reference[..., :2])                     # (B, Q, D)
-        return decode_queries(self, content, query_pos, memory, memory_pos, reference,
-                              image_heat=heat.view(b, c, hp, wp), image_place=place.view(b, c, hp, wp, 3))
+        out = decode_queries(self, content, query_pos, memory, memory_pos, reference,
+                             image_heat=heat.view(b, c, hp, wp), image_place=place.view(b, c, hp, wp, 3))
+        if self.score == "centre":
+            out = replace(out, scores=torch.gather(heat, 1, top).sigmoid())
+        return out
 
 
 def build_camera_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTCamera:
@@ -137,4 +142,4 @@ def build_camera_detector(cfg: ModelConfig, generator: torch.Generator | int | N
         num_queries=cfg.num_queries, decoder_layers=cfg.decoder_layers, heads=cfg.heads,
         ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, attention_dropout=cfg.attention_dropout,
         head_hidden=cfg.head_hidden, num_logits=cfg.num_logits, classification=cfg.classification,
-        depth_bins=cfg.depth_bins, depth_max_m=cfg.depth_max_m), generator)
+        depth_bins=cfg.depth_bins, depth_max_m=cfg.depth_max_m, score=cfg.camera_score), generator)

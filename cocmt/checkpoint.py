@@ -49,7 +49,7 @@ PARTS = ("fusion", "maps", "camera")
 # The config fields each part brings to its base's config (the fusion brings them all).
 _PART_FIELDS = {"maps": ("map_fusion", "map_ratios"),
                 "camera": ("camera_detector", "camera_channels", "camera_layers", "depth_bins",
-                           "depth_max_m")}
+                           "depth_max_m", "camera_score")}
 
 
 def detector_digest(model: CoCMT) -> str:

@@ -89,6 +89,11 @@ class ModelConfig:
     # corner of the detection square (51.2 m x sqrt 2 = 72 m) and a margin.
     depth_bins: int = 16
     depth_max_m: float = 75.0
+    # What scores a camera query: "decoder", its last class head (as CMT-L's queries are
+    # scored); "centre", the image centre head's probability at the token that seeded it.
+    # The decoder's one-to-one matching picks among a car's near-equal queries along its
+    # ray almost at random, so its class head learns little ranking (see the model card).
+    camera_score: Literal["decoder", "centre"] = "decoder"
 
     # ---- classes and classification loss ----
     num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
@@ -202,6 +207,8 @@ class ModelConfig:
             problems.append("merge_iou must lie in [0.15, 1] (the NMS IoU is 0.15) or be None")
         if len(self.camera_channels) != 4 or len(self.camera_layers) != 3:
             problems.append("camera_channels holds a stem and three stages, camera_layers three stages")
+        if self.camera_score not in ("decoder", "centre"):
+            problems.append("camera_score must be 'decoder' or 'centre'")
         if self.depth_bins < 1 or not self.depth_max_m > 1.0:
             problems.append("depth_bins must be >= 1 and depth_max_m > 1 (the nearest depth)")
         if len(self.backbone_layers) != 3 or len(self.backbone_channels) != 3:

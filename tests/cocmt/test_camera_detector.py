@@ -109,6 +109,22 @@ def test_gradients_reach_the_image_backbone():
         assert grad is not None and grad.abs().sum() > 0, name
 
 
+def test_a_camera_query_is_scored_by_its_class_head_or_by_the_token_that_seeded_it():
+    from cocmt.heads import foreground_scores
+
+    intrinsics, poses = four_cameras(1)
+    images = torch.rand(1, 4, 32, 64, 3, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        outs = {s: build_model(ModelConfig.tiny(camera_detector=True, range_xy_m=25.6, camera_score=s), 0)
+                .eval().detect_images(images, intrinsics, poses) for s in ("decoder", "centre")}
+    decoder, centre = outs["decoder"], outs["centre"]
+    torch.testing.assert_close(decoder.layer_codes, centre.layer_codes)     # the same queries and boxes
+    torch.testing.assert_close(decoder.scores, foreground_scores(decoder.layer_logits[-1], "focal"))
+    q = centre.scores.shape[1]
+    torch.testing.assert_close(centre.scores, centre.image_heat.flatten(1).topk(q).values.sigmoid())
+    assert not torch.allclose(centre.scores, decoder.scores)
+
+
 def test_a_camera_agents_queries_fuse_with_a_lidar_agents():
     # Untrained scores sit below the score mask's theta: without it the slots attend.
     model = build_model(ModelConfig.tiny(camera_detector=True, range_xy_m=25.6, use_score_mask=False), 0).eval()
