@@ -92,8 +92,10 @@ class ModelConfig:
     # What scores a camera query: "decoder", its last class head (as CMT-L's queries are
     # scored); "centre", the image centre head's probability at the token that seeded it.
     # The decoder's one-to-one matching picks among a car's near-equal queries along its
-    # ray almost at random, so its class head learns little ranking (see the model card).
-    camera_score: Literal["decoder", "centre"] = "decoder"
+    # ray almost at random, so its class head learns little ranking: on 40 validation
+    # frames of one CMT-C, single-agent AP@0.3/0.5/0.7 0.055/0.011/0.001 scored by the
+    # decoder, 0.087/0.028/0.011 by the centre head.
+    camera_score: Literal["decoder", "centre"] = "centre"
 
     # ---- classes and classification loss ----
     num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
