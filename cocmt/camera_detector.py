@@ -14,13 +14,6 @@ cameras are lifted to sensor-frame points (their reference points) and lend thei
 features as content (2-D-guided queries, as MV2D and Far3D start theirs). Learned
 reference points (the paper's) converge far more slowly on a CPU budget, as they did for
 CMT-L (:mod:`cocmt.config`, ``query_init``).
-
-A ray says where a token may be, not where it is: every query on the ray attends to it
-alike, so a car seeds queries along its ray. Each token also regresses where its vehicle's
-centre is (:mod:`cocmt.image_centres`, the dense targets), so its key position adds the
-queries' own BEV code taken at that lifted point, scaled by a gain that starts at zero (a
-depth-guided position, as 3DPPE uses predicted depth): a query and the tokens that place a
-car where the query is then share one code.
 """
 
 from __future__ import annotations
@@ -86,7 +79,6 @@ class CMTCamera(nn.Module):
         self.key_position = CameraPositionEmbedding(width=width, bins=depth_bins, depth_min_m=1.0,
                                                     depth_max_m=depth_max_m, **self.range_kwargs)
         self.query_position = PositionEmbedding(width)
-        self.placed_gain = nn.Parameter(torch.zeros(()))   # the lifted points' share of the key position
         self.centre = ImageCentreHead(width=width, hidden=head_hidden)
         self.decoder = TransformerDecoder(width=width, heads=heads, ffn_dim=ffn_dim, dropout=dropout,
                                           attention_dropout=attention_dropout, layers=decoder_layers)
@@ -115,17 +107,17 @@ class CMTCamera(nn.Module):
         pixels = token_pixels(hp, wp, STRIDE, device)                           # (h', w', 2)
         memory_pos = self.key_position(pixels, intrinsics, cam_to_sensor)       # (B, T, D)
         heat, place = self.centre(memory, memory_pos)                           # (B, T), (B, T, 3)
-        with torch.no_grad():   # where each token places its vehicle's centre
-            cams = torch.arange(c, device=device).repeat_interleave(hp * wp)    # (T,) camera of each
-            centre_px = pixels.view(-1, 2).repeat(c, 1) + place[..., :2] * STRIDE   # (B, T, 2)
-            placed = lift(centre_px, place[..., 2].clamp(max=math.log(1e3)).exp(),
-                          intrinsics[:, cams], cam_to_sensor[:, cams])          # (B, T, 3) sensor frame
-            placed = normalise_centres(placed, **self.range_kwargs)              # (B, T, 3) in [0, 1]
-        memory_pos = memory_pos + self.placed_gain * self.query_position(placed[..., :2])
         q = min(self.num_queries, heat.shape[1])
         with torch.no_grad():
             top = heat.topk(q, dim=1).indices                                   # (B, Q) token indices
-            reference = torch.gather(placed, 1, top[..., None].expand(-1, -1, 3))   # (B, Q, 3) in [0, 1]
+            cams = torch.div(top, hp * wp, rounding_mode="floor")               # (B, Q) camera of each
+            cell = pixels.view(-1, 2)[top % (hp * wp)]                          # (B, Q, 2) pixel centres
+            chosen = torch.gather(place, 1, top[..., None].expand(-1, -1, 3))   # (B, Q, 3)
+            centre_px = cell + chosen[..., :2] * STRIDE
+            k_q = torch.gather(intrinsics, 1, cams[..., None, None].expand(-1, -1, 3, 3))
+            t_q = torch.gather(cam_to_sensor, 1, cams[..., None, None].expand(-1, -1, 4, 4))
+            centres = lift(centre_px, chosen[..., 2].exp(), k_q, t_q)           # (B, Q, 3) sensor frame
+            reference = normalise_centres(centres, **self.range_kwargs)         # (B, Q, 3) in [0, 1]
         content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))     # (B, Q, D)
         query_pos = self.query_position(reference[..., :2])                     # (B, Q, D)
         out = decode_queries(self, content, query_pos, memory, memory_pos, reference,

@@ -143,12 +143,13 @@ def test_a_file_from_before_a_parameter_existed_loads_only_where_it_may_start_as
     path = tmp_path / "old.pt"
     save_checkpoint(path, model)
     payload = torch.load(path, weights_only=True)
-    del payload["state_dict"]["camera.placed_gain"]          # as a file written before it was added
+    for name in ("camera.centre.ray.weight", "camera.centre.ray.bias"):   # as a file from before they existed
+        del payload["state_dict"][name]
     torch.save(payload, path)
-    with pytest.raises(CheckpointError, match="camera.placed_gain"):
+    with pytest.raises(CheckpointError, match="camera.centre.ray"):
         load_checkpoint(path)
-    with pytest.raises(CheckpointError, match="camera.placed_gain"):
+    with pytest.raises(CheckpointError, match="camera.centre.ray"):
         load_checkpoint(path, fresh=("detector.",))
     loaded = load_checkpoint(path, fresh=("camera.",)).model
-    assert float(loaded.camera.placed_gain.detach()) == 0.0  # as built
+    assert not loaded.camera.centre.ray.weight.any()         # as built: zero
     torch.testing.assert_close(loaded.camera.backbone.stem[0].weight, model.camera.backbone.stem[0].weight)
