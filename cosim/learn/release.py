@@ -31,9 +31,12 @@ def ship(stages: list[tuple[str, Path]], out: Path, part: str | None = None) -> 
     out = Path(out)
     writable_directory(out.parent)
     records = {}
-    for name, path in stages:
+    for i, (name, path) in enumerate(stages):
+        # Of an earlier stage only the record ships: one from before a parameter of the
+        # model existed (its file lacks it) is read all the same.
+        earlier = i < len(stages) - 1
         try:
-            checkpoint = load_checkpoint(path)
+            checkpoint = load_checkpoint(path, fresh=("",) if earlier else ())
         except CheckpointError as exc:
             raise ModelLoadError(f"ship: stage {name}: {exc}") from None
         records[name] = checkpoint.metadata

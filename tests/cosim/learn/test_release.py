@@ -61,3 +61,23 @@ def test_ship_refuses_a_stage_without_a_name_and_a_foreign_file(tmp_path, capsys
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 2 and "NAME=MODEL.pt" in lines[0] and "stage a" in lines[1]
     assert not (tmp_path / "o.pt").exists()
+
+
+def test_an_earlier_stage_from_before_a_parameter_existed_still_ships_its_record(tmp_path, capsys):
+    from cocmt import ModelConfig, build_model, save_checkpoint
+
+    cfg = ModelConfig.tiny(camera_detector=True)
+    old, new = tmp_path / "old.pt", tmp_path / "new.pt"
+    save_checkpoint(old, build_model(cfg, 1), {"stage": 1, "steps": 5})
+    save_checkpoint(new, build_model(cfg, 2), {"stage": 1, "steps": 7})
+    payload = torch.load(old, weights_only=True)
+    del payload["state_dict"]["camera.centre.ray.weight"]    # written before the ray input existed
+    torch.save(payload, old)
+    out = tmp_path / "camera.pt"
+    assert main(["ship", f"first={old}", f"second={new}", "--part", "camera", "--out", str(out)]) == 0
+    shipped = load_checkpoint(out, base=build_model(cfg, 2))
+    assert shipped.metadata == {"first": {"stage": 1, "steps": 5}, "second": {"stage": 1, "steps": 7}}
+    # The weights that ship are the last stage's: that one must be whole.
+    assert main(["ship", f"second={new}", f"first={old}", "--part", "camera", "--out",
+                 str(tmp_path / "bad.pt")]) == 2
+    assert "stage first" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
