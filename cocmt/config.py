@@ -92,10 +92,13 @@ class ModelConfig:
     # What scores a camera query: "decoder", its last class head (as CMT-L's queries are
     # scored); "centre", the image centre head's probability at the token that seeded it.
     # The decoder's one-to-one matching picks among a car's near-equal queries along its
-    # ray almost at random, so its class head learns little ranking: on 40 validation
-    # frames of one CMT-C, single-agent AP@0.3/0.5/0.7 0.055/0.011/0.001 scored by the
-    # decoder, 0.087/0.028/0.011 by the centre head.
-    camera_score: Literal["decoder", "centre"] = "centre"
+    # ray almost at random, so its class head learns little ranking and scores low: alone,
+    # the centre head ranks better (single-agent AP@0.3/0.5/0.7 on 100 validation frames
+    # 0.082/0.026/0.010 against 0.054/0.009/0.001). But its confident boxes are often
+    # misplaced, and beside LiDAR agents they displace better boxes: in a mixed fleet
+    # (V2V-H, validation seeds 100-104) CoCMT's AP is higher with the decoder's scores
+    # (the model card has both). The mixed fleet is what a deployment meets first.
+    camera_score: Literal["decoder", "centre"] = "decoder"
 
     # ---- classes and classification loss ----
     num_classes: int = 1             # "vehicle" (cars, vans, trucks, buses)
