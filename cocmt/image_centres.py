@@ -84,7 +84,7 @@ def image_centre_targets(centres: Tensor, visible: Tensor, intrinsics: Tensor, c
         cell = dense[:, [2, 1]].float() + 0.5                                       # (N, 2) token centre, x then y
         dense_place = torch.cat([tok[dense[:, 0], owner] - cell, depth[dense[:, 0], owner].log()[:, None]], -1)
         _, view, tokens = torch.unique(dense[:, 0] * len(centres) + owner, return_inverse=True, return_counts=True)
-        dense_weight = 1.0 / (tokens[view].float() * len(tokens)) if len(dense) else dense_weight
+        dense_weight = 1.0 / (tokens[view].float() * len(tokens))
     return ImageCentreTargets(heat=heat, camera=cams, row=row[cams, objs], col=col[cams, objs],
                               offset=offset, log_depth=depth[cams, objs].log(), dense=dense,
                               dense_place=dense_place, dense_weight=dense_weight)
