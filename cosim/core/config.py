@@ -537,6 +537,10 @@ class ModelSettings:
     # detector and fusion; read only when agents.modality puts cameras on some agent and
     # ``checkpoint`` holds no camera detector of its own).
     camera_checkpoint: str = "../checkpoints/cocmt-cpu-camera.pt"
+    # What scores camera agents' queries ("checkpoint": the camera part's choice; the
+    # shipped part's is "decoder", the better one in mixed fleets; "centre" scores
+    # all-camera fleets higher: checkpoints/README.md has both).
+    camera_score: Literal["checkpoint", "decoder", "centre"] = "checkpoint"
     k_max: int = bounded(64, lo=0, hi=1024)          # at most this many queries per message
     use_validity_mask: bool = True
     use_proximity_mask: bool = True

@@ -45,6 +45,8 @@ def load_model(scenario: Scenario) -> tuple[CoCMT, str]:
         except CheckpointError as exc:
             raise ModelLoadError(f"model.camera_checkpoint: {exc}") from None
         digest = f"{digest}+{file_hash(camera)}"
+    if model.camera is not None and scenario.model.camera_score != "checkpoint":
+        digest = f"{digest}+score {scenario.model.camera_score}"   # stage 1's scores change
     return _switched(scenario, model), digest
 
 
@@ -114,6 +116,8 @@ def _switched(scenario: Scenario, loaded: CoCMT) -> CoCMT:
         changes["score_threshold"] = m.score_threshold
     if m.detection_threshold is not None:
         changes["detection_threshold"] = m.detection_threshold
+    if m.camera_score != "checkpoint":
+        changes["camera_score"] = m.camera_score
     config = dataclasses.replace(loaded.config, **changes)
     model = build_model(config)
     model.load_state_dict(loaded.state_dict())  # masks hold no weights

@@ -113,6 +113,11 @@ def test_a_camera_fleet_takes_cmt_c_from_the_camera_checkpoint(checkpoint, tmp_p
     a, b = model.state_dict(), cameras.state_dict()
     assert model.camera is not None and all(torch.equal(a[k], b[k]) for k in b if k.startswith("camera."))
     assert digest.startswith(lidar_hash) and digest != lidar_hash   # its stage 1 caches apart
+    assert model.camera.score == "decoder"           # the part's own choice
+    centre, centre_digest = load_model(load_scenario(SCENARIO, {**fleet, "model.camera_score": "centre"}))
+    assert centre.camera.score == "centre" and centre.config.camera_score == "centre"
+    assert centre_digest != digest                   # its scores differ, so its caches do
+    assert load_model(load_scenario(SCENARIO, {**fleet, "model.camera_score": "decoder"}))[0].camera.score == "decoder"
     missing = load_scenario(SCENARIO, {**fleet, "model.camera_checkpoint": str(tmp_path / "none.pt")})
     with pytest.raises(ModelLoadError, match="model.camera_checkpoint: .*no such checkpoint"):
         load_model(missing)
