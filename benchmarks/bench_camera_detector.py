@@ -30,7 +30,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cocmt.camera_position import lift, token_pixels
+from cocmt.camera_detector import lift_tokens
+from cocmt.camera_position import token_pixels
 from cocmt.checkpoint import load_checkpoint
 from cocmt.evaluate import APAccumulator
 from cocmt.heads import foreground_scores
@@ -43,27 +44,23 @@ SCORINGS = ("class head", "centre head", "centre, peaks only")
 TOPS = (50, 100, 200)
 
 
-def scorings(det) -> dict[str, torch.Tensor]:
+def scorings(det, classification: str) -> dict[str, torch.Tensor]:
     """(1, Q) scores of the queries under each scoring; queries are in descending heat order."""
     heat = det.image_heat
     b, c, h, w = heat.shape
-    q = det.scores.shape[1]
-    ranked = heat.flatten(1).topk(q, dim=1)
+    ranked = heat.flatten(1).topk(det.scores.shape[1], dim=1)
     peak = (heat == F.max_pool2d(heat.view(b * c, 1, h, w), 3, 1, 1).view(b, c, h, w)).flatten(1)
     centre = ranked.values.sigmoid()
-    return {"class head": foreground_scores(det.layer_logits[-1], "focal"), "centre head": centre,
+    return {"class head": foreground_scores(det.layer_logits[-1], classification), "centre head": centre,
             "centre, peaks only": centre * torch.gather(peak, 1, ranked.indices)}
 
 
 def proposals(det, intrinsics: torch.Tensor, to_sensor: torch.Tensor) -> np.ndarray:
     """(Q, 3) the lifted reference points of the ego's queries, sensor frame."""
-    heat, place = det.image_heat[0], det.image_place[0]
-    c, h, w = heat.shape
-    top = heat.flatten().topk(det.scores.shape[1]).indices
-    cam, cell = top // (h * w), top % (h * w)
-    chosen = place.reshape(-1, 3)[top]
-    pixels = token_pixels(h, w, STRIDE).view(-1, 2)[cell] + chosen[:, :2] * STRIDE
-    return lift(pixels, chosen[:, 2].exp(), intrinsics[0][cam], to_sensor[0][cam]).numpy()
+    _, c, h, w = det.image_heat.shape
+    top = det.image_heat.flatten(1).topk(det.scores.shape[1], dim=1).indices
+    place = det.image_place.reshape(1, c * h * w, 3)
+    return lift_tokens(top, place, token_pixels(h, w, STRIDE), intrinsics, to_sensor)[0].numpy()
 
 
 def nearest_errors(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
@@ -100,10 +97,11 @@ def main() -> None:
                                          for name in ("images", "intrinsics", "cam_to_sensor"))
         with torch.no_grad():
             det = model.detect_images(images, intrinsics, to_sensor)
-        for name, scores in scorings(det).items():
-            scored = dataclasses.replace(det, scores=scores)
-            accs[name].add(*drop_own_box(*model.single_boxes(scored, 0), sample.own_box), sample.targets)
-        boxes, scores = model.single_boxes(dataclasses.replace(det, scores=scorings(det)["centre head"]), 0)
+        scored = {name: dataclasses.replace(det, scores=scores)
+                  for name, scores in scorings(det, model.config.classification).items()}
+        for name, one in scored.items():
+            accs[name].add(*drop_own_box(*model.single_boxes(one, 0), sample.own_box), sample.targets)
+        boxes, scores = model.single_boxes(scored["centre head"], 0)
         seen = cams.targets
         for box, score in zip(np.asarray(boxes), np.asarray(scores)):
             d = np.hypot(seen[:, 0] - box[0], seen[:, 1] - box[1]).min() if len(seen) else np.inf

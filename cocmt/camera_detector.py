@@ -110,13 +110,7 @@ class CMTCamera(nn.Module):
         q = min(self.num_queries, heat.shape[1])
         with torch.no_grad():
             top = heat.topk(q, dim=1).indices                                   # (B, Q) token indices
-            cams = torch.div(top, hp * wp, rounding_mode="floor")               # (B, Q) camera of each
-            cell = pixels.view(-1, 2)[top % (hp * wp)]                          # (B, Q, 2) pixel centres
-            chosen = torch.gather(place, 1, top[..., None].expand(-1, -1, 3))   # (B, Q, 3)
-            centre_px = cell + chosen[..., :2] * STRIDE
-            k_q = torch.gather(intrinsics, 1, cams[..., None, None].expand(-1, -1, 3, 3))
-            t_q = torch.gather(cam_to_sensor, 1, cams[..., None, None].expand(-1, -1, 4, 4))
-            centres = lift(centre_px, chosen[..., 2].exp(), k_q, t_q)           # (B, Q, 3) sensor frame
+            centres = lift_tokens(top, place, pixels, intrinsics, cam_to_sensor)    # (B, Q, 3) sensor frame
             reference = normalise_centres(centres, **self.range_kwargs)         # (B, Q, 3) in [0, 1]
         content = torch.gather(memory, 1, top[..., None].expand(-1, -1, d))     # (B, Q, D)
         query_pos = self.query_position(reference[..., :2])                     # (B, Q, D)
@@ -125,6 +119,21 @@ class CMTCamera(nn.Module):
         if self.score == "centre":
             out = replace(out, scores=torch.gather(heat, 1, top).sigmoid())
         return out
+
+
+def lift_tokens(top: Tensor, place: Tensor, pixels: Tensor, intrinsics: Tensor,
+                cam_to_sensor: Tensor) -> Tensor:
+    """The centres that tokens ``top`` (B, Q) of C cameras' (h, w) grids place, lifted to
+    (B, Q, 3) sensor-frame points: ``place`` (B, C*h*w, 3) the centre head's offsets and log
+    depths, ``pixels`` (h, w, 2) the token centres, ``intrinsics`` (B, C, 3, 3),
+    ``cam_to_sensor`` (B, C, 4, 4)."""
+    tokens = pixels.shape[0] * pixels.shape[1]
+    cams = torch.div(top, tokens, rounding_mode="floor")                        # (B, Q) camera of each
+    cell = pixels.reshape(-1, 2)[top % tokens]                                  # (B, Q, 2) pixel centres
+    chosen = torch.gather(place, 1, top[..., None].expand(-1, -1, 3))           # (B, Q, 3)
+    k_q = torch.gather(intrinsics, 1, cams[..., None, None].expand(-1, -1, 3, 3))
+    t_q = torch.gather(cam_to_sensor, 1, cams[..., None, None].expand(-1, -1, 4, 4))
+    return lift(cell + chosen[..., :2] * STRIDE, chosen[..., 2].exp(), k_q, t_q)
 
 
 def build_camera_detector(cfg: ModelConfig, generator: torch.Generator | int | None = None) -> CMTCamera:
