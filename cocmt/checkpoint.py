@@ -43,6 +43,7 @@ class Checkpoint:
     model: CoCMT
     config: ModelConfig
     metadata: dict[str, Any]
+    started: tuple[str, ...] = ()   # names the file lacked, kept as built (``fresh``)
 
 
 PARTS = ("fusion", "maps", "camera")
@@ -147,13 +148,13 @@ def load_checkpoint(path: str | os.PathLike, base: CoCMT | None = None,
             kept = {k: v for k, v in base.state_dict().items()
                     if not k.startswith(part + ".") and (part in _PART_FIELDS or k.startswith("detector."))}
             state = {**kept, **state}
-        if fresh:
-            built = model.state_dict()
-            state = {**{k: v for k, v in built.items() if k.startswith(fresh)}, **state}
+        built = model.state_dict()
+        started = tuple(k for k in built if k.startswith(fresh) and k not in state)
+        state = {**{k: built[k] for k in started}, **state}
         model.load_state_dict(state, strict=True)
         metadata = dict(payload["metadata"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         detail = " ".join(str(exc).split())  # load_state_dict's list of keys spans lines
         raise CheckpointError(f"{path}: inconsistent checkpoint ({detail})") from exc
     model.eval()
-    return Checkpoint(model=model, config=config, metadata=metadata)
+    return Checkpoint(model=model, config=config, metadata=metadata, started=started)

@@ -712,6 +712,7 @@ def _extended_model(cfg: TrainConfig, init: Path, fresh: tuple[str, ...]) -> CoC
     except RuntimeError as exc:  # a changed shape
         first = str(exc).split("\n\t")[1] if "\n\t" in str(exc) else str(exc)
         raise ConfigError(f"--init {init}: the model settings change trained weights ({first})") from None
+    missing = set(missing) | set(trained.started)   # the file's gaps start as the settings' do
     changed = sorted(set(unexpected) | {k for k in missing if not k.startswith(fresh)})
     # each added name starts as its longest prefix says (maps.compressors. before maps.)
     added = {max((p for p in fresh if k.startswith(p)), key=len) for k in missing if k.startswith(fresh)}

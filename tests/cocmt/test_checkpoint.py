@@ -150,6 +150,8 @@ def test_a_file_from_before_a_parameter_existed_loads_only_where_it_may_start_as
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match="camera.centre.ray"):
         load_checkpoint(path, fresh=("detector.",))
-    loaded = load_checkpoint(path, fresh=("camera.",)).model
+    checkpoint = load_checkpoint(path, fresh=("camera.",))
+    assert checkpoint.started == ("camera.centre.ray.weight", "camera.centre.ray.bias")
+    loaded = checkpoint.model
     assert not loaded.camera.centre.ray.weight.any()         # as built: zero
     torch.testing.assert_close(loaded.camera.backbone.stem[0].weight, model.camera.backbone.stem[0].weight)
