@@ -18,6 +18,9 @@ post-processing (score cut, the merging NMS, the ego's own box dropped) scores:
   placed instead of the score-weighted mean; and how the predicted quality correlates
   with the true IoU over the slots within IoU 0.3 of an object; ``fused, merge x
   quality^p``: each cluster's boxes averaged with weights score x quality ** p;
+- ``fused, sent-score w=W`` (``--sent-score-weights``, by default the scenario's
+  ``model.sent_score_weight``, what cosim's runs score): each fused score blended with the
+  score its sender sent, fused ** (1 - w) x sent ** w (``cocmt.fusion.blend_sent_scores``);
 - ``fused, oracle pick``: each object's cluster in the merging NMS reports its member box
   truly best placed (its IoU with the objects, ``cocmt.boxes.merge_bev``'s quality), the
   most a choice among the boxes the fusion holds can give;
@@ -30,7 +33,10 @@ post-processing (score cut, the merging NMS, the ego's own box dropped) scores:
   object of each slot sent above 0.2 near one (IoU 0.3), sent and merged.
 
     .venv/bin/python benchmarks/bench_fusion.py DATA_DIR [DATA_DIR ...] [--checkpoint PATH]
-        [--frames 100] [--k 50] [--detections DIR] [--merge-iou 0.5]
+        [--frames 100] [--k 50] [--detections DIR] [--merge-iou 0.5] [--sent-score-weights W ...]
+
+``fused`` is the checkpoint's own scoring (its config's sent-score weight, 0 in every
+shipped file); the run's CoCMT is the ``fused, sent-score w=`` row of the scenario's weight.
 
 ``--detections`` keeps the stage-1 messages on disk (``cosim.learn.stagecache``), as
 ``cosim train --option detections_dir=DIR`` does, so reruns on one detector cost only
@@ -51,10 +57,12 @@ from common import ROOT
 from cocmt.boxes import bev_iou, relative_pose
 from cocmt.checkpoint import detector_digest, load_checkpoint
 from cocmt.evaluate import APAccumulator
+from cocmt.fusion import blend_sent_scores
 from cocmt.heads import codes_to_boxes, foreground_scores
 from cocmt.late import AgentDetections, late_fusion
 from cocmt.losses import QUALITY_MIN_IOU
 from cocmt.postprocess import drop_own_box, postprocess
+from cosim.core.config import ModelSettings
 from cosim.core.runtime import flush_denormals
 from cosim.learn.frames import FrameStore, stage2_sample
 from cosim.learn.stagecache import DetectionStore
@@ -71,8 +79,8 @@ def frame_picks(store: FrameStore, frames: int) -> np.ndarray:
 
 
 def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionStore | None,
-             merge_iou: float, quality_powers: tuple[float, ...] = (1.0, 2.0, 4.0)
-             ) -> tuple[dict[str, APAccumulator], tuple]:
+             merge_iou: float, quality_powers: tuple[float, ...] = (1.0, 2.0, 4.0),
+             sent_score_weights: tuple[float, ...] = ()) -> tuple[dict[str, APAccumulator], tuple]:
     """The rows of this module over ``frames`` frames of ``store``: {name: APAccumulator},
     and (objects, objects a sent box reaches, objects a fused box reaches, {"bypass",
     "fused": objects a box kept by the post-processing reaches}, the correlation of the
@@ -84,6 +92,8 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
     names = ["no fusion", "late fusion, merged", "bypass", "fused", "fused boxes, sent scores",
              "sent boxes, fused scores"]
     names += [f"fused, layer {i + 1}" for i in range(layers - 1)]
+    blended = {f"fused, sent-score w={w:g}": w for w in sent_score_weights}
+    names += list(blended)
     rated = model.fusion.quality is not None
     weighted = [f"fused, merge x quality^{p:g}" for p in quality_powers]
     names += (["fused, class scores", "fused, predicted-best pick"] + weighted) * rated + ["fused, oracle pick"]
@@ -115,6 +125,9 @@ def evaluate(model, store: FrameStore, *, frames: int, k: int, disk: DetectionSt
             "sent boxes, fused scores": (prior_boxes, fused_scores),
             "fused, oracle pick": (fused_boxes, fused_scores, placed),
         }
+        for name, w in blended.items():   # on the checkpoint's scores, as a run blends them
+            candidates[name] = (fused_boxes, blend_sent_scores(torch.from_numpy(fused_scores),
+                                                               torch.from_numpy(prior_scores), w).numpy())
         if rated:  # scores = sqrt(class x quality), and quality > 0
             quality = fused.quality[0][valid].double().numpy()
             candidates["fused, class scores"] = (fused_boxes, fused_scores ** 2 / quality)
@@ -182,14 +195,20 @@ def main() -> None:
                         help="the NMS's merge IoU (cosim's model.merge_iou); 1 for plain NMS")
     parser.add_argument("--quality-powers", type=float, nargs="*", default=[1.0, 2.0, 4.0],
                         help="powers p of the `fused, merge x quality^p` rows (a quality head)")
+    parser.add_argument("--sent-score-weights", type=float, nargs="*",
+                        default=[ModelSettings().sent_score_weight],
+                        help="weights w of the `fused, sent-score w=` rows (cosim's model.sent_score_weight)")
     args = parser.parse_args()
     flush_denormals()
     model = load_checkpoint(args.checkpoint).model.eval()
+    if model.config.sent_score_weight:
+        parser.error(f"{args.checkpoint}: its config blends sent scores already "
+                     f"(sent_score_weight {model.config.sent_score_weight}); the rows blend the co-heads' own")
     store = FrameStore(args.data)
     disk = DetectionStore(args.detections, detector_digest(model)) if args.detections else None
     acc, (objects, reach_in, reach_out, kept_reach, correlation, moves, views) = evaluate(
         model, store, frames=args.frames, k=args.k, disk=disk, merge_iou=args.merge_iou,
-        quality_powers=tuple(args.quality_powers))
+        quality_powers=tuple(args.quality_powers), sent_score_weights=tuple(args.sent_score_weights))
     print(f"{min(args.frames, len(store))} frames of {', '.join(map(str, args.data))}; k = {args.k}; "
           f"{objects} objects")
     print(f"{'':28s} AP@0.3 AP@0.5 AP@0.7")

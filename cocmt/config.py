@@ -134,6 +134,11 @@ class ModelConfig:
     # suppresses above this BEV IoU (noisy-or score, weighted centre and size:
     # cocmt.boxes.merge_bev). None is plain NMS, the reference's; stage-1 boxes keep NMS.
     merge_iou: float | None = None
+    # A fused slot's score is its fusion score ** (1 - w) x the score its sender sent ** w
+    # (``cocmt.fusion.blend_sent_scores``): the co-heads' rescoring shrunk toward the
+    # sender's own confidence. 0 is the reference's, the co-heads' scores alone; cosim's
+    # runs take theirs from the scenario (``model.sent_score_weight``).
+    sent_score_weight: float = 0.0
     use_validity_mask: bool = True
     use_proximity_mask: bool = True
     use_score_mask: bool = True
@@ -210,6 +215,8 @@ class ModelConfig:
             problems.append(f"view_merge_radius_m must be > 0, got {self.view_merge_radius_m}")
         if self.merge_iou is not None and not 0.15 <= self.merge_iou <= 1.0:
             problems.append("merge_iou must lie in [0.15, 1] (the NMS IoU is 0.15) or be None")
+        if not 0.0 <= self.sent_score_weight <= 1.0:
+            problems.append(f"sent_score_weight must lie in [0, 1], got {self.sent_score_weight}")
         if len(self.camera_channels) != 4 or len(self.camera_layers) != 3:
             problems.append("camera_channels holds a stem and three stages, camera_layers three stages")
         if self.camera_score not in ("decoder", "centre"):

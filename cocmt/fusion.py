@@ -30,6 +30,10 @@ box, class score and sender's distance, and predicts the BEV IoU of that box wit
 object; the slot's score is then sqrt(class score x quality). One-to-one matching teaches
 the class scores which slot is an object's positive, not how well its box is placed.
 
+With ``sent_score_weight`` w a slot's score is its fused score ** (1 - w) x the score
+its sender sent ** w (:func:`blend_sent_scores`), the rescoring shrunk toward the
+sender's own confidence; w = 0 is the co-heads' scores alone.
+
 With ``view_merge`` the last co-head refines, instead of its slot's sent box, a learned
 weighted mean of the sent boxes of the slots around it, its object's other views
 (``cocmt.viewmerge``).
@@ -84,7 +88,8 @@ class FusionOutput:
     foreground probabilities (0 on padding and on slots sent from outside the range);
     ``blocked`` (B, S, S) is the mask used. With a quality head, ``quality_logits`` (B, S)
     predict each slot's last-layer box's BEV IoU with its object, ``quality`` is their
-    sigmoid, and ``scores`` are sqrt(foreground probability x quality). With view merging,
+    sigmoid, and ``scores`` are sqrt(foreground probability x quality); with a sent-score
+    weight they are blended with the senders' (:func:`blend_sent_scores`). With view merging,
     ``merged_codes`` (B, S, 8) are the merged boxes the last co-head refined.
     """
 
@@ -113,9 +118,10 @@ class CooperativeFusion(nn.Module):
                  trim_padding: bool = True, prior: DetectionHead | None = None,
                  mln_time: bool = False, box_embedding: bool = False, quality_head: bool = False,
                  quality_hidden: int = 64, view_merge_radius_m: float | None = None,
-                 view_merge_min_score: float = 0.0):
+                 view_merge_min_score: float = 0.0, sent_score_weight: float = 0.0):
         super().__init__()
         self.width, self.max_agents, self.slots = width, max_agents, slots
+        self.sent_score_weight = sent_score_weight
         self.trim_padding = trim_padding
         self.range_kwargs = dict(range_xy_m=range_xy_m, z_min_m=z_min_m, z_max_m=z_max_m)
         self.mln = MotionLayerNorm(width, mln_frequencies, time=mln_time)
@@ -203,7 +209,7 @@ class CooperativeFusion(nn.Module):
     def forward_packed(self, batch: FusedBatch) -> FusionOutput:
         aligned = self.mln(batch.queries, batch.transforms, batch.agent, batch.ages)  # (B, S, D)
         x = torch.where((batch.agent == 0)[..., None], batch.queries, aligned)  # the ego untouched
-        valid, centres, scores, prior_codes, prior_logits = _finite_slots(batch, x)
+        valid, centres, sent, prior_codes, prior_logits = _finite_slots(batch, x)
         x = torch.where(valid[..., None], x, 0.0)  # padding stays zero after MLN's shift
         reference = normalise_centres(centres, **self.range_kwargs)  # (B, S, 3) in [0, 1]
         sender_range = torch.where(valid, batch.sender_range, 0.0)
@@ -212,13 +218,13 @@ class CooperativeFusion(nn.Module):
             prior = dict(prior_codes=prior_codes, prior_logits=prior_logits)
         if self.box_embed is not None and prior_codes is not None:
             x = x + torch.where(valid[..., None], self.box_embed(self._box_features(
-                prior_codes, reference, scores, sender_range)), 0.0)
+                prior_codes, reference, sent, sender_range)), 0.0)
         last_prior, merged = None, []
         if self.merge is not None and prior_codes is not None:
             def last_prior(features: Tensor) -> tuple[Tensor, Tensor]:
-                merged.append(self.merge(features, prior_codes, scores, sender_range, valid)[0])
+                merged.append(self.merge(features, prior_codes, sent, sender_range, valid)[0])
                 return normalise_centres(merged[-1][..., :3], **self.range_kwargs), merged[-1]
-        out: EQFormerOutput = self.eqformer(x, reference, valid, centres, scores, **prior,
+        out: EQFormerOutput = self.eqformer(x, reference, valid, centres, sent, **prior,
                                             last_prior=last_prior)
         # A slot whose sent centre lies outside the ego's range has its reference clamped
         # to the range's edge, where its box would land: it takes part in attention but
@@ -233,6 +239,7 @@ class CooperativeFusion(nn.Module):
                                        scores.detach(), sender_range)
             quality = self.quality(torch.cat([out.layer_features[-1], boxes], dim=-1))[..., 0]
             scores = (scores * torch.sigmoid(quality)).sqrt()
+        scores = blend_sent_scores(scores, sent, self.sent_score_weight)
         return FusionOutput(layer_codes=out.layer_codes, layer_logits=out.layer_logits, valid=valid,
                             scores=scores, blocked=out.blocked, quality_logits=quality,
                             merged_codes=merged[-1] if merged else None)
@@ -247,6 +254,20 @@ class CooperativeFusion(nn.Module):
         far = (sender_range / self.range_kwargs["range_xy_m"]).clamp(0.0, FAR_CLAMP)[..., None]
         sizes = codes[..., 3:6].clamp(-SIZE_CLAMP, SIZE_CLAMP)
         return torch.cat([reference, sizes, codes[..., 6:], scores[..., None], far], dim=-1)
+
+
+def blend_sent_scores(fused: Tensor, sent: Tensor, weight: float) -> Tensor:
+    """Fused scores shrunk toward the scores their senders sent: fused ** (1 - weight) x
+    sent ** weight, elementwise (any shapes that broadcast), and 0 wherever ``fused`` is
+    0 (padding, slots outside the range). ``weight`` 0 returns ``fused`` itself."""
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"weight must lie in [0, 1], got {weight}")
+    if weight == 0.0:
+        return fused
+    fused, sent = torch.as_tensor(fused), torch.as_tensor(sent)
+    tiny = torch.finfo(fused.dtype).tiny   # logs of 0 would turn the gradient to nan
+    blended = torch.exp((1.0 - weight) * fused.clamp_min(tiny).log() + weight * sent.clamp(tiny, 1.0).log())
+    return torch.where(fused > 0, blended, torch.zeros_like(blended))
 
 
 def _padded(t: Tensor, length: int) -> Tensor:
@@ -309,7 +330,7 @@ def build_fusion(cfg: ModelConfig, generator: torch.Generator | int | None = Non
         trim_padding=cfg.use_validity_mask, prior=prior(), mln_time=cfg.mln_time,
         box_embedding=cfg.box_embedding, quality_head=cfg.quality_head, quality_hidden=cfg.head_hidden,
         view_merge_radius_m=cfg.view_merge_radius_m if cfg.view_merge else None,
-        view_merge_min_score=cfg.view_merge_min_score),
+        view_merge_min_score=cfg.view_merge_min_score, sent_score_weight=cfg.sent_score_weight),
         generator)
     if fusion.box_embed is not None:
         with torch.no_grad():  # at the start the embedding adds nothing

@@ -523,7 +523,8 @@ class ModelSettings:
     ``checkpoint`` is relative to the scenario file. The mask switches, ``proximity``
     (tau) and ``score_threshold`` (theta) rebuild the fusion with the same weights, so
     ablations need no retraining; ``detection_threshold`` is the post-processing score cut
-    and ``merge_iou`` how the fused boxes' NMS treats duplicates (``cocmt.boxes.merge_bev``).
+    and ``merge_iou`` how the fused boxes' NMS treats duplicates (``cocmt.boxes.merge_bev``);
+    ``sent_score_weight`` how much of each fused score is its sender's own.
     """
 
     checkpoint: str = "../checkpoints/cocmt-cpu.pt"
@@ -551,6 +552,10 @@ class ModelSettings:
     # The fused boxes' NMS merges duplicates above this IoU; 1 is plain NMS, the
     # reference's. 0.5 was chosen on the validation seeds (checkpoints/README.md).
     merge_iou: float = bounded(0.5, lo=0.15, hi=1.0)
+    # Each fused score is blended with the score its sender sent, fused ** (1 - w) x
+    # sent ** w (cocmt.fusion.blend_sent_scores); 0 is the reference's, the co-heads'
+    # scores alone. 0.1 was chosen on the validation seeds (checkpoints/README.md).
+    sent_score_weight: float = bounded(0.1, lo=0.0, hi=1.0)
     # Where stage 1 and the fusion run: "cuda" is torch's current CUDA device (choose one
     # with CUDA_VISIBLE_DEVICES). Everything else (SUMO, LiDAR, codec, channel) stays on
     # the CPU; results on a GPU match the CPU's to float rounding, not to the byte.

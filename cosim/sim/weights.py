@@ -109,7 +109,8 @@ def _switched(scenario: Scenario, loaded: CoCMT) -> CoCMT:
     m = scenario.model
     changes = {"use_validity_mask": m.use_validity_mask, "use_proximity_mask": m.use_proximity_mask,
                "use_score_mask": m.use_score_mask,
-               "merge_iou": None if m.merge_iou >= 1.0 else m.merge_iou}  # 1: plain NMS
+               "merge_iou": None if m.merge_iou >= 1.0 else m.merge_iou,  # 1: plain NMS
+               "sent_score_weight": m.sent_score_weight}
     if m.proximity_m is not None:
         changes["proximity_m"] = m.proximity_m
     if m.score_threshold is not None:

@@ -409,3 +409,49 @@ def test_view_merging_hands_the_last_co_head_a_weighted_mean_of_the_views_sent_b
     assert abs(float(last[0, 0]) - (10.0 * own + 10.6 * (1 - own))) < 1e-3
     assert abs(float(last[2, 0]) - (10.6 * own + 10.0 * (1 - own))) < 1e-3
     torch.testing.assert_close(last[1], sent[1])   # no other view within 2 m: its own box
+
+
+# ---------------------------------------------------------------- scores blended with the senders'
+
+def test_blended_scores_are_the_weighted_geometric_mean_of_fused_and_sent():
+    from cocmt.fusion import blend_sent_scores
+
+    fused = torch.tensor([0.81, 0.25, 0.0, 1.0, 0.04])
+    sent = torch.tensor([0.01, 1.0, 0.9, 0.36, 0.0])
+    assert blend_sent_scores(fused, sent, 0.0) is fused                        # the co-heads' alone
+    torch.testing.assert_close(blend_sent_scores(fused, sent, 0.5),             # by hand: sqrt(f x s)
+                               torch.tensor([0.09, 0.5, 0.0, 0.6, 0.0]))
+    whole = blend_sent_scores(fused, sent, 1.0)    # the sender's score, but only where the fusion kept one
+    torch.testing.assert_close(whole, torch.tensor([0.01, 1.0, 0.0, 0.36, 0.0]))
+    low, high = blend_sent_scores(fused, sent, 0.1), blend_sent_scores(fused, sent, 0.9)
+    assert low[0] > high[0] and low[1] < high[1]   # the larger the weight, the nearer the sent score
+    f = fused.clone().requires_grad_()
+    blend_sent_scores(f, sent, 0.1).sum().backward()
+    assert torch.isfinite(f.grad).all()            # zero scores (padding) give no nan gradient
+    with pytest.raises(ValueError, match="weight must lie in"):
+        blend_sent_scores(fused, sent, 1.5)
+    with pytest.raises(ValueError, match="sent_score_weight must lie in"):
+        ModelConfig.tiny(sent_score_weight=-0.1)
+
+
+def test_a_sent_score_weight_blends_each_slots_fused_score_with_its_senders_and_nothing_else():
+    import dataclasses
+
+    from cocmt.fusion import blend_sent_scores
+
+    cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0)
+    plain = build_fusion(cfg, 0).eval()
+    blended = build_fusion(dataclasses.replace(cfg, sent_score_weight=0.3), 0).eval()
+    blended.load_state_dict(plain.state_dict(), strict=True)     # no weights of its own
+    g = torch.Generator().manual_seed(8)
+    for head in plain.eqformer.heads:   # co-heads that rescore (zero residuals would return the sent scores)
+        head.cls[-1].weight.data.copy_(torch.randn(head.cls[-1].weight.shape, generator=g))
+    blended.load_state_dict(plain.state_dict())
+    ego, cav = message(4, pose(0.0, 0.0, 0.0), 0), message(3, pose(4.0, 2.0, 0.5), 1, agent=1)
+    with torch.no_grad():
+        a, b = plain([[ego, cav]]), blended([[ego, cav]])
+    torch.testing.assert_close(a.layer_codes, b.layer_codes)
+    torch.testing.assert_close(a.layer_logits, b.layer_logits)
+    sent = torch.cat([ego.scores, cav.scores])
+    assert not torch.allclose(a.scores[0, a.valid[0]], sent, atol=1e-3)   # the fusion did rescore
+    torch.testing.assert_close(b.scores[0, b.valid[0]], blend_sent_scores(a.scores[0, a.valid[0]], sent, 0.3))

@@ -67,6 +67,36 @@ def test_each_mask_switch_reaches_the_attention_of_the_loaded_model(checkpoint, 
     assert got == {pair: pair not in allowed for pair in ("unconfident", "far", "padding")}
 
 
+def test_the_scenarios_sent_score_weight_reaches_the_fused_scores(checkpoint, tmp_path):
+    from cocmt.fusion import blend_sent_scores
+    from cosim.core.errors import ConfigError
+
+    rescoring = build_model(ModelConfig.tiny(max_agents=5, cohead_residual=True), 0)
+    g = torch.Generator().manual_seed(3)
+    for head in rescoring.fusion.eqformer.heads:   # zero residuals would return the sent scores
+        head.cls[-1].weight.data.copy_(torch.randn(head.cls[-1].weight.shape, generator=g))
+    save_checkpoint(tmp_path / "rescoring.pt", rescoring)
+    checkpoint = {**checkpoint, "model.checkpoint": str(tmp_path / "rescoring.pt")}
+
+    def fused(overrides: dict):
+        model, _ = load_model(load_scenario(SCENARIO, {**checkpoint, **overrides}))
+        ego = message([[0.0, 0.0, -1.0], [3.0, 0.0, -1.0]], [0.9, 0.4], 0, model.config.width)
+        cav = message([[0.0, 2.0, -1.0]], [0.7], 1, model.config.width)
+        with torch.no_grad():
+            out = model.fuse_batch([[ego, cav]])
+        return model.config.sent_score_weight, out.scores[0, out.valid[0]]
+
+    weight, by_default = fused({})
+    assert weight == 0.1                                     # cosim's runs blend by default
+    reference_weight, reference = fused({"model.sent_score_weight": 0.0})
+    assert reference_weight == 0.0
+    sent = torch.tensor([0.9, 0.4, 0.7])
+    assert not torch.allclose(reference, sent, atol=1e-3)   # the co-heads rescore
+    torch.testing.assert_close(by_default, blend_sent_scores(reference, sent, 0.1))
+    with pytest.raises(ConfigError, match="sent_score_weight"):
+        load_scenario(SCENARIO, {**checkpoint, "model.sent_score_weight": 2.0})
+
+
 def test_the_compensated_fusion_loads_onto_its_detector_with_the_scenarios_switches(
         checkpoint, tmp_path):
     from cocmt.checkpoint import load_checkpoint
