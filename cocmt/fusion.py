@@ -264,7 +264,6 @@ def blend_sent_scores(fused: Tensor, sent: Tensor, weight: float) -> Tensor:
         raise ValueError(f"weight must lie in [0, 1], got {weight}")
     if weight == 0.0:
         return fused
-    fused, sent = torch.as_tensor(fused), torch.as_tensor(sent)
     tiny = torch.finfo(fused.dtype).tiny   # logs of 0 would turn the gradient to nan
     blended = torch.exp((1.0 - weight) * fused.clamp_min(tiny).log() + weight * sent.clamp(tiny, 1.0).log())
     return torch.where(fused > 0, blended, torch.zeros_like(blended))
