@@ -442,11 +442,10 @@ def test_a_sent_score_weight_blends_each_slots_fused_score_with_its_senders_and_
     cfg = dataclasses.replace(ModelConfig.tiny(cohead_residual=True), score_threshold=0.0)
     plain = build_fusion(cfg, 0).eval()
     blended = build_fusion(dataclasses.replace(cfg, sent_score_weight=0.3), 0).eval()
-    blended.load_state_dict(plain.state_dict(), strict=True)     # no weights of its own
     g = torch.Generator().manual_seed(8)
     for head in plain.eqformer.heads:   # co-heads that rescore (zero residuals would return the sent scores)
         head.cls[-1].weight.data.copy_(torch.randn(head.cls[-1].weight.shape, generator=g))
-    blended.load_state_dict(plain.state_dict())
+    blended.load_state_dict(plain.state_dict(), strict=True)     # no weights of its own
     ego, cav = message(4, pose(0.0, 0.0, 0.0), 0), message(3, pose(4.0, 2.0, 0.5), 1, agent=1)
     with torch.no_grad():
         a, b = plain([[ego, cav]]), blended([[ego, cav]])
